@@ -1,0 +1,90 @@
+"""Recipe configs: dataclasses whose fields carry their own help, exposed as CLI flags.
+
+Every field becomes ``--field-name``; ``--config FILE.json`` loads a JSON object
+of field values first, and flags given on the command line override it.
+Tuple fields take comma-separated values (``--tasks reach,push``). The
+effective config is saved with each run (``config.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import typing
+from pathlib import Path
+from typing import Any, Sequence, TypeVar
+
+__all__ = ["cfg", "parse_config", "config_to_dict"]
+
+T = TypeVar("T")
+
+
+def cfg(default: Any, help: str) -> Any:
+    """A config field with a default and the help text shown by ``--help``."""
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("use a tuple for sequence defaults")
+    return dataclasses.field(default=default, metadata={"help": help})
+
+
+def _caster(tp: Any):
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (inner, *_rest) = typing.get_args(tp)
+        return lambda s: tuple(inner(x.strip()) for x in s.split(",") if x.strip())
+    if origin is typing.Union:  # Optional[X]
+        inner = next(a for a in typing.get_args(tp) if a is not type(None))
+        return lambda s: None if s.lower() in ("none", "null", "") else _caster(inner)(s)
+    return tp
+
+
+def _build_parser(cls: type, prog: str | None, description: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description=description,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--config", type=str, default=None, help="JSON file of field values (flags override it)")
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        tp = hints[f.name]
+        default = f.default
+        if tp is bool:
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+                                help=f"{f.metadata.get('help', '')} (default: {default})")
+        else:
+            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+            parser.add_argument(flag, dest=f.name, type=_caster(tp), default=None,
+                                help=f"{f.metadata.get('help', '')} (default: {shown})")
+    return parser
+
+
+def parse_config(cls: type[T], argv: Sequence[str] | None = None, *, prog: str | None = None) -> T:
+    """Parse ``argv`` into a ``cls`` instance (defaults < ``--config`` file < flags)."""
+    parser = _build_parser(cls, prog, (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else None)
+    args = parser.parse_args(argv)
+    values: dict[str, Any] = {}
+    if args.config:
+        path = Path(args.config)
+        try:
+            loaded = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            parser.error(f"cannot read config file {path}: {exc}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(loaded) - names
+        if unknown:
+            parser.error(f"unknown fields in {path}: {sorted(unknown)}; valid fields: {sorted(names)}")
+        hints = typing.get_type_hints(cls)
+        for k, v in loaded.items():
+            values[k] = tuple(v) if typing.get_origin(hints[k]) is tuple else v
+    for f in dataclasses.fields(cls):
+        v = getattr(args, f.name)
+        if v is not None:
+            values[f.name] = v
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        parser.error(str(exc))
+        raise  # unreachable
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(config)))

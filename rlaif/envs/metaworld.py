@@ -1,0 +1,258 @@
+"""Meta-World v3 tasks as TorchRL environments on pixels and state."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from rlaif.envs.gl import select_gl_backend
+from rlaif.envs.render import FrameRenderer, RenderConfig
+from rlaif.envs.tasks import get_task
+
+__all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "make_metaworld_env"]
+
+INFO_KEYS: tuple[str, ...] = (
+    "near_object",
+    "grasp_success",
+    "grasp_reward",
+    "in_place_reward",
+    "obj_to_target",
+    "unscaled_reward",
+)
+"""God's-eye entries written under ``("info", k)``, float32 ``[1]`` each."""
+
+CAMERAS: tuple[str, ...] = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
+"""Cameras of every Meta-World v3 model."""
+
+OBS_DIM = 39
+ACTION_DIM = 4
+
+
+def _image_hw(image_size: int | Sequence[int]) -> tuple[int, int]:
+    if isinstance(image_size, int):
+        h = w = image_size
+    else:
+        h, w = (int(s) for s in image_size)
+    if h <= 0 or w <= 0:
+        raise ValueError(f"image_size must be positive, got {image_size!r}")
+    return h, w
+
+
+class MetaWorldEnv(EnvBase):
+    """One Meta-World v3 task as a TorchRL environment.
+
+    Each step applies the action ``action_repeat`` times (Meta-World itself
+    simulates 5 physics frames per call); rewards are summed, ``success`` is
+    OR-ed over the sub-steps, god's-eye info is that of the last sub-step, and
+    one frame is rendered at the end. Episodes truncate at the task's
+    ``max_path_length`` (500 Meta-World steps, i.e. ``ceil(500 / action_repeat)``
+    env steps) and never terminate unless ``terminate_on_success``.
+
+    Emitted keys (``../shared/DESIGN.md``): ``pixels`` uint8 ``[3, H, W]``
+    (upright; only with ``from_pixels``), ``observation`` float32 ``[39]``,
+    ``env_reward`` and ``("next", "reward")`` float32 ``[1]`` (the dense
+    Meta-World reward; transforms may overwrite ``reward`` but leave
+    ``env_reward``), ``success`` bool ``[1]``, ``("info", k)`` for
+    :data:`INFO_KEYS`, and ``done``/``terminated``/``truncated``.
+
+    Args:
+        task: a task name, e.g. ``"button-press-wall"`` (``"-v3"`` optional).
+
+    Keyword Args:
+        camera: one of :data:`CAMERAS`. Defaults to ``"corner2"``.
+        image_size: frame side, or ``(H, W)``. Defaults to 84.
+        action_repeat: Meta-World steps per env step. Defaults to 1.
+        from_pixels: render ``pixels``. Defaults to ``True``.
+        seed: seed for the task's random initial positions; ``set_seed`` re-seeds.
+        random_init: sample new object/goal positions at each reset (Meta-World's
+            ``_freeze_rand_vec=False``). Defaults to ``True``.
+        terminate_on_success: end the episode (``terminated``) on success.
+        render_config: shadows / reflections / multisampling, see :class:`RenderConfig`.
+        gl_backend: ``"egl"``, ``"osmesa"``, ``"glfw"`` or ``None`` (auto).
+        device: torch device of the outputs.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = MetaWorldEnv("reach", image_size=64, seed=0)
+        >>> check_env_specs(env)
+        >>> td = env.rollout(3)
+        >>> td["next", "pixels"].shape, td["next", "pixels"].dtype
+        (torch.Size([3, 3, 64, 64]), torch.uint8)
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        camera: str = "corner2",
+        image_size: int | Sequence[int] = 84,
+        action_repeat: int = 1,
+        from_pixels: bool = True,
+        seed: int | None = None,
+        random_init: bool = True,
+        terminate_on_success: bool = False,
+        render_config: RenderConfig | None = None,
+        gl_backend: str | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.task = get_task(task)
+        if camera not in CAMERAS:
+            raise ValueError(f"unknown camera {camera!r}; valid cameras: {', '.join(CAMERAS)}")
+        if int(action_repeat) < 1:
+            raise ValueError(f"action_repeat must be >= 1, got {action_repeat!r}")
+        self.camera = camera
+        self.image_hw = _image_hw(image_size)
+        self.action_repeat = int(action_repeat)
+        self.from_pixels = bool(from_pixels)
+        self.terminate_on_success = bool(terminate_on_success)
+        super().__init__(device=device, batch_size=torch.Size([]))
+
+        # Meta-World imports mujoco: pick the GL backend first.
+        self.gl_backend = select_gl_backend(gl_backend)
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        cls = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.task.env_id}-goal-observable"]
+        self._mw = cls(seed=0 if seed is None else int(seed))
+        self._mw._freeze_rand_vec = not random_init
+        self._mw.seeded_rand_vec = True
+        self.max_path_length = int(self._mw.max_path_length)
+        self.max_episode_steps = math.ceil(self.max_path_length / self.action_repeat)
+        self.render_config = render_config
+        self._renderer = None
+        if self.from_pixels:
+            self._make_renderer()
+        self._make_specs()
+        if seed is not None:
+            self.set_seed(int(seed))
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        obs = {
+            "observation": Unbounded((OBS_DIM,), dtype=torch.float32, device=self.device),
+            "env_reward": Unbounded((1,), dtype=torch.float32, device=self.device),
+            "success": Categorical(2, (1,), dtype=torch.bool, device=self.device),
+            "info": Composite(
+                {k: Unbounded((1,), dtype=torch.float32, device=self.device) for k in INFO_KEYS},
+                device=self.device,
+            ),
+        }
+        if self.from_pixels:
+            h, w = self.image_hw
+            obs["pixels"] = Bounded(0, 255, (3, h, w), dtype=torch.uint8, device=self.device)
+        self.observation_spec = Composite(obs, device=self.device)
+        self.action_spec = Bounded(-1.0, 1.0, (ACTION_DIM,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded((1,), dtype=torch.float32, device=self.device)
+        self.full_done_spec = Composite(
+            {k: Categorical(2, (1,), dtype=torch.bool, device=self.device) for k in ("done", "terminated", "truncated")},
+            device=self.device,
+        )
+
+    # ------------------------------------------------------------- internals
+    def _make_renderer(self) -> None:
+        self._renderer = FrameRenderer(
+            self._mw.model, self._mw.data, self.camera, *self.image_hw, config=self.render_config,
+            backend=self.gl_backend,
+        )
+
+    def render_frame(self) -> np.ndarray:
+        """The current state as an upright ``uint8 [H, W, 3]`` frame.
+
+        Works with ``from_pixels=False`` too (the renderer is then made on first
+        use), which lets a collector render only every k-th state.
+        """
+        if self._renderer is None:
+            self._make_renderer()
+        return self._renderer.render()
+
+    def _pack(self, obs: np.ndarray, env_reward: float, success: bool, info: dict) -> TensorDict:
+        out = {
+            "observation": torch.as_tensor(obs, dtype=torch.float32),
+            "env_reward": torch.tensor([env_reward], dtype=torch.float32),
+            "success": torch.tensor([success], dtype=torch.bool),
+            "info": {k: torch.tensor([float(info[k])], dtype=torch.float32) for k in INFO_KEYS},
+        }
+        if self.from_pixels:
+            out["pixels"] = torch.from_numpy(self.render_frame()).permute(2, 0, 1).contiguous()
+        return TensorDict(out, batch_size=[]).to(self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        obs, _ = self._mw.reset()
+        # God's-eye info of the initial state (no action taken yet).
+        _, info = self._mw.evaluate_state(obs, np.zeros(ACTION_DIM, dtype=np.float32))
+        td = self._pack(obs, 0.0, False, info)
+        false = torch.zeros(1, dtype=torch.bool, device=self.device)
+        td.update({"done": false.clone(), "terminated": false.clone(), "truncated": false.clone()})
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy().astype(np.float32)
+        action = np.clip(action, -1.0, 1.0)
+        total, success, truncated = 0.0, False, False
+        for _ in range(self.action_repeat):
+            obs, reward, _, truncated, info = self._mw.step(action)
+            total += float(reward)
+            success = success or bool(info["success"])
+            if truncated:
+                break
+        td = self._pack(obs, total, success, info)
+        terminated = success and self.terminate_on_success
+        td.set("reward", td.get("env_reward").clone())
+        td.set("terminated", torch.tensor([terminated], dtype=torch.bool, device=self.device))
+        td.set("truncated", torch.tensor([bool(truncated) and not terminated], dtype=torch.bool, device=self.device))
+        td.set("done", torch.tensor([terminated or bool(truncated)], dtype=torch.bool, device=self.device))
+        return td
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._mw.seed(int(seed))
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()
+            self._renderer = None
+        if getattr(self, "_mw", None) is not None:
+            self._mw.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_metaworld_env(
+    task: str,
+    *,
+    camera: str = "corner2",
+    image_size: int | Sequence[int] = 84,
+    action_repeat: int = 1,
+    from_pixels: bool = True,
+    seed: int | None = None,
+    random_init: bool = True,
+    terminate_on_success: bool = False,
+    render_config: RenderConfig | None = None,
+    gl_backend: str | None = None,
+    device: torch.device | str = "cpu",
+) -> MetaWorldEnv:
+    """Build a Meta-World v3 task as a TorchRL env; see :class:`MetaWorldEnv` for the arguments.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv, SuccessReward
+        >>> env = TransformedEnv(make_metaworld_env("button-press-wall", seed=0), SuccessReward())
+        >>> env.rollout(2)["next", "reward"].shape
+        torch.Size([2, 1])
+    """
+    return MetaWorldEnv(
+        task,
+        camera=camera,
+        image_size=image_size,
+        action_repeat=action_repeat,
+        from_pixels=from_pixels,
+        seed=seed,
+        random_init=random_init,
+        terminate_on_success=terminate_on_success,
+        render_config=render_config,
+        gl_backend=gl_backend,
+        device=device,
+    )

@@ -1,0 +1,121 @@
+"""Offscreen frame rendering for one MuJoCo model, tuned for headless machines.
+
+One :class:`FrameRenderer` per environment owns one ``mujoco.Renderer`` (one GL
+context and one ``MjrContext``), reused for every frame. ``mujoco.Renderer``
+makes its own context current before each draw, which is what keeps several
+live renderers in one process correct; gymnasium's ``rgb_array`` viewer does
+not, and with OSMesa it then returns frames of another env's scene
+(``tests/test_render.py`` checks ours against a frame rendered alone).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rlaif.envs.gl import GLBackendError, fix_message, import_mujoco, select_gl_backend
+
+__all__ = ["RenderConfig", "FrameRenderer"]
+
+
+@dataclass
+class RenderConfig:
+    """Rendering quality switches.
+
+    ``None`` resolves by backend: on OSMesa (CPU) shadows, reflections and
+    multisampling are off, which cuts an 84x84 frame from ~75 ms to ~7 ms on a
+    2-core CPU; on EGL/GLFW (GPU) they keep MuJoCo's model defaults.
+    """
+
+    shadows: bool | None = None
+    """Draw shadows (a second depth pass per light)."""
+    reflections: bool | None = None
+    """Draw floor/table reflections (re-renders the scene mirrored)."""
+    multisamples: int | None = None
+    """Offscreen MSAA samples; the Meta-World model asks for 4."""
+
+    def resolved(self, backend: str, model_samples: int) -> "RenderConfig":
+        cheap = backend == "osmesa"
+        return RenderConfig(
+            shadows=(not cheap) if self.shadows is None else bool(self.shadows),
+            reflections=(not cheap) if self.reflections is None else bool(self.reflections),
+            multisamples=(0 if cheap else model_samples) if self.multisamples is None else int(self.multisamples),
+        )
+
+
+class FrameRenderer:
+    """Renders upright ``uint8 [H, W, 3]`` frames of one model from one camera.
+
+    Args:
+        model: the ``mujoco.MjModel``; its offscreen sample count is set here.
+        data: the ``mujoco.MjData`` whose state is drawn.
+        camera: a camera name of the model.
+        height, width: frame size in pixels.
+
+    Keyword Args:
+        config: quality switches (:class:`RenderConfig`).
+        backend: GL backend (``None`` = auto, see :mod:`rlaif.envs.gl`).
+
+    Upright: MuJoCo draws in the camera's frame, and Meta-World's corner cameras
+    are rolled by about 180 degrees, so their raw frames are upside-down. A
+    camera whose image "up" axis points below the horizon is rotated by 180
+    degrees (a rotation, not a mirror flip, so left and right stay true).
+    """
+
+    def __init__(self, model, data, camera: str, height: int, width: int, *, config: RenderConfig | None = None,
+                 backend: str | None = None) -> None:
+        self.backend = select_gl_backend(backend)
+        mujoco = import_mujoco(self.backend)
+        self._mujoco = mujoco
+        names = [model.camera(i).name for i in range(model.ncam)]
+        if camera not in names:
+            raise ValueError(f"unknown camera {camera!r}; this model's cameras are {names}")
+        max_w, max_h = model.vis.global_.offwidth, model.vis.global_.offheight
+        if width > max_w or height > max_h:
+            raise ValueError(f"frame size {height}x{width} exceeds the model's offscreen buffer {max_h}x{max_w}")
+        self.config = (config or RenderConfig()).resolved(self.backend, int(model.vis.quality.offsamples))
+        model.vis.quality.offsamples = self.config.multisamples
+        self.camera = camera
+        self.camera_id = names.index(camera)
+        self.height, self.width = height, width
+        self._data = data
+        self._renderer = None
+        try:
+            self._renderer = mujoco.Renderer(model, height, width)
+        except Exception as exc:  # mujoco.FatalError when no GL context could be made current
+            raise GLBackendError(
+                f"MuJoCo could not render with the {self.backend!r} OpenGL backend ({type(exc).__name__}: {exc}).\n"
+                + fix_message(self.backend)
+            ) from exc
+        # Orientation from a scratch MjData: calling mj_forward on the env's own data
+        # would change the solver's warm start and so the physics that follows.
+        scratch = mujoco.MjData(model)
+        mujoco.mj_forward(model, scratch)
+        image_up = scratch.cam_xmat[self.camera_id].reshape(3, 3)[:, 1]
+        self.rotate180 = bool(image_up[2] < 0.0)
+
+    def render(self) -> np.ndarray:
+        """The current state as an upright ``uint8 [H, W, 3]`` array."""
+        if self._renderer is None:
+            raise RuntimeError("render() called after close()")
+        rnd = self._mujoco.mjtRndFlag
+        self._renderer.update_scene(self._data, camera=self.camera_id)
+        flags = self._renderer.scene.flags
+        flags[rnd.mjRND_SHADOW] = self.config.shadows
+        flags[rnd.mjRND_REFLECTION] = self.config.reflections
+        frame = self._renderer.render()
+        if self.rotate180:
+            frame = frame[::-1, ::-1]
+        return np.ascontiguousarray(frame)
+
+    def close(self) -> None:
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL library may be gone already
+            pass

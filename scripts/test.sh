@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The test suite (default: everything not marked slow; ~10 min on 2 cores).
+# Extra arguments go to pytest, e.g. `bash scripts/test.sh -m slow`.
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
+cd "$ROOT"
+exec "$VENV/bin/python" -m pytest -q -p no:cacheprovider "$@"

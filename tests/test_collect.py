@@ -1,0 +1,136 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import pytest
+import torch
+
+from rlaif.collect import (
+    RecordingSettings,
+    StoreMismatchError,
+    TrajectoryStore,
+    collect_episodes,
+    plan_episodes,
+    record_episode,
+)
+from rlaif.collect.policies import GradedExpertPolicy
+from rlaif.envs import make_metaworld_env
+
+SMALL = RecordingSettings(image_size=32, frame_stride=50)
+CLI_ARGS = ["--tasks", "reach,push", "--episodes-per-task", "3", "--qualities", "0,0.5,1",
+            "--image-size", "32", "--frame-stride", "50", "--max-videos", "2", "--no-progress"]
+
+
+def _assert_same_episode(a, b):
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_plan_is_deterministic_and_stable():
+    a = plan_episodes(["reach", "push"], 4, [0.0, 1.0], seed=0)
+    b = plan_episodes(["reach", "push", "door-open"], 6, [0.0, 1.0], seed=0)
+    assert a == [s for s in b if s.task in ("reach", "push") and s.index < 4]
+    assert [s.quality for s in a[:4]] == [0.0, 1.0, 0.0, 1.0]
+    assert len({s.seed for s in b}) == len(b)
+    with pytest.raises(ValueError, match="quality"):
+        plan_episodes(["reach"], 1, [2.0], 0)
+
+
+def test_record_episode_layout_and_metadata():
+    env = make_metaworld_env("reach", from_pixels=False, image_size=32, seed=0)
+    spec = plan_episodes(["reach"], 1, [1.0], seed=0)[0]
+    episode, meta = record_episode(env, GradedExpertPolicy("reach", seed=spec.seed), spec,
+                                   frame_stride=7, policy_name="graded")
+    steps, frames = episode["steps"], episode["frames"]
+    assert steps.shape == (500,) and meta.num_steps == 500
+    assert frames["step"].tolist() == list(range(0, 500, 7)) + [500]
+    assert frames["pixels"].shape == (len(frames["step"]), 3, 32, 32)
+    assert meta.success and steps["next", "success"][meta.first_success_step - 1].item()
+    assert not steps["next", "success"][: meta.first_success_step - 1].any()
+    assert meta.final_obj_to_target == pytest.approx(steps[-1]["next", "info", "obj_to_target"].item())
+    # the last frame is the final state: it equals a fresh render of the env now
+    assert torch.equal(frames["pixels"][-1], torch.from_numpy(env.render_frame()).permute(2, 0, 1))
+    env.close()
+
+
+def test_rendering_does_not_perturb_the_physics():
+    spec = plan_episodes(["push"], 2, [1.0, 1.0], seed=1)[1]
+    env = make_metaworld_env("push", from_pixels=False, image_size=32, seed=spec.seed)
+    recorded = record_episode(env, GradedExpertPolicy("push", seed=spec.seed), spec,
+                              frame_stride=1, policy_name="graded")[0]["steps"]
+    never_rendered = make_metaworld_env("push", from_pixels=False, seed=spec.seed)
+    never_rendered.set_seed(spec.seed)
+    plain = never_rendered.rollout(500, GradedExpertPolicy("push", seed=spec.seed))
+    assert torch.equal(recorded["next", "observation"], plain["next", "observation"])
+    assert torch.equal(recorded["action"], plain["action"])
+
+
+def test_collection_is_deterministic_across_reruns_and_workers(tmp_path):
+    specs = plan_episodes(["reach", "push"], 2, [0.5, 1.0], seed=1)
+    serial = collect_episodes(str(tmp_path / "a"), specs, settings=SMALL, progress=False)
+    parallel = collect_episodes(str(tmp_path / "b"), specs, settings=SMALL, workers=2, progress=False)
+    assert serial == parallel
+    sa, sb = TrajectoryStore(tmp_path / "a"), TrajectoryStore(tmp_path / "b")
+    for eid in sa.episode_ids():
+        _assert_same_episode(sa.load(eid), sb.load(eid))
+
+
+def test_rerun_with_other_arguments_is_refused(tmp_path):
+    specs = plan_episodes(["reach"], 1, [1.0], seed=0)
+    collect_episodes(str(tmp_path), specs, settings=SMALL, progress=False)
+    with pytest.raises(StoreMismatchError):
+        collect_episodes(str(tmp_path), plan_episodes(["reach"], 1, [0.0], seed=0), settings=SMALL, progress=False)
+    with pytest.raises(StoreMismatchError):
+        collect_episodes(str(tmp_path), specs, settings=RecordingSettings(image_size=64), progress=False)
+
+
+def _cli(out, **kw):
+    cmd = [sys.executable, "-m", "recipes.cli", "collect", "--out", str(out), *CLI_ARGS]
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_sigkill_then_resume_gives_exactly_the_planned_episodes(tmp_path):
+    reference = _cli(tmp_path / "ref")
+    assert reference.wait(timeout=300) == 0, reference.stderr.read()
+
+    killed_dir = tmp_path / "killed"
+    for kill_after in (1, 3):  # kill twice, at different points
+        proc = _cli(killed_dir)
+        episodes = killed_dir / "store" / "episodes"
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            if episodes.exists() and len([p for p in episodes.iterdir() if (p / "episode.json").exists()]) >= kill_after:
+                break
+            time.sleep(0.05)
+        time.sleep(0.4)  # land somewhere inside the next episode
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        # whatever is readable after a kill is complete
+        store = TrajectoryStore(killed_dir / "store")
+        for meta, ep in store:
+            assert ep["steps"].shape[0] == meta.num_steps
+            assert ep["frames", "step"][-1].item() == meta.num_steps
+        assert 0 < len(store) < 6
+
+    resumed = _cli(killed_dir)
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
+    ref, got = TrajectoryStore(tmp_path / "ref" / "store"), TrajectoryStore(killed_dir / "store")
+    assert got.episode_ids() == ref.episode_ids() and len(got) == 6
+    assert not (killed_dir / "store" / ".partial").exists() or not any((killed_dir / "store" / ".partial").iterdir())
+    for eid in ref.episode_ids():
+        assert got.meta(eid) == ref.meta(eid)
+        _assert_same_episode(got.load(eid), ref.load(eid))
+
+    # the recipe's human-facing outputs
+    sheet = cv2.imread(str(killed_dir / "contact_sheet.png"))
+    assert sheet is not None and sheet.shape[0] > 2 * 64
+    videos = sorted((killed_dir / "videos").glob("*.mp4"))
+    assert len(videos) == 2
+    cap = cv2.VideoCapture(str(videos[0]))
+    n_frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    assert n_frames == got.load(videos[0].stem)["frames"].shape[0]
