@@ -43,6 +43,10 @@ class TaskInfo:
     """Task name without the version suffix, e.g. ``"button-press-wall"``."""
     goal: str
     """One-sentence goal, phrased to follow "The goal of both trajectories is to ..."."""
+    grasps: bool = True
+    """Meta-World's ``grasp_success`` means holding an object (False where it is ``tcp_open > 0`` or constant)."""
+    has_distance: bool = True
+    """Meta-World's ``obj_to_target`` is a real distance (False where it is constantly 0)."""
 
     @property
     def env_id(self) -> str:
@@ -103,7 +107,19 @@ _GOALS = {
     "window-close": "push and close a window",
 }
 
-TASKS: dict[str, TaskInfo] = {name: TaskInfo(name, goal) for name, goal in _GOALS.items()}
+# Read off Meta-World v3's evaluate_state: where grasp_success is `tcp_open > 0` or 1.0 ...
+_NO_GRASP = {
+    "button-press-topdown", "button-press-topdown-wall", "button-press", "button-press-wall", "coffee-button",
+    "dial-turn", "door-close", "door-lock", "door-unlock", "drawer-close", "faucet-close", "faucet-open",
+    "handle-press-side", "handle-press", "reach", "window-close", "window-open",
+}
+# ... and where obj_to_target is reported as 0.
+_NO_DISTANCE = {"assembly", "box-close", "disassemble", "door-open", "hammer"}
+
+TASKS: dict[str, TaskInfo] = {
+    name: TaskInfo(name, goal, grasps=name not in _NO_GRASP, has_distance=name not in _NO_DISTANCE)
+    for name, goal in _GOALS.items()
+}
 ALL_TASKS: tuple[str, ...] = tuple(TASKS)
 
 TRAIN_TASKS: tuple[str, ...] = (

@@ -1,0 +1,118 @@
+"""``rlaif dataset``: build the critic's instruction-following dataset (seed paper §3.1).
+
+Collects graded-quality episodes into ``OUT/trajectories`` first when no
+``--store`` is given (resumable, see ``rlaif collect``), then builds
+``OUT/`` : ``train.json``, ``test.json``, ``hard_test.json`` and the per-task
+sets in LLaVA conversation format, ``frames/`` (the shown frames as ``.npy``
+chunks), ``videos/<split>/<id>.mp4``, ``card.md``/``card.json``/
+``card_labels.png`` and ``preview/`` (a sample per split with its
+conversation). Deterministic for a seed; killed and rerun with the same
+arguments it resumes.
+
+Presets (every field can still be overridden):
+
+* ``cpu`` (default): the 16 + 5 tasks, 12 episodes each at 64x64, segments of
+  250 steps, 8 frames each, 40 pairs per task; about 4 minutes on 2 cores.
+* ``paper``: 100 episodes per task at 224x224, 1,500 pairs per task (24K train,
+  7.5K test), for a machine with many cores or a GPU (EGL rendering).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Optional, Sequence
+
+import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
+from recipes._config import cfg, config_to_dict, parse_config
+from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
+from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
+from rlaif.envs import TEST_TASKS, TRAIN_TASKS
+
+PRESETS = {
+    "cpu": dict(episodes_per_task=12, image_size=64, store_frame_stride=5, workers=2, segment_length=250,
+                frame_stride=10, num_frames=8, pairs_per_task=40, hard_pairs_per_task=15),
+    "paper": dict(episodes_per_task=100, image_size=224, store_frame_stride=5, workers=8, segment_length=250,
+                  frame_stride=10, num_frames=8, pairs_per_task=1500, hard_pairs_per_task=300),
+}
+
+
+@dataclass
+class DatasetRecipeConfig:
+    """Build the CriticGPT instruction dataset (collecting trajectories first if needed)."""
+
+    out: str = cfg("runs/dataset", "output directory of the dataset")
+    preset: str = cfg("cpu", "'cpu' or 'paper': the defaults of every field left unset")
+    store: Optional[str] = cfg(None, "existing trajectory store; default OUT/trajectories, collected if missing")
+    seed: int = cfg(0, "seed of collection, split assignment, pairing and templates")
+    train_tasks: tuple[str, ...] = cfg(TRAIN_TASKS, "fine-tuning tasks (default: the registry's 16)")
+    test_tasks: tuple[str, ...] = cfg(TEST_TASKS, "held-out tasks (default: the registry's 5)")
+    per_task_sets: tuple[str, ...] = cfg(("plate-slide-side", "button-press-topdown-wall", "button-press-hard"),
+                                         "Table 1's per-task sets; a '-hard' suffix makes a hard-pairs set")
+    # collection (used only when the store has to be collected)
+    episodes_per_task: Optional[int] = cfg(None, "episodes collected per task")
+    qualities: tuple[float, ...] = cfg((0.0, 0.25, 0.5, 0.75, 1.0), "policy quality levels, cycled over episodes")
+    image_size: Optional[int] = cfg(None, "frame side of the collected episodes")
+    store_frame_stride: Optional[int] = cfg(None, "frames kept every k steps when collecting")
+    workers: Optional[int] = cfg(None, "collection processes")
+    # dataset
+    segment_length: Optional[int] = cfg(None, "env steps per compared segment; 0 = whole episodes")
+    frame_stride: Optional[int] = cfg(None, "steps between candidate frames of a segment")
+    num_frames: Optional[int] = cfg(None, "frames per segment shown to the critic")
+    pairs_per_task: Optional[int] = cfg(None, "pairs per task in train/test and per-task sets (paper 1500)")
+    hard_pairs_per_task: Optional[int] = cfg(None, "pairs per task in the hard sets")
+    time_margin: float = cfg(0.1, "both succeed: first-success gaps up to this fraction of the segment tie")
+    progress_margin: float = cfg(0.1, "both fail: progress gaps up to this tie")
+    write_videos: bool = cfg(True, "write one side-by-side mp4 per sample")
+    video_scale: int = cfg(2, "upscaling of the mp4 frames")
+    overwrite: bool = cfg(False, "replace a dataset built with other settings in OUT")
+    progress: bool = cfg(True, "show progress bars")
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of {sorted(PRESETS)}")
+        for f in fields(self):
+            if getattr(self, f.name) is None and f.name in PRESETS[self.preset]:
+                setattr(self, f.name, PRESETS[self.preset][f.name])
+
+
+def run(config: DatasetRecipeConfig) -> dict:
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    tasks = tuple(config.train_tasks) + tuple(config.test_tasks)
+    store = Path(config.store) if config.store else out / "trajectories"
+    if not config.store:
+        settings = RecordingSettings("corner2", config.image_size, config.store_frame_stride, 1)
+        specs = plan_episodes(tasks, config.episodes_per_task, config.qualities, config.seed)
+        collect_episodes(str(store), specs, settings=settings, workers=config.workers, progress=config.progress)
+    elif not (store / "store.json").exists():
+        raise FileNotFoundError(f"--store {store} is not a trajectory store (no store.json); run `rlaif collect` first")
+    dataset_config = DatasetConfig(
+        pairs_per_task=config.pairs_per_task,
+        hard_pairs_per_task=config.hard_pairs_per_task,
+        segment_length=config.segment_length or None,
+        frame_stride=config.frame_stride,
+        num_frames=config.num_frames,
+        rule=PreferenceRule(time_margin=config.time_margin, progress_margin=config.progress_margin),
+        seed=config.seed,
+        write_videos=config.write_videos,
+        video_scale=config.video_scale,
+        train_tasks=tuple(config.train_tasks),
+        test_tasks=tuple(config.test_tasks),
+        per_task_sets=tuple(config.per_task_sets),
+    )
+    card = build_dataset(store, out, dataset_config, progress=config.progress, overwrite=config.overwrite)
+    print(f"dataset at {out}: {card['samples_per_split']}; card {out / 'card.md'}")
+    return card
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    run(parse_config(DatasetRecipeConfig, argv, prog="rlaif dataset"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

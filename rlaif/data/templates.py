@@ -1,0 +1,184 @@
+"""Natural-language templates of the instruction dataset (seed paper §3.1).
+
+A sample's human turn is ``[X_v, X_q, X_i]`` or ``[X_q, X_i, X_v]`` (chosen at
+random), its assistant turn ``[X_a, X_e]``:
+
+* ``X_v`` – the video placeholder :data:`VIDEO_TOKEN`;
+* ``X_q`` – the question, built around the task's goal from the registry;
+* ``X_i`` – the output instruction: how to judge (completion, then speed,
+  then progress) and the exact output format;
+* ``X_a`` – the chain-of-thought analysis, from god's-eye outcomes;
+* ``X_e`` – the verdict line ``Answer: N`` (N = 1, 2, or 0 for comparable).
+
+Each sentence type has several phrasings; the builder draws one per sample and
+records which (``template_ids``), so a model cannot learn one string and the
+card can report their use.
+"""
+
+from __future__ import annotations
+
+import random
+
+from rlaif.data.outcome import Comparison, SegmentOutcome
+from rlaif.envs.tasks import TaskInfo
+
+__all__ = [
+    "VIDEO_TOKEN",
+    "ANSWER_PREFIX",
+    "QUESTIONS",
+    "INSTRUCTIONS",
+    "render_question",
+    "render_instruction",
+    "render_analysis",
+    "render_evaluation",
+    "build_turns",
+]
+
+VIDEO_TOKEN = "<video>"
+"""Placeholder for the two trajectories' frames in the human turn (spliced by the critic)."""
+ANSWER_PREFIX = "Answer:"
+"""The verdict line is ``f"{ANSWER_PREFIX} {N}"``."""
+
+QUESTIONS = (
+    "This video merges two robot motion trajectory segments. You need to analyze the performance of these two "
+    "trajectories and evaluate which one is better. The goal of both trajectories is to {goal}.",
+    "The video shows two segments of a robot arm's motion, one after the other. Analyze how well each trajectory "
+    "performs and decide which is better. In both, the robot's goal is to {goal}.",
+    "Two trajectory segments of a robot manipulator are combined in this video. Judge their performance and tell "
+    "which of the two is better. Both trajectories try to {goal}.",
+    "Here are two recorded robot trajectories for the same task, shown in one video. The task in both is to {goal}. "
+    "Compare the two and evaluate which trajectory performs better.",
+)
+
+INSTRUCTIONS = (
+    "Judge first whether each trajectory completes the task; if both do, the one that completes it sooner is "
+    "better; if neither does, the one that gets closer to completing it is better. Explain your analysis, then end "
+    "with a line '" + ANSWER_PREFIX + " N', where N is 1 if trajectory 1 is better, 2 if trajectory 2 is better, "
+    "and 0 if they are of comparable quality.",
+    "Use these criteria in order: task completion, then speed of completion, then progress toward the goal. "
+    "Describe each trajectory, compare them, and finish with '" + ANSWER_PREFIX + " 1', '" + ANSWER_PREFIX
+    + " 2' or '" + ANSWER_PREFIX + " 0' (0 means the two are about equally good).",
+    "A trajectory that succeeds beats one that fails; between two successes the faster wins; between two failures "
+    "the one that ends nearer the goal wins. Give a short analysis and put your verdict on the last line as '"
+    + ANSWER_PREFIX + " N' (N = 1, 2, or 0 for comparable quality).",
+)
+
+_SUCCESS = (
+    "Trajectory {k} completes the task at step {t} of {n}.",
+    "In trajectory {k} the robot succeeds after {t} of {n} steps.",
+    "Trajectory {k} reaches the goal; success first appears at step {t} of {n}.",
+)
+_FAILURE = (
+    "Trajectory {k} does not complete the task within {n} steps; by its end it has made {progress:.0f}% progress"
+    "{distance}, {change}.",
+    "In trajectory {k} the robot fails to finish the task in {n} steps, reaching {progress:.0f}% progress"
+    "{distance} ({change}).",
+    "Trajectory {k} falls short of the goal: after {n} steps its progress is {progress:.0f}%{distance}, {change}.",
+)
+_DISTANCE = (
+    " with the object {dist:.1f} cm from the target",
+    ", {dist:.1f} cm short of the target",
+)
+_GRASP = (
+    " The gripper holds the object for {grasp:.0f}% of the steps.",
+    " The object is grasped during {grasp:.0f}% of the segment.",
+)
+_NO_GRASP = (
+    " The gripper never holds the object.",
+    " No grasp of the object is observed.",
+)
+_REWARD = (
+    " Its average reward is {reward:.2f}.",
+    " The mean reward per step is {reward:.2f}.",
+)
+_COMPARE = {
+    "success": (
+        "Only trajectory {w} completes the task, so trajectory {w} is better.",
+        "Trajectory {w} succeeds while trajectory {l} does not; trajectory {w} is better.",
+    ),
+    "speed": (
+        "Both trajectories complete the task, but trajectory {w} does so {gap} steps earlier, so it is better.",
+        "Both succeed; trajectory {w} is faster by {gap} steps and is therefore better.",
+    ),
+    "progress": (
+        "Neither trajectory completes the task, but trajectory {w} gets closer to the goal, so it is better.",
+        "Both fail; trajectory {w} makes more progress toward the goal and is the better one.",
+    ),
+    "tie_speed": (
+        "Both trajectories complete the task at nearly the same time, so they are of comparable quality.",
+        "Both succeed within {gap} steps of each other; neither is clearly better.",
+    ),
+    "tie_progress": (
+        "Neither trajectory completes the task and both get about equally close to the goal, so they are comparable.",
+        "Both fail with similar progress toward the goal; neither is clearly better.",
+    ),
+}
+_EVALUATION = (
+    "{answer_prefix} {n}",
+)
+
+
+def _pick(rng: random.Random, options: tuple[str, ...], name: str, ids: dict[str, int]) -> str:
+    i = rng.randrange(len(options))
+    ids[name] = i
+    return options[i]
+
+
+def render_question(goal: str, rng: random.Random, ids: dict[str, int]) -> str:
+    return _pick(rng, QUESTIONS, "question", ids).format(goal=goal)
+
+
+def render_instruction(rng: random.Random, ids: dict[str, int]) -> str:
+    return _pick(rng, INSTRUCTIONS, "instruction", ids)
+
+
+def _change_phrase(o: SegmentOutcome) -> str:
+    if o.improvement > 0.05:
+        return f"up {100 * o.improvement:.0f} points from its start"
+    if o.improvement < -0.05:
+        return f"down {-100 * o.improvement:.0f} points from its start"
+    return "about the same as at its start"
+
+
+def _describe(k: int, o: SegmentOutcome, task: TaskInfo, rng: random.Random, ids: dict[str, int]) -> str:
+    if o.success:
+        text = _pick(rng, _SUCCESS, f"success_{k}", ids).format(k=k, t=o.first_success, n=o.length)
+    else:
+        distance = ""
+        if task.has_distance:
+            distance = _pick(rng, _DISTANCE, f"distance_{k}", ids).format(dist=100 * o.final_distance)
+        text = _pick(rng, _FAILURE, f"failure_{k}", ids).format(
+            k=k, n=o.length, progress=100 * o.progress, distance=distance, change=_change_phrase(o)
+        )
+    if task.grasps:  # only where Meta-World's grasp_success means holding an object
+        if o.grasp_fraction > 0:
+            text += _pick(rng, _GRASP, f"grasp_{k}", ids).format(grasp=100 * o.grasp_fraction)
+        else:
+            text += _pick(rng, _NO_GRASP, f"grasp_{k}", ids)
+    text += _pick(rng, _REWARD, f"reward_{k}", ids).format(reward=o.mean_reward)
+    return text
+
+
+def render_analysis(o1: SegmentOutcome, o2: SegmentOutcome, cmp: Comparison, rng: random.Random,
+                    ids: dict[str, int], *, task: TaskInfo) -> str:
+    """X_a for (trajectory 1 = segment_0 with ``o1``, trajectory 2 = segment_1 with ``o2``)."""
+    winner = {1.0: 2, 0.0: 1}.get(cmp.preference, 0)
+    loser = {2: 1, 1: 2}.get(winner, 0)
+    comparison = _pick(rng, _COMPARE[cmp.reason], "compare", ids).format(
+        w=winner, l=loser, gap=int(round(abs(cmp.gap)))
+    )
+    return " ".join([_describe(1, o1, task, rng, ids), _describe(2, o2, task, rng, ids), comparison])
+
+
+def render_evaluation(cmp: Comparison, rng: random.Random, ids: dict[str, int]) -> str:
+    """X_e: the verdict line."""
+    return _pick(rng, _EVALUATION, "evaluation", ids).format(answer_prefix=ANSWER_PREFIX, n=cmp.verdict)
+
+
+def build_turns(question: str, instruction: str, analysis: str, evaluation: str, video_first: bool) -> list[dict[str, str]]:
+    """The LLaVA conversation: human ``[X_v, X_q, X_i]`` or ``[X_q, X_i, X_v]``, gpt ``[X_a, X_e]``."""
+    if video_first:
+        human = f"{VIDEO_TOKEN}\n{question}\n{instruction}"
+    else:
+        human = f"{question}\n{instruction}\n{VIDEO_TOKEN}"
+    return [{"from": "human", "value": human}, {"from": "gpt", "value": f"{analysis}\n{evaluation}"}]

@@ -1,0 +1,101 @@
+import random
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rlaif.data import (
+    PreferenceRule,
+    SegmentOutcome,
+    compare_outcomes,
+    preference_to_verdict,
+    segment_outcome,
+    verdict_to_preference,
+)
+from rlaif.data.templates import ANSWER_PREFIX, VIDEO_TOKEN, build_turns, render_analysis, render_evaluation
+from rlaif.envs import get_task
+
+
+def _steps(success_at=None, reward=1.0, n=100):
+    success = torch.zeros(n, 1, dtype=torch.bool)
+    if success_at is not None:
+        success[success_at - 1:] = True
+    info = {k: torch.zeros(n, 1) for k in ("obj_to_target", "grasp_success", "near_object")}
+    info["obj_to_target"][:] = 0.2
+    nxt = TensorDict({"success": success, "env_reward": torch.full((n, 1), float(reward)), "info": dict(info)}, [n])
+    return TensorDict({"info": dict(info), "next": nxt}, [n])
+
+
+def _o(success, first=-1, progress=0.0, length=100):
+    return SegmentOutcome(length, success, first, progress, 0.0, 0.1, 0.0, 0.0, 1.0)
+
+
+def test_segment_outcome():
+    steps = _steps(success_at=30, reward=5.0)
+    o = segment_outcome(steps)
+    assert o.success and o.first_success == 30 and o.length == 100
+    assert o.progress == pytest.approx(0.5)
+    late = segment_outcome(steps, 40, 90)  # success already holds at the window's start
+    assert late.first_success == 1 and late.length == 50
+    early = segment_outcome(steps, 0, 20)
+    assert not early.success and early.first_success == -1
+    with pytest.raises(ValueError, match="outside"):
+        segment_outcome(steps, 50, 200)
+
+
+def test_rule_success_beats_failure_both_orders():
+    assert compare_outcomes(_o(True, 90), _o(False, progress=0.9)).preference == 0.0
+    assert compare_outcomes(_o(False, progress=0.9), _o(True, 90)).preference == 1.0
+    assert compare_outcomes(_o(True, 90), _o(False)).reason == "success"
+
+
+def test_rule_speed_and_tie():
+    rule = PreferenceRule(time_margin=0.1, hard_factor=2.5)  # margin 10 steps of 100, hard up to 25
+    fast_wins = compare_outcomes(_o(True, 60), _o(True, 20), rule)
+    assert fast_wins.preference == 1.0 and fast_wins.reason == "speed" and not fast_wins.hard
+    hard = compare_outcomes(_o(True, 20), _o(True, 40), rule)
+    assert hard.preference == 0.0 and hard.hard
+    tie = compare_outcomes(_o(True, 20), _o(True, 28), rule)
+    assert tie.preference == 0.5 and tie.reason == "tie_speed" and tie.is_tie and tie.verdict == 0
+
+
+def test_rule_progress_and_tie():
+    rule = PreferenceRule(progress_margin=0.1, hard_factor=2.0)
+    assert compare_outcomes(_o(False, progress=0.2), _o(False, progress=0.8), rule).preference == 1.0
+    close = compare_outcomes(_o(False, progress=0.5), _o(False, progress=0.35), rule)
+    assert close.preference == 0.0 and close.hard
+    tie = compare_outcomes(_o(False, progress=0.5), _o(False, progress=0.45), rule)
+    assert tie.preference == 0.5 and tie.reason == "tie_progress"
+    with pytest.raises(ValueError):
+        PreferenceRule(hard_factor=0.5)
+
+
+def test_verdict_mapping():
+    for pref, verdict in ((1.0, 2), (0.0, 1), (0.5, 0)):
+        assert preference_to_verdict(pref) == verdict and verdict_to_preference(verdict) == pref
+    with pytest.raises(ValueError):
+        preference_to_verdict(0.3)
+    with pytest.raises(ValueError):
+        verdict_to_preference(3)
+
+
+def test_turn_orders_and_answer_line():
+    first = build_turns("Q", "I", "A", "Answer: 1", video_first=True)
+    last = build_turns("Q", "I", "A", "Answer: 1", video_first=False)
+    assert first[0]["value"].startswith(VIDEO_TOKEN) and last[0]["value"].endswith(VIDEO_TOKEN)
+    assert [t["from"] for t in first] == ["human", "gpt"]
+    assert first[1]["value"] == "A\nAnswer: 1"
+    cmp = compare_outcomes(_o(True, 10), _o(False))
+    assert render_evaluation(cmp, random.Random(0), {}) == f"{ANSWER_PREFIX} 1"
+
+
+def test_analysis_templates_vary_and_follow_the_task():
+    cmp = compare_outcomes(_o(True, 10), _o(False, progress=0.3))
+    texts = {render_analysis(_o(True, 10), _o(False, progress=0.3), cmp, random.Random(s), {},
+                             task=get_task("pick-place")) for s in range(30)}
+    assert len(texts) > 5  # several phrasings per sentence type
+    assert all("10 of 100" in t for t in texts)
+    assert any("grasp" in t or "holds the object" in t for t in texts)
+    # button tasks report no grasping: Meta-World's grasp_success there only means "gripper open"
+    button = render_analysis(_o(True, 10), _o(False), cmp, random.Random(0), {}, task=get_task("button-press"))
+    assert "grasp" not in button and "holds" not in button

@@ -1,0 +1,206 @@
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
+from rlaif.data import DatasetConfig, build_dataset, plan_dataset
+from rlaif.data.dataset import DatasetError, InstructionDataset, collate
+
+TRAIN = ("plate-slide-side", "push")
+TEST = ("reach", "button-press-topdown-wall")
+CONFIG = DatasetConfig(pairs_per_task=12, hard_pairs_per_task=4, segment_length=250, frame_stride=10, num_frames=6,
+                       train_tasks=TRAIN, test_tasks=TEST, per_task_sets=("plate-slide-side", "button-press-topdown-wall"),
+                       video_scale=1)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("traj") / "store"
+    specs = plan_episodes(TRAIN + TEST, 8, (0.0, 0.25, 0.5, 0.75, 1.0), seed=0)
+    collect_episodes(str(root), specs, settings=RecordingSettings(image_size=32, frame_stride=5), progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def built(store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "dataset"
+    card = build_dataset(store, out, CONFIG, progress=False)
+    return out, card
+
+
+def _records(out):
+    splits = json.loads((Path(out) / "dataset.json").read_text())["splits"]
+    return {s: json.loads((Path(out) / f"{s}.json").read_text()) for s in splits}
+
+
+def test_splits_are_disjoint_and_complete(built):
+    out, card = built
+    recs = _records(out)
+    assert set(recs) == {"train", "test", "hard_test", "plate-slide-side", "button-press-topdown-wall"}
+    owner = {}
+    for split, entries in recs.items():
+        for e in entries:
+            for eid in e["episodes"]:
+                assert owner.setdefault(eid, split) == split, f"{eid} in {owner[eid]} and {split}"
+    assert {e["task"] for e in recs["train"]} == set(TRAIN)
+    assert {e["task"] for e in recs["test"]} == set(TEST)
+    ids = [e["id"] for entries in recs.values() for e in entries]
+    assert len(ids) == len(set(ids))
+    assert card["total_samples"] == len(ids)
+
+
+def test_hard_split_has_only_decided_close_pairs(built):
+    out, _ = built
+    hard = _records(out)["hard_test"]
+    assert hard and all(e["hard"] and e["preference"] != 0.5 for e in hard)
+    assert all(e["reason"] in ("speed", "progress") for e in hard)
+
+
+def test_card_is_computed_from_the_data(built):
+    out, card = built
+    recs = _records(out)
+    for split, entries in recs.items():
+        verdicts = [e["verdict"] for e in entries]
+        labels = card["labels_per_split"][split]
+        assert labels.get("traj 1 better", 0) == verdicts.count(1)
+        assert labels.get("comparable", 0) == verdicts.count(0)
+    assert (out / "card.md").read_text().count("|") > 20
+    assert (out / "card_labels.png").stat().st_size > 1000
+    assert list((out / "preview").glob("*.png")) and "Answer:" in (out / "preview" / "README.md").read_text()
+
+
+def test_plan_is_deterministic(store):
+    s = TrajectoryStore(store)
+    a, seg_a, _ = plan_dataset(s, CONFIG)
+    b, seg_b, _ = plan_dataset(s, CONFIG)
+    assert [x.record(None) for x in a] == [x.record(None) for x in b]
+    assert all(ea == eb and np.array_equal(ia, ib) for (ea, ia), (eb, ib) in zip(seg_a, seg_b))
+    other, _, _ = plan_dataset(s, DatasetConfig(**{**CONFIG.__dict__, "seed": 1}))
+    assert [x.record(None) for x in other] != [x.record(None) for x in a]
+
+
+def test_loader_roundtrip_matches_the_store(built, store):
+    out, _ = built
+    ds = InstructionDataset(out, "train")
+    entry = json.loads((out / "train.json").read_text())[0]
+    item = ds[0]
+    assert item["frames"].shape == (2, 6, 3, 32, 32) and item["frames"].dtype == torch.uint8
+    assert item["id"] == entry["id"] and item["answer"].endswith(entry["evaluation"])
+    assert item["preference"].item() == entry["preference"]
+    # frames are the stored frames of the segment: the first is the frame at the segment's start step
+    ep = TrajectoryStore(store).load(entry["episodes"][0])
+    k = int((ep["frames", "step"] == entry["starts"][0]).nonzero()[0, 0])
+    assert torch.equal(item["frames"][0, 0], ep["frames", "pixels"][k])
+    batch = collate([ds[i] for i in range(3)])
+    assert batch["frames"].shape[0] == 3 and len(batch["prompt"]) == 3
+    ds.verify()  # every mp4 decodes to K frames
+
+
+def test_rebuild_with_other_config_is_refused(built, store):
+    out, _ = built
+    with pytest.raises(ValueError, match="another config"):
+        build_dataset(store, out, DatasetConfig(**{**CONFIG.__dict__, "num_frames": 4}), progress=False)
+
+
+def test_sigkill_then_resume_builds_the_same_dataset(built, store, tmp_path):
+    ref_out, _ = built
+    out = tmp_path / "killed"
+    args = [sys.executable, "-m", "recipes.cli", "dataset", "--store", str(store), "--out", str(out),
+            "--pairs-per-task", "12", "--hard-pairs-per-task", "4", "--segment-length", "250", "--frame-stride", "10",
+            "--num-frames", "6", "--no-progress", "--train-tasks", ",".join(TRAIN), "--test-tasks", ",".join(TEST),
+            "--per-task-sets", "plate-slide-side,button-press-topdown-wall", "--video-scale", "1"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(out.glob("videos/*/*.mp4"))) < 10:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "dataset.json").exists()  # an unfinished build is not a dataset
+    with pytest.raises(DatasetError, match="not a finished dataset"):
+        InstructionDataset(out, "train")
+    again = subprocess.run(args, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    got, ref = _records(out), _records(ref_out)
+    assert got == ref
+    assert not list(out.rglob("*.tmp*"))
+    for c in sorted((ref_out / "frames").glob("*.npy")):
+        assert np.array_equal(np.load(c), np.load(out / "frames" / c.name))
+
+
+# ----------------------------------------------------------------- bad input
+@pytest.fixture
+def broken(built, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(built[0], out)
+    return out
+
+
+def _edit(path, fn):
+    data = json.loads(path.read_text())
+    fn(data)
+    path.write_text(json.dumps(data))
+
+
+def test_bad_schema(broken):
+    _edit(broken / "dataset.json", lambda d: d.update(schema=99))
+    with pytest.raises(DatasetError, match=r"dataset.json: schema 99"):
+        InstructionDataset(broken, "train")
+
+
+def test_malformed_json_names_the_file(broken):
+    (broken / "train.json").write_text('[{"id": "x",')
+    with pytest.raises(DatasetError, match=r"train.json: malformed JSON at line 1"):
+        InstructionDataset(broken, "train")
+
+
+def test_missing_field_names_the_entry(broken):
+    _edit(broken / "train.json", lambda d: d[3].pop("conversations"))
+    with pytest.raises(DatasetError, match=r"train.json entry 3 .*missing field 'conversations'"):
+        InstructionDataset(broken, "train")
+
+
+@pytest.mark.parametrize("path,match", [("../../etc/passwd", "escapes the dataset root"),
+                                        ("/etc/passwd", "is absolute")])
+def test_media_path_outside_root(broken, path, match):
+    _edit(broken / "test.json", lambda d: d[1].update(video=path))
+    with pytest.raises(DatasetError, match=rf"test.json entry 1 .*{match}"):
+        InstructionDataset(broken, "test")
+
+
+def test_missing_video(broken):
+    video = json.loads((broken / "train.json").read_text())[2]["video"]
+    (broken / video).unlink()
+    with pytest.raises(DatasetError, match=r"entry 2 .*missing or empty"):
+        InstructionDataset(broken, "train")
+
+
+def test_truncated_video_found_by_verify(broken):
+    video = broken / json.loads((broken / "train.json").read_text())[0]["video"]
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
+    ds = InstructionDataset(broken, "train")  # cheap checks pass: the file exists
+    with pytest.raises(DatasetError, match=r"entry 0 .*truncated or corrupt"):
+        ds.verify()
+
+
+def test_truncated_frame_chunk(broken):
+    chunk = broken / "frames" / "chunk_00000.npy"
+    chunk.write_bytes(chunk.read_bytes()[:1000])
+    with pytest.raises(DatasetError, match=r"chunk_00000.npy: frame chunk 0 is truncated"):
+        InstructionDataset(broken, "train")
+
+
+def test_bad_segment_index_and_unknown_split(broken):
+    _edit(broken / "train.json", lambda d: d[0].update(segments=[0, 10**6]))
+    with pytest.raises(DatasetError, match=r"entry 0 .*'segments'"):
+        InstructionDataset(broken, "train")
+    with pytest.raises(DatasetError, match="no split 'validation'"):
+        InstructionDataset(broken, "validation")
