@@ -5,8 +5,8 @@ same run. The naive baseline does what a first script would: for every sample
 it reloads both episodes from the store, slices the shown frames, and writes
 one ``.npy`` and one ``.json`` per sample (plus one mp4 when videos are on).
 ``build_dataset`` loads each episode once, writes every distinct segment once
-into chunked frame banks, and one JSON per split. Measured with and without
-the per-sample mp4s.
+into chunked frame banks, one JSON per split, and the card (with its plot and
+preview). Measured with and without the per-sample mp4s; disk use is shown too.
 
     python benchmarks/bench_dataset.py [--store DIR] [--episodes 6] [--pairs 30]
 """
@@ -52,6 +52,10 @@ def naive_build(store: TrajectoryStore, out: Path, config: DatasetConfig) -> int
     return len(samples)
 
 
+def _megabytes(root: Path) -> float:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) / 1e6
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--store", default=None, help="trajectory store (default: collect a small one)")
@@ -78,12 +82,13 @@ def main() -> None:
             card = build_dataset(store_root, tmp / f"ours_{videos}", cfg, progress=False)
             ours = card["total_samples"] / (time.perf_counter() - t)
             label = "with mp4" if videos else "frames only"
-            rows += [[f"naive per-sample files ({label}, baseline)", naive, 1.0],
-                     [f"build_dataset ({label})", ours, ours / naive]]
+            naive_mb, ours_mb = (_megabytes(tmp / f"{side}_{videos}") for side in ("naive", "ours"))
+            rows += [[f"naive per-sample files ({label}, baseline)", naive, 1.0, naive_mb],
+                     [f"build_dataset ({label})", ours, ours / naive, ours_mb]]
             payload[label] = {"samples": n, "naive_samples_per_s": naive, "ours_samples_per_s": ours,
-                              "speedup": ours / naive}
+                              "speedup": ours / naive, "naive_mb": naive_mb, "ours_mb": ours_mb}
         print(f"\n{n} samples, 2 x 8 frames of 64x64 each")
-        print_table(["path", "samples/s", "ratio"], rows)
+        print_table(["path", "samples/s", "ratio", "MB on disk"], rows)
         write_json("dataset", payload)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

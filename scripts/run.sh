@@ -3,4 +3,4 @@
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/setup.sh"
 cd "$ROOT"
-exec "$VENV/bin/rlaif" collect "$@"
+exec "$VENV/bin/rlaif" dataset "$@"

@@ -204,3 +204,19 @@ def test_bad_segment_index_and_unknown_split(broken):
         InstructionDataset(broken, "train")
     with pytest.raises(DatasetError, match="no split 'validation'"):
         InstructionDataset(broken, "validation")
+
+
+def test_recipe_collects_then_builds(tmp_path):
+    out = tmp_path / "ds"
+    args = [sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), "--train-tasks", "plate-slide-side",
+            "--test-tasks", "reach", "--per-task-sets", "plate-slide-side", "--episodes-per-task", "6",
+            "--image-size", "32", "--pairs-per-task", "4", "--hard-pairs-per-task", "2", "--workers", "1",
+            "--no-progress"]
+    proc = subprocess.run(args, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert len(TrajectoryStore(out / "trajectories")) == 12
+    assert len(InstructionDataset(out, "train")) == 4 and len(InstructionDataset(out, "test")) == 4
+    config = json.loads((out / "config.json").read_text())
+    assert config["preset"] == "cpu" and config["image_size"] == 32 and config["num_frames"] == 8
+    bad = subprocess.run(args[:4] + ["--preset", "gpu"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "unknown preset 'gpu'" in bad.stderr
