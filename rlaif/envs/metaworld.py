@@ -221,21 +221,13 @@ class MetaWorldEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
-def make_metaworld_env(
-    task: str,
-    *,
-    camera: str = "corner2",
-    image_size: int | Sequence[int] = 84,
-    action_repeat: int = 1,
-    from_pixels: bool = True,
-    seed: int | None = None,
-    random_init: bool = True,
-    terminate_on_success: bool = False,
-    render_config: RenderConfig | None = None,
-    gl_backend: str | None = None,
-    device: torch.device | str = "cpu",
-) -> MetaWorldEnv:
-    """Build a Meta-World v3 task as a TorchRL env; see :class:`MetaWorldEnv` for the arguments.
+def make_metaworld_env(task: str, **kwargs) -> MetaWorldEnv:
+    """Build a Meta-World v3 task as a TorchRL env.
+
+    Takes the arguments of :class:`MetaWorldEnv` (``camera``, ``image_size``,
+    ``action_repeat``, ``from_pixels``, ``seed``, ``random_init``,
+    ``terminate_on_success``, ``render_config``, ``gl_backend``, ``device``),
+    all keyword-only.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv, SuccessReward
@@ -243,16 +235,4 @@ def make_metaworld_env(
         >>> env.rollout(2)["next", "reward"].shape
         torch.Size([2, 1])
     """
-    return MetaWorldEnv(
-        task,
-        camera=camera,
-        image_size=image_size,
-        action_repeat=action_repeat,
-        from_pixels=from_pixels,
-        seed=seed,
-        random_init=random_init,
-        terminate_on_success=terminate_on_success,
-        render_config=render_config,
-        gl_backend=gl_backend,
-        device=device,
-    )
+    return MetaWorldEnv(task, **kwargs)
