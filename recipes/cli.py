@@ -9,6 +9,7 @@ from typing import Sequence
 COMMANDS = {
     "collect": ("recipes.collect", "record graded-quality Meta-World episodes into a trajectory store"),
     "dataset": ("recipes.dataset", "build the critic's instruction dataset (collects trajectories if needed)"),
+    "train-reward": ("recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
 }
 
 

@@ -18,6 +18,7 @@ card can report their use.
 from __future__ import annotations
 
 import random
+import re
 
 from rlaif.data.outcome import Comparison, SegmentOutcome
 from rlaif.envs.tasks import TaskInfo
@@ -32,6 +33,7 @@ __all__ = [
     "render_analysis",
     "render_evaluation",
     "build_turns",
+    "parse_verdict",
 ]
 
 VIDEO_TOKEN = "<video>"
@@ -182,3 +184,23 @@ def build_turns(question: str, instruction: str, analysis: str, evaluation: str,
     else:
         human = f"{question}\n{instruction}\n{VIDEO_TOKEN}"
     return [{"from": "human", "value": human}, {"from": "gpt", "value": f"{analysis}\n{evaluation}"}]
+
+
+_ANSWER_RE = re.compile(r"answer[\s*_]*(?:is)?[\s*_]*[:=\-]?[\s*_\"'`(\[]*([012])(?![0-9])", re.IGNORECASE)
+_BETTER_RE = re.compile(r"trajectory\s*([12])\s+is\s+(?:clearly\s+|therefore\s+)?(?:the\s+)?better", re.IGNORECASE)
+
+
+def parse_verdict(text: str | None) -> int | None:
+    """The verdict (1, 2, or 0 for comparable) in a critic's reply, or ``None`` (abstain).
+
+    Reads the last ``Answer: N`` (any case and spacing, optional markdown or
+    quotes around N, trailing text allowed); failing that, the last
+    "trajectory N is better". Anything else is an abstention, never a guess.
+    """
+    if not isinstance(text, str):
+        return None
+    found = _ANSWER_RE.findall(text)
+    if found:
+        return int(found[-1])
+    found = _BETTER_RE.findall(text)
+    return int(found[-1]) if found else None

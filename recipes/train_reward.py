@@ -1,0 +1,188 @@
+"""``rlaif train-reward``: fit a pixel reward model to critic preferences (PEBBLE's loss, seed §3.3).
+
+Steps: collect graded episodes of one task (unless ``--store`` is given) ->
+split episodes into train / validation -> cut segment pairs -> label the
+training pairs with the critic (``oracle`` by default: the dataset's
+ground-truth rule with optional B-Pref noise; ``remote``: an OpenAI-compatible
+endpoint) through the label cache -> train the ensemble with
+:class:`~rlaif.reward.PreferenceLoss` -> report agreement with the ground-truth
+rule on held-out pairs. Writes ``OUT/reward_model/`` (safetensors + json),
+``OUT/labels.jsonl``, ``OUT/metrics.json`` and TorchRL CSV logs; a killed run
+resumes from its last epoch checkpoint (``OUT/checkpoint/``).
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
+import torch
+from tqdm.auto import tqdm
+
+from recipes._config import cfg, config_to_dict, parse_config
+from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
+from rlaif.data import PreferenceRule
+from rlaif.envs import get_task
+from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
+from rlaif.reward.labeller import CriticLabeller, OracleBackend, RemoteBackend
+from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
+
+
+@dataclass
+class TrainRewardConfig:
+    """Train a pixel reward model from critic preferences on one task."""
+
+    out: str = cfg("runs/reward", "output directory")
+    task: str = cfg("reach", "Meta-World task")
+    store: Optional[str] = cfg(None, "trajectory store; default OUT/trajectories, collected if missing")
+    seed: int = cfg(0, "seed of collection, splits, pairs and initialisation")
+    episodes: int = cfg(24, "episodes collected for the task")
+    qualities: tuple[float, ...] = cfg((0.0, 0.25, 0.5, 0.75, 1.0), "policy quality levels of the collection")
+    image_size: int = cfg(64, "frame side; train the policy's env at the same size")
+    store_frame_stride: int = cfg(5, "frames kept every k steps when collecting")
+    workers: int = cfg(2, "collection processes")
+    val_fraction: float = cfg(0.25, "share of episodes held out for validation pairs")
+    segment_frames: int = cfg(10, "frames per segment (x the store's stride = steps)")
+    train_pairs: int = cfg(600, "labelled training pairs")
+    val_pairs: int = cfg(200, "validation pairs (scored against the ground-truth rule)")
+    critic: str = cfg("oracle", "'oracle' or 'remote'")
+    mistake_rate: float = cfg(0.0, "oracle: B-Pref mistake probability")
+    skip_threshold: float = cfg(0.0, "oracle: abstain when both segments fail below this progress")
+    myopic_fraction: float = cfg(1.0, "oracle: judge only this last fraction of each segment")
+    endpoint: Optional[str] = cfg(None, "remote: base URL of an OpenAI-compatible server, e.g. http://host:8000/v1")
+    remote_model: Optional[str] = cfg(None, "remote: served model name")
+    ensemble_size: int = cfg(3, "reward-model ensemble members (PEBBLE: 3)")
+    channels: int = cfg(16, "conv width")
+    hidden: int = cfg(128, "MLP width")
+    epochs: int = cfg(6, "passes over the training pairs")
+    batch_size: int = cfg(64, "pairs per update")
+    lr: float = cfg(3e-4, "Adam learning rate")
+    progress: bool = cfg(True, "show progress bars")
+
+    def __post_init__(self) -> None:
+        get_task(self.task)
+        if self.critic not in ("oracle", "remote"):
+            raise ValueError(f"critic must be 'oracle' or 'remote' (the CriticGPT backend comes with the critic stage), "
+                             f"got {self.critic!r}")
+        if self.critic == "remote" and not (self.endpoint and self.remote_model):
+            raise ValueError("--critic remote needs --endpoint and --remote-model")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
+
+
+def _episodes(config: TrainRewardConfig, out: Path):
+    store_root = Path(config.store) if config.store else out / "trajectories"
+    if not config.store:
+        specs = plan_episodes([config.task], config.episodes, config.qualities, config.seed)
+        settings = RecordingSettings("corner2", config.image_size, config.store_frame_stride, 1)
+        collect_episodes(str(store_root), specs, settings=settings, workers=config.workers, progress=config.progress)
+    store = TrajectoryStore(store_root)
+    ids = sorted(m.episode_id for m in store.metas() if m.task == get_task(config.task).name)
+    if len(ids) < 4:
+        raise ValueError(f"the store at {store_root} has {len(ids)} episodes of {config.task!r}; need at least 4")
+    random.Random(config.seed).shuffle(ids)
+    n_val = max(2, int(round(config.val_fraction * len(ids))))
+    load = [frames_with_info(store.load(i)) for i in ids]
+    return load[n_val:], load[:n_val]
+
+
+def _labeller(config: TrainRewardConfig, out: Path) -> CriticLabeller:
+    if config.critic == "oracle":
+        backend = OracleBackend(mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
+                                myopic_fraction=config.myopic_fraction, seed=config.seed)
+    else:
+        backend = RemoteBackend(config.endpoint, config.remote_model, task=config.task)
+    return CriticLabeller(backend, cache=out / "labels.jsonl")
+
+
+@torch.no_grad()
+def agreement(model: RewardModel, pairs, truth: torch.Tensor) -> float:
+    """Share of decided ground-truth pairs whose order the model's segment returns get right."""
+    decided = truth != 0.5
+    if not bool(decided.any()):
+        return float("nan")
+    r0 = model.members(pairs["segment_0", "pixels"]).mean(0).squeeze(-1).sum(-1)
+    r1 = model.members(pairs["segment_1", "pixels"]).mean(0).squeeze(-1).sum(-1)
+    return float(((r1 > r0).float() == truth)[decided].float().mean())
+
+
+def run(config: TrainRewardConfig) -> dict:
+    from torchrl.record.loggers import CSVLogger
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    train_eps, val_eps = _episodes(config, out)
+    train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))
+    val = sample_segment_pairs(val_eps, config.val_pairs, config.segment_frames, random.Random(config.seed + 1))
+
+    truth = CriticLabeller(OracleBackend())  # noiseless ground truth, never cached
+    val_truth = truth(val.clone())["preference"]
+    train_truth = truth(train.clone())["preference"]
+    labelled = _labeller(config, out)(train)
+    kept = ~labelled["abstained"]
+    decided = kept & (train_truth != 0.5)
+    label_agreement = float((labelled["preference"][decided] == train_truth[decided]).float().mean())
+    data = labelled.select(("segment_0", "pixels"), ("segment_1", "pixels"), "preference")[kept]
+
+    torch.manual_seed(config.seed)
+    model = RewardModel(RewardModelConfig(config.channels, config.hidden, config.ensemble_size))
+    loss_fn = PreferenceLoss(model)
+    optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
+    ckpt = out / "checkpoint"
+    history: list[dict] = []
+    start_epoch = 0
+    if (ckpt / "state.json").exists():
+        state = json.loads((ckpt / "state.json").read_text())
+        model.load_state_dict(load_reward_model(ckpt).state_dict())
+        optim.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True))
+        start_epoch, history = state["epoch"] + 1, state["history"]
+    logger = CSVLogger(exp_name="train_reward", log_dir=str(out / "logs"))
+    for epoch in tqdm(range(start_epoch, config.epochs), desc="train-reward", unit="epoch",
+                      initial=start_epoch, total=config.epochs, disable=not config.progress):
+        gen = torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        losses, accs = [], []
+        for idx in torch.randperm(data.shape[0], generator=gen).split(config.batch_size):
+            metrics = loss_fn(data[idx])
+            optim.zero_grad()
+            metrics["loss_reward"].backward()
+            optim.step()
+            losses.append(metrics["loss_reward"].item())
+            accs.append(float(metrics["accuracy"]))
+        row = {"epoch": epoch, "loss": sum(losses) / len(losses), "train_label_accuracy": sum(accs) / len(accs),
+               "val_agreement": agreement(model, val, val_truth)}
+        history.append(row)
+        for k, v in row.items():
+            if k != "epoch":
+                logger.log_scalar(k, v, step=epoch)
+        save_reward_model(ckpt, model)
+        torch.save(optim.state_dict(), ckpt / "optimizer.pt")
+        (ckpt / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
+    save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]})
+    metrics = {
+        "task": config.task,
+        "critic": labelled["critic"],
+        "train_pairs": config.train_pairs,
+        "abstained": int(labelled["abstained"].sum()),
+        "label_agreement_with_ground_truth": label_agreement,
+        "final_val_agreement": history[-1]["val_agreement"] if history else None,
+        "history": history,
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    print(f"reward model at {out / 'reward_model'}: validation agreement with the ground truth "
+          f"{metrics['final_val_agreement']:.3f}")
+    return metrics
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    run(parse_config(TrainRewardConfig, argv, prog="rlaif train-reward"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

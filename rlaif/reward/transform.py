@@ -1,0 +1,103 @@
+"""``RewardModelTransform``: a learned pixel reward appended to any TorchRL env."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+__all__ = ["RewardModelTransform"]
+
+
+class RewardModelTransform(Transform):
+    """Replace the env's reward by a reward model's prediction on the next frame.
+
+    At each step ``("next", out_key) = reward_model(("next", in_key))``,
+    computed without gradients. The env's own reward is first copied to
+    ``("next", original_reward_key)`` (unless that key is already emitted by the
+    env, as ``env_reward`` is by :func:`rlaif.envs.make_metaworld_env`), so it
+    stays available for analysis. The reward spec becomes unbounded float32
+    of the reward's shape. Works on batched envs (``SerialEnv``/``ParallelEnv``:
+    the model sees all workers' frames in one call) and, called directly on a
+    TensorDict, relabels replay-buffer samples: pass it as a replay buffer's
+    transform, or call ``transform(batch)`` after updating the model.
+
+    Args:
+        reward_model: a TensorDict module that reads ``in_key`` and writes
+            ``out_key`` (e.g. :class:`~rlaif.reward.RewardModel`).
+        in_key: the frame key. Defaults to ``"pixels"``.
+        out_key: the reward key written. Defaults to ``"reward"``.
+
+    Keyword Args:
+        original_reward_key: where the env's reward is kept. Defaults to ``"env_reward"``.
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from rlaif.envs import make_metaworld_env
+        >>> from rlaif.reward import RewardModel
+        >>> env = TransformedEnv(make_metaworld_env("reach", image_size=64, seed=0),
+        ...                      RewardModelTransform(RewardModel()))
+        >>> td = env.rollout(3)
+        >>> td["next", "reward"].shape, td["next", "env_reward"].shape
+        (torch.Size([3, 1]), torch.Size([3, 1]))
+    """
+
+    def __init__(self, reward_model: TensorDictModuleBase, in_key: NestedKey = "pixels", out_key: NestedKey = "reward",
+                 *, original_reward_key: NestedKey | None = "env_reward") -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.reward_model = reward_model
+        self.original_reward_key = original_reward_key
+        self._model_in = getattr(reward_model, "in_keys", [in_key])[0]
+        self._model_out = getattr(reward_model, "out_keys", [out_key])[0]
+
+    @torch.no_grad()
+    def _reward(self, pixels: torch.Tensor) -> torch.Tensor:
+        from tensordict import TensorDict
+
+        flat = pixels.reshape(-1, *pixels.shape[-3:])
+        out = self.reward_model(TensorDict({self._model_in: flat}, batch_size=[flat.shape[0]])).get(self._model_out)
+        return out.reshape(*pixels.shape[:-3], 1).to(torch.float32)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        reward_key = self.out_keys[0]
+        keep = self.original_reward_key
+        if keep is not None and keep not in next_tensordict.keys(True) and reward_key in next_tensordict.keys(True):
+            next_tensordict.set(keep, next_tensordict.get(reward_key).clone())
+        next_tensordict.set(reward_key, self._reward(next_tensordict.get(self.in_keys[0])))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        # A key this transform adds to the observation spec must be emitted at reset too.
+        keep, parent = self.original_reward_key, self.parent
+        if (keep is not None and parent is not None and keep not in parent.full_observation_spec.keys(True)
+                and keep not in tensordict_reset.keys(True)):
+            tensordict_reset.set(keep, parent.full_reward_spec[self.out_keys[0]].zero())
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Relabel a batch of transitions (e.g. a replay-buffer sample) in place."""
+        nxt = tensordict.get("next")
+        self._step(tensordict, nxt)
+        return tensordict
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict  # writing to a replay buffer stores what the env produced
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        key = self.out_keys[0]
+        shape = reward_spec[key].shape if key in reward_spec.keys(True) else reward_spec.shape + (1,)
+        reward_spec[key] = Unbounded(shape, dtype=torch.float32, device=reward_spec.device)
+        return reward_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        keep = self.original_reward_key
+        parent = self.parent
+        if keep is not None and keep not in observation_spec.keys(True) and parent is not None:
+            reward_spec = parent.output_spec["full_reward_spec"]
+            key = self.out_keys[0]
+            if key in reward_spec.keys(True):
+                observation_spec[keep] = reward_spec[key].clone()
+        return observation_spec

@@ -1,0 +1,156 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from rlaif.envs import make_metaworld_env
+from rlaif.reward import (
+    PreferenceLoss,
+    RewardModel,
+    RewardModelConfig,
+    RewardModelTransform,
+    load_reward_model,
+    save_reward_model,
+)
+
+
+class MeanPixelReward(TensorDictModuleBase):
+    """Reward = mean pixel / 255: a known function of the frame (unit tests only)."""
+
+    in_keys, out_keys = ["pixels"], ["reward"]
+
+    def forward(self, td):
+        td.set("reward", td.get("pixels").float().mean((-1, -2, -3)).div(255).unsqueeze(-1))
+        return td
+
+    def members(self, pixels):
+        return pixels.float().mean((-1, -2, -3)).div(255).reshape(1, *pixels.shape[:-3], 1)
+
+
+def _batch(v0, v1, pref, t=3):
+    n = len(pref)
+    def seg(vals):
+        return torch.stack([torch.full((t, 3, 4, 4), v, dtype=torch.uint8) for v in vals])
+    return TensorDict({"segment_0": {"pixels": seg(v0)}, "segment_1": {"pixels": seg(v1)},
+                       "preference": torch.tensor(pref)}, [n])
+
+
+def test_loss_matches_hand_computed_bradley_terry():
+    loss = PreferenceLoss(MeanPixelReward())
+    batch = _batch([0, 255], [255, 51], [1.0, 0.0])
+    # pair 0: R0 = 0, R1 = 3 * 1.0 = 3; y = 1 -> -log sigmoid(3)
+    # pair 1: R0 = 3, R1 = 3 * 0.2 = 0.6; y = 0 -> -log(1 - sigmoid(-2.4))
+    expected = (-math.log(1 / (1 + math.exp(-3.0))) - math.log(1 - 1 / (1 + math.exp(2.4)))) / 2
+    out = loss(batch)
+    assert out["loss_reward"].item() == pytest.approx(expected, rel=1e-5)
+    assert out["accuracy"].item() == 1.0
+
+
+def test_ties_train_towards_one_half_and_abstentions_are_ignored():
+    loss = PreferenceLoss(MeanPixelReward())
+    tie = loss(_batch([0], [255], [0.5]))["loss_reward"].item()
+    # BCE with target 0.5 at logit 3: -(0.5 log s(3) + 0.5 log s(-3))
+    s = 1 / (1 + math.exp(-3.0))
+    assert tie == pytest.approx(-(0.5 * math.log(s) + 0.5 * math.log(1 - s)), rel=1e-5)
+    with_nan = loss(_batch([0, 0], [255, 255], [0.5, float("nan")]))["loss_reward"].item()
+    assert with_nan == pytest.approx(tie, rel=1e-6)
+    with pytest.raises(ValueError, match="abstained"):
+        loss(_batch([0], [255], [float("nan")]))
+
+
+def test_training_learns_a_preference_and_only_members_get_gradients():
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=2))
+    loss = PreferenceLoss(model)
+    bright = torch.full((8, 4, 3, 32, 32), 200, dtype=torch.uint8)
+    dark = torch.full((8, 4, 3, 32, 32), 20, dtype=torch.uint8)
+    batch = TensorDict({"segment_0": {"pixels": dark}, "segment_1": {"pixels": bright},
+                        "preference": torch.ones(8)}, [8])
+    opt = torch.optim.Adam(model.trainable_parameters(), lr=1e-2)
+    first = loss(batch)["loss_reward"].item()
+    for _ in range(30):
+        out = loss(batch)
+        opt.zero_grad()
+        out["loss_reward"].backward()
+        opt.step()
+    assert out["loss_reward"].item() < 0.5 * first
+    td = TensorDict({"pixels": torch.cat([dark[0], bright[0]])}, [8])
+    r = model(td)["reward"].squeeze(-1)
+    assert (r[4:] > r[:4].max()).all() and r.abs().max() <= 1.0
+
+
+def test_members_differ_and_checkpoint_roundtrip(tmp_path):
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=3))
+    x = torch.randint(0, 255, (5, 3, 32, 32), dtype=torch.uint8)
+    m = model.members(x)
+    assert m.shape == (3, 5, 1) and not torch.allclose(m[0], m[1])
+    save_reward_model(tmp_path / "rm", model)
+    assert torch.allclose(load_reward_model(tmp_path / "rm").members(x), m)
+    with pytest.raises(FileNotFoundError, match="not a reward model"):
+        load_reward_model(tmp_path)
+
+
+# ------------------------------------------------------------ transform contract
+def _env(size=32):
+    return make_metaworld_env("reach", image_size=size, seed=0)
+
+
+def _transformed():
+    return TransformedEnv(_env(), RewardModelTransform(MeanPixelReward()))
+
+
+def test_transform_single_env():
+    env = _transformed()
+    check_env_specs(env)
+    td = env.rollout(3)
+    expected = td["next", "pixels"].float().mean((-1, -2, -3)).div(255).unsqueeze(-1)
+    assert torch.allclose(td["next", "reward"], expected)
+    assert not torch.allclose(td["next", "env_reward"], td["next", "reward"])  # the env's reward is kept
+
+
+def test_transform_keeps_original_reward_under_a_new_key():
+    env = TransformedEnv(make_metaworld_env("reach", image_size=32, seed=0),
+                         RewardModelTransform(MeanPixelReward(), original_reward_key="dense"))
+    check_env_specs(env)
+    td = env.rollout(2)
+    assert torch.equal(td["next", "dense"], td["next", "env_reward"])
+
+
+def test_transform_serial_and_parallel_env():
+    for batched in (SerialEnv(2, _env), ParallelEnv(2, _env, mp_start_method="spawn")):
+        env = TransformedEnv(batched, RewardModelTransform(MeanPixelReward()))
+        try:
+            check_env_specs(env)
+            td = env.rollout(2)
+            assert td["next", "reward"].shape == (2, 2, 1)
+            expected = td["next", "pixels"].float().mean((-1, -2, -3)).div(255).unsqueeze(-1)
+            assert torch.allclose(td["next", "reward"], expected)
+        finally:
+            env.close()
+
+
+def test_transform_composes_and_relabels_a_replay_buffer():
+    env = TransformedEnv(_env(), Compose(StepCounter(), RewardModelTransform(MeanPixelReward())))
+    check_env_specs(env)
+    data = TransformedEnv(_env()).rollout(6)  # env rewards only
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(10), transform=RewardModelTransform(MeanPixelReward()),
+                                batch_size=4)
+    rb.extend(data)
+    sample = rb.sample()
+    expected = sample["next", "pixels"].float().mean((-1, -2, -3)).div(255).unsqueeze(-1)
+    assert torch.allclose(sample["next", "reward"], expected)
+    # no env at all: call it on a batch
+    batch = RewardModelTransform(MeanPixelReward())(data.clone())
+    assert torch.allclose(batch["next", "reward"], data["next", "pixels"].float().mean((-1, -2, -3)).div(255)[..., None])
+
+
+def test_transform_runs_without_grad():
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=2))
+    env = TransformedEnv(_env(), RewardModelTransform(model))
+    td = env.rollout(2)
+    assert not td["next", "reward"].requires_grad

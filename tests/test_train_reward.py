@@ -1,0 +1,53 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from rlaif.reward import load_reward_model
+
+ARGS = ["--task", "reach", "--episodes", "6", "--image-size", "32", "--segment-frames", "5", "--train-pairs", "48",
+        "--val-pairs", "24", "--ensemble-size", "2", "--channels", "8", "--hidden", "16", "--batch-size", "16",
+        "--workers", "1", "--no-progress"]
+
+
+def _run(out, epochs, **kw):
+    return subprocess.Popen([sys.executable, "-m", "recipes.cli", "train-reward", "--out", str(out),
+                             "--epochs", str(epochs), *ARGS, *kw.get("extra", [])],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
+    ref = _run(tmp_path / "ref", 4)
+    assert ref.wait(timeout=300) == 0, ref.stderr.read()
+    metrics = json.loads((tmp_path / "ref" / "metrics.json").read_text())
+    assert [h["epoch"] for h in metrics["history"]] == [0, 1, 2, 3]
+    assert metrics["label_agreement_with_ground_truth"] == 1.0 and metrics["abstained"] == 0
+    assert 0.0 <= metrics["final_val_agreement"] <= 1.0
+    model = load_reward_model(tmp_path / "ref" / "reward_model")
+    assert model.config.ensemble_size == 2
+
+    out = tmp_path / "killed"
+    proc = _run(out, 4)
+    state = out / "checkpoint" / "state.json"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if state.exists() and json.loads(state.read_text() or "{}").get("epoch", -1) >= 1:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "metrics.json").exists()
+    resumed = _run(out, 4)
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
+    got = json.loads((out / "metrics.json").read_text())
+    # same data, labels from the cache, same per-epoch shuffles: the resumed run matches the uninterrupted one
+    assert [h["epoch"] for h in got["history"]] == [0, 1, 2, 3]
+    for a, b in zip(got["history"], metrics["history"]):
+        assert abs(a["loss"] - b["loss"]) < 1e-5 and abs(a["val_agreement"] - b["val_agreement"]) < 1e-6
+
+
+def test_train_reward_rejects_bad_arguments(tmp_path):
+    proc = _run(tmp_path, 1, extra=["--critic", "criticgpt"])
+    assert proc.wait(timeout=60) != 0 and "critic must be 'oracle' or 'remote'" in proc.stderr.read()
