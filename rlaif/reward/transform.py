@@ -52,6 +52,7 @@ class RewardModelTransform(Transform):
         self.original_reward_key = original_reward_key
         self._model_in = getattr(reward_model, "in_keys", [in_key])[0]
         self._model_out = getattr(reward_model, "out_keys", [out_key])[0]
+        self._copy_original: bool | None = None
 
     @torch.no_grad()
     def _reward(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -63,9 +64,12 @@ class RewardModelTransform(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         reward_key = self.out_keys[0]
-        keep = self.original_reward_key
-        if keep is not None and keep not in next_tensordict.keys(True) and reward_key in next_tensordict.keys(True):
-            next_tensordict.set(keep, next_tensordict.get(reward_key).clone())
+        if self._copy_original is None:  # decided once: does the env already emit the original-reward key?
+            keys = next_tensordict.keys(True)
+            self._copy_original = (self.original_reward_key is not None and self.original_reward_key not in keys
+                                   and reward_key in keys)
+        if self._copy_original:
+            next_tensordict.set(self.original_reward_key, next_tensordict.get(reward_key).clone())
         next_tensordict.set(reward_key, self._reward(next_tensordict.get(self.in_keys[0])))
         return next_tensordict
 
