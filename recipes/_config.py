@@ -15,7 +15,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-__all__ = ["cfg", "parse_config", "config_to_dict"]
+__all__ = ["cfg", "parse_config", "config_to_dict", "start_run"]
 
 T = TypeVar("T")
 
@@ -88,3 +88,11 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *, prog: str |
 
 def config_to_dict(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def start_run(config: Any) -> Path:
+    """Create ``config.out`` and save the effective config there as ``config.json``."""
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    return out

@@ -13,11 +13,10 @@ import json
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import rlaif  # noqa: F401  (selects the headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, config_to_dict, parse_config
+from recipes._config import cfg, parse_config, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS
 from rlaif.utils import contact_sheet, write_mp4, write_png
@@ -53,9 +52,7 @@ class CollectConfig:
 def run(config: CollectConfig) -> dict:
     from torchrl.record.loggers import CSVLogger
 
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    out = start_run(config)
     settings = RecordingSettings(config.camera, config.image_size, config.frame_stride, config.action_repeat)
     specs = plan_episodes(config.tasks, config.episodes_per_task, config.qualities, config.seed)
     logger = CSVLogger(exp_name="collect", log_dir=str(out / "logs"))

@@ -19,14 +19,13 @@ Presets (every field can still be overridden):
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Optional, Sequence
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, config_to_dict, parse_config
+from recipes._config import cfg, parse_config, start_run
 from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
 from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 from rlaif.envs import TEST_TASKS, TRAIN_TASKS
@@ -79,9 +78,7 @@ class DatasetRecipeConfig:
 
 
 def run(config: DatasetRecipeConfig) -> dict:
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    out = start_run(config)
     tasks = tuple(config.train_tasks) + tuple(config.test_tasks)
     store = Path(config.store) if config.store else out / "trajectories"
     if not config.store:

@@ -7,7 +7,9 @@ ground-truth rule with optional B-Pref noise; ``remote``: an OpenAI-compatible
 endpoint) through the label cache -> train the ensemble with
 :class:`~rlaif.reward.PreferenceLoss` -> report agreement with the ground-truth
 rule on held-out pairs. Writes ``OUT/reward_model/`` (safetensors + json),
-``OUT/labels.jsonl``, ``OUT/metrics.json`` and TorchRL CSV logs; a killed run
+``OUT/labels.jsonl``, ``OUT/metrics.json``, ``OUT/reward_quality.{json,png}``
+(Figure 5 on the validation episodes: dense, sparse and the learned reward's
+normalised returns, success AUC, pairwise agreement) and TorchRL CSV logs; a killed run
 resumes from its last epoch checkpoint (``OUT/checkpoint/``).
 """
 
@@ -24,13 +26,13 @@ import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import torch
 from tqdm.auto import tqdm
 
-from recipes._config import cfg, config_to_dict, parse_config
+from recipes._config import cfg, parse_config, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
-from rlaif.data import PreferenceRule
 from rlaif.envs import get_task
 from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
 from rlaif.reward.labeller import CriticLabeller, OracleBackend, RemoteBackend
 from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
+from rlaif.reward.quality import reward_quality, write_reward_quality
 
 
 @dataclass
@@ -111,12 +113,26 @@ def agreement(model: RewardModel, pairs, truth: torch.Tensor) -> float:
     return float(((r1 > r0).float() == truth)[decided].float().mean())
 
 
+def _reward_quality(config: TrainRewardConfig, model: RewardModel, val_eps, val_pairs, out: Path) -> dict:
+    """Figure 5 on the validation episodes: the env's dense reward, sparse success, and this model."""
+    def model_reward(frames):
+        return model.members(frames["pixels"]).mean(0).squeeze(-1)
+
+    rewards = {
+        "env dense": lambda f: f["next", "env_reward"].squeeze(-1),
+        "sparse (trivial)": lambda f: f["next", "success"].squeeze(-1).float(),
+        f"reward model ({config.critic})": model_reward,
+    }
+    successes = [bool(ep["next", "success"].any()) for ep in val_eps]
+    result = reward_quality(val_eps, successes, rewards, val_pairs)
+    write_reward_quality(result, out, title=f"{config.task}: {len(val_eps)} held-out episodes")
+    return result
+
+
 def run(config: TrainRewardConfig) -> dict:
     from torchrl.record.loggers import CSVLogger
 
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    out = start_run(config)
     train_eps, val_eps = _episodes(config, out)
     train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))
     val = sample_segment_pairs(val_eps, config.val_pairs, config.segment_frames, random.Random(config.seed + 1))
@@ -164,6 +180,7 @@ def run(config: TrainRewardConfig) -> dict:
         torch.save(optim.state_dict(), ckpt / "optimizer.pt")
         (ckpt / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
     save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]})
+    quality = _reward_quality(config, model, val_eps, val, out)
     metrics = {
         "task": config.task,
         "critic": labelled["critic"],
@@ -171,6 +188,7 @@ def run(config: TrainRewardConfig) -> dict:
         "abstained": int(labelled["abstained"].sum()),
         "label_agreement_with_ground_truth": label_agreement,
         "final_val_agreement": history[-1]["val_agreement"] if history else None,
+        "reward_quality": {k: {m: v[m] for m in ("auc_success", "pairwise_agreement")} for k, v in quality.items()},
         "history": history,
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))

@@ -154,3 +154,12 @@ def test_transform_runs_without_grad():
     env = TransformedEnv(_env(), RewardModelTransform(model))
     td = env.rollout(2)
     assert not td["next", "reward"].requires_grad
+
+
+def test_auc():
+    from rlaif.reward.quality import auc
+
+    assert auc([0.1, 0.9, 0.8], [False, True, True]) == 1.0
+    assert auc([0.9, 0.1], [False, True]) == 0.0
+    assert auc([0.5, 0.5], [True, False]) == 0.5
+    assert math.isnan(auc([0.3], [True]))

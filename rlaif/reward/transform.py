@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
@@ -56,8 +56,6 @@ class RewardModelTransform(Transform):
 
     @torch.no_grad()
     def _reward(self, pixels: torch.Tensor) -> torch.Tensor:
-        from tensordict import TensorDict
-
         flat = pixels.reshape(-1, *pixels.shape[-3:])
         out = self.reward_model(TensorDict({self._model_in: flat}, batch_size=[flat.shape[0]])).get(self._model_out)
         return out.reshape(*pixels.shape[:-3], 1).to(torch.float32)
@@ -83,7 +81,10 @@ class RewardModelTransform(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Relabel a batch of transitions (e.g. a replay-buffer sample) in place."""
-        nxt = tensordict.get("next")
+        nxt = tensordict.get("next", None)
+        if nxt is None or self.in_keys[0] not in nxt.keys(True):
+            raise KeyError(f"RewardModelTransform relabels transitions: it needs ('next', {self.in_keys[0]!r}) "
+                           f"in the batch, which has keys {sorted(map(str, tensordict.keys()))}")
         self._step(tensordict, nxt)
         return tensordict
 
