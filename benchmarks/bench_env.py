@@ -27,7 +27,7 @@ import torch  # noqa: E402
 from _common import best_rate, print_table, write_json  # noqa: E402
 from torchrl.envs import ParallelEnv  # noqa: E402
 
-from rlaif.envs import make_metaworld_env  # noqa: E402
+from rlaif.envs import RenderConfig, make_metaworld_env  # noqa: E402
 
 
 def gym_rgb_array_fps(task: str, size: int, steps: int, repeats: int) -> float:
@@ -92,6 +92,21 @@ def independent_processes_fps(task: str, size: int, steps: int, workers: int) ->
         return float(sum(pool.map(_independent_worker, [(task, size, steps, 2)] * workers)))
 
 
+def render_ms(task: str, size: int, config: RenderConfig, frames: int = 50) -> float:
+    """Milliseconds per frame of ``FrameRenderer`` alone, for one quality setting."""
+    env = make_metaworld_env(task, image_size=size, seed=0, render_config=config)
+    env.reset()
+
+    def run() -> int:
+        for _ in range(frames):
+            env.render_frame()
+        return frames
+
+    rate = best_rate(run, 2)
+    env.close()
+    return 1000.0 / rate
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="reach")
@@ -106,6 +121,8 @@ def main() -> None:
     p1 = parallel_fps(args.task, args.size, args.steps, 1)
     p2 = parallel_fps(args.task, args.size, args.steps, 2)
     i2 = independent_processes_fps(args.task, args.size, args.steps, 2)
+    fancy = render_ms(args.task, args.size, RenderConfig(shadows=True, reflections=True, multisamples=4))
+    cheap = render_ms(args.task, args.size, RenderConfig(shadows=False, reflections=False, multisamples=0))
     rows = [
         ["gymnasium rgb_array (baseline)", base, 1.0],
         ["make_metaworld_env", ours, ours / base],
@@ -115,11 +132,15 @@ def main() -> None:
     ]
     print(f"\n{args.task}, {args.size}x{args.size} RGB, one frame per step, best of runs")
     print_table(["path", "frames/s", "ratio"], rows)
+    print()
+    print_table(["render only", "ms/frame", "ratio"], [["shadows+reflections+4x MSAA (baseline)", fancy, 1.0],
+                                                      ["all off (CPU default)", cheap, fancy / cheap]])
     write_json("env", {
         "task": args.task, "image_size": args.size, "steps": args.steps,
         "gym_rgb_array_fps": base, "rlaif_fps": ours, "speedup_vs_gym": ours / base,
         "parallel1_fps": p1, "parallel2_fps": p2, "parallel_speedup": p2 / p1,
         "independent2_fps": i2, "independent2_speedup_vs_single": i2 / ours,
+        "render_ms_all_on": fancy, "render_ms_all_off": cheap,
         "render_backend": os.environ.get("MUJOCO_GL"),
     })
 

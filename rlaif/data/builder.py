@@ -33,7 +33,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from rlaif.collect.store import TrajectoryStore
-from rlaif.data.outcome import PreferenceRule, SegmentOutcome, compare_outcomes, segment_outcome
+from rlaif.data.outcome import PreferenceRule, SegmentOutcome, compare_outcomes, preference_to_verdict, segment_outcome
 from rlaif.data.templates import build_turns, render_analysis, render_evaluation, render_instruction, render_question
 from rlaif.envs.tasks import TEST_TASKS, TRAIN_TASKS, get_task
 
@@ -118,7 +118,7 @@ class PlannedSample:
             "starts": list(self.starts),
             "length": list(self.length),
             "preference": self.preference,
-            "verdict": {1.0: 2, 0.0: 1, 0.5: 0}[self.preference],
+            "verdict": preference_to_verdict(self.preference),
             "reason": self.reason,
             "hard": self.hard,
             "video_first": self.video_first,

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any, Sequence
+
+from rlaif.data.outcome import preference_to_verdict
 
 __all__ = ["make_card", "write_card"]
 
@@ -21,14 +24,14 @@ def make_card(samples: Sequence, manifest: dict[str, Any], stats: dict[str, Any]
     order: Counter = Counter()
     templates: dict[str, Counter] = defaultdict(Counter)
     for s in samples:
-        verdict = {1.0: 2, 0.0: 1, 0.5: 0}[s.preference]
+        verdict = preference_to_verdict(s.preference)
         per_split_task[s.split][s.task] += 1
         labels[s.split][_VERDICT_NAMES[verdict]] += 1
         reasons[s.split][s.reason] += 1
         hard[s.split] += int(s.hard)
         order["video_first" if s.video_first else "text_first"] += 1
         for kind, idx in s.template_ids.items():
-            templates[kind.rstrip("_12")][idx] += 1
+            templates[re.sub(r"_[12]$", "", kind)][idx] += 1  # success_1 and success_2 pool
     return {
         "schema": manifest["schema"],
         "total_samples": len(samples),

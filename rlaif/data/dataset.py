@@ -12,6 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from rlaif.data.builder import DATASET_SCHEMA_VERSION
+from rlaif.data.outcome import preference_to_verdict
 from rlaif.data.templates import VIDEO_TOKEN
 
 __all__ = ["DatasetError", "InstructionDataset", "collate"]
@@ -141,7 +142,7 @@ class InstructionDataset(torch.utils.data.Dataset):
             raise DatasetError(f"{where}: the human turn must contain {VIDEO_TOKEN!r} exactly once")
         if entry["preference"] not in (0.0, 0.5, 1.0) or entry["verdict"] not in (0, 1, 2):
             raise DatasetError(f"{where}: preference {entry['preference']!r} / verdict {entry['verdict']!r} invalid")
-        if {1.0: 2, 0.0: 1, 0.5: 0}[float(entry["preference"])] != entry["verdict"]:
+        if preference_to_verdict(float(entry["preference"])) != entry["verdict"]:
             raise DatasetError(f"{where}: preference {entry['preference']} disagrees with verdict {entry['verdict']}")
         video = entry.get("video")
         if video is not None:

@@ -164,7 +164,7 @@ def _describe(k: int, o: SegmentOutcome, task: TaskInfo, rng: random.Random, ids
 def render_analysis(o1: SegmentOutcome, o2: SegmentOutcome, cmp: Comparison, rng: random.Random,
                     ids: dict[str, int], *, task: TaskInfo) -> str:
     """X_a for (trajectory 1 = segment_0 with ``o1``, trajectory 2 = segment_1 with ``o2``)."""
-    winner = {1.0: 2, 0.0: 1}.get(cmp.preference, 0)
+    winner = cmp.verdict  # 1, 2, or 0 for a tie
     loser = {2: 1, 1: 2}.get(winner, 0)
     comparison = _pick(rng, _COMPARE[cmp.reason], "compare", ids).format(
         w=winner, l=loser, gap=int(round(abs(cmp.gap)))
