@@ -10,13 +10,15 @@ rule on held-out pairs. Writes ``OUT/reward_model/`` (safetensors + json),
 ``OUT/labels.jsonl``, ``OUT/metrics.json``, ``OUT/reward_quality.{json,png}``
 (Figure 5 on the validation episodes: dense, sparse and the learned reward's
 normalised returns, success AUC, pairwise agreement) and TorchRL CSV logs; a killed run
-resumes from its last epoch checkpoint (``OUT/checkpoint/``).
+resumes from its last complete epoch checkpoint (``OUT/checkpoint/epoch_XXXX/``).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import random
+import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,6 +115,27 @@ def agreement(model: RewardModel, pairs, truth: torch.Tensor) -> float:
     return float(((r1 > r0).float() == truth)[decided].float().mean())
 
 
+def _save_checkpoint(root: Path, epoch: int, model: RewardModel, optim, history: list[dict]) -> None:
+    """Write ``root/epoch_XXXX`` whole (into a temporary directory, then one rename) and drop older ones,
+    so a kill at any point leaves the last complete checkpoint readable."""
+    root.mkdir(parents=True, exist_ok=True)
+    tmp, final = root / f".epoch_{epoch:04d}.tmp", root / f"epoch_{epoch:04d}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    save_reward_model(tmp, model)
+    torch.save(optim.state_dict(), tmp / "optimizer.pt")
+    (tmp / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
+    shutil.rmtree(final, ignore_errors=True)
+    os.rename(tmp, final)
+    for old in root.glob("epoch_*"):
+        if old != final:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _latest_checkpoint(root: Path) -> Path | None:
+    done = sorted(p for p in root.glob("epoch_*") if (p / "state.json").exists())
+    return done[-1] if done else None
+
+
 def _reward_quality(config: TrainRewardConfig, model: RewardModel, val_eps, val_pairs, out: Path) -> dict:
     """Figure 5 on the validation episodes: the env's dense reward, sparse success, and this model."""
     def model_reward(frames):
@@ -153,10 +176,11 @@ def run(config: TrainRewardConfig) -> dict:
     ckpt = out / "checkpoint"
     history: list[dict] = []
     start_epoch = 0
-    if (ckpt / "state.json").exists():
-        state = json.loads((ckpt / "state.json").read_text())
-        model.load_state_dict(load_reward_model(ckpt).state_dict())
-        optim.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True))
+    latest = _latest_checkpoint(ckpt)
+    if latest is not None:
+        state = json.loads((latest / "state.json").read_text())
+        model.load_state_dict(load_reward_model(latest).state_dict())
+        optim.load_state_dict(torch.load(latest / "optimizer.pt", weights_only=True))
         start_epoch, history = state["epoch"] + 1, state["history"]
     logger = CSVLogger(exp_name="train_reward", log_dir=str(out / "logs"))
     for epoch in tqdm(range(start_epoch, config.epochs), desc="train-reward", unit="epoch",
@@ -176,9 +200,7 @@ def run(config: TrainRewardConfig) -> dict:
         for k, v in row.items():
             if k != "epoch":
                 logger.log_scalar(k, v, step=epoch)
-        save_reward_model(ckpt, model)
-        torch.save(optim.state_dict(), ckpt / "optimizer.pt")
-        (ckpt / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
+        _save_checkpoint(ckpt, epoch, model, optim, history)
     save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]})
     quality = _reward_quality(config, model, val_eps, val, out)
     metrics = {

@@ -34,12 +34,10 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
 
     out = tmp_path / "killed"
     proc = _run(out, 4)
-    state = out / "checkpoint" / "state.json"
     deadline = time.time() + 240
-    while time.time() < deadline:
-        if state.exists() and json.loads(state.read_text() or "{}").get("epoch", -1) >= 1:
-            break
+    while time.time() < deadline and not (out / "checkpoint" / "epoch_0001").exists():
         time.sleep(0.05)
+    time.sleep(0.3)  # land inside the next epoch or its checkpoint write
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "metrics.json").exists()
