@@ -8,8 +8,9 @@ endpoint) through the label cache -> train the ensemble with
 :class:`~rlaif.reward.PreferenceLoss` -> report agreement with the ground-truth
 rule on held-out pairs. Writes ``OUT/reward_model/`` (safetensors + json),
 ``OUT/labels.jsonl``, ``OUT/metrics.json``, ``OUT/reward_quality.{json,png}``
-(Figure 5 on the validation episodes: dense, sparse and the learned reward's
-normalised returns, success AUC, pairwise agreement) and TorchRL CSV logs; a killed run
+(Figure 5 on the validation episodes: dense, sparse, a compact LIV trained
+here on the same episodes, and the learned reward: normalised returns,
+success AUC, pairwise agreement) and TorchRL CSV logs; a killed run
 resumes from its last complete epoch checkpoint (``OUT/checkpoint/epoch_XXXX/``).
 """
 
@@ -33,6 +34,7 @@ from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, 
 from rlaif.envs import get_task
 from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
 from rlaif.reward.labeller import CriticLabeller, OracleBackend, RemoteBackend
+from rlaif.reward.liv import LIVReward, train_liv
 from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
 from rlaif.reward.quality import reward_quality, write_reward_quality
 
@@ -66,6 +68,7 @@ class TrainRewardConfig:
     epochs: int = cfg(6, "passes over the training pairs")
     batch_size: int = cfg(64, "pairs per update")
     lr: float = cfg(3e-4, "Adam learning rate")
+    liv_steps: int = cfg(300, "steps of the compact LIV baseline trained on the same episodes (0: no LIV)")
     progress: bool = cfg(True, "show progress bars")
 
     def __post_init__(self) -> None:
@@ -136,16 +139,24 @@ def _latest_checkpoint(root: Path) -> Path | None:
     return done[-1] if done else None
 
 
-def _reward_quality(config: TrainRewardConfig, model: RewardModel, val_eps, val_pairs, out: Path) -> dict:
-    """Figure 5 on the validation episodes: the env's dense reward, sparse success, and this model."""
+def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, val_eps, val_pairs, out: Path) -> dict:
+    """Figure 5 on the validation episodes: the env's dense reward, sparse success, LIV, and this model."""
     def model_reward(frames):
         return model.members(frames["pixels"]).mean(0).squeeze(-1)
 
     rewards = {
         "env dense": lambda f: f["next", "env_reward"].squeeze(-1),
         "sparse (trivial)": lambda f: f["next", "success"].squeeze(-1).float(),
-        f"reward model ({config.critic})": model_reward,
     }
+    if config.liv_steps > 0:
+        goal = get_task(config.task).goal
+        encoder, text = train_liv(train_eps, [goal] * len(train_eps), steps=config.liv_steps, seed=config.seed)
+        liv_text = LIVReward.from_text(encoder, text, goal)
+        finals = torch.stack([ep["pixels"][-1] for ep in train_eps if bool(ep["next", "success"].any())])
+        liv_image = LIVReward.from_goal_frames(encoder, finals)
+        rewards["LIV compact (text goal)"] = lambda f: liv_text.rewards(f["pixels"])
+        rewards["LIV compact (goal frames)"] = lambda f: liv_image.rewards(f["pixels"])
+    rewards[f"reward model ({config.critic})"] = model_reward
     successes = [bool(ep["next", "success"].any()) for ep in val_eps]
     result = reward_quality(val_eps, successes, rewards, val_pairs)
     write_reward_quality(result, out, title=f"{config.task}: {len(val_eps)} held-out episodes")
@@ -202,7 +213,7 @@ def run(config: TrainRewardConfig) -> dict:
                 logger.log_scalar(k, v, step=epoch)
         _save_checkpoint(ckpt, epoch, model, optim, history)
     save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]})
-    quality = _reward_quality(config, model, val_eps, val, out)
+    quality = _reward_quality(config, model, train_eps, val_eps, val, out)
     metrics = {
         "task": config.task,
         "critic": labelled["critic"],
