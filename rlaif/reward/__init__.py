@@ -1,15 +1,26 @@
-"""Preference reward learning: the pixel reward model, PEBBLE's loss, the env transform, labellers."""
+"""Preference reward learning: the pixel reward model, PEBBLE's loss, the env transform, labellers, LIV."""
 
+from rlaif.reward.labeller import CriticLabeller, Label, LabelCache, OracleBackend, RemoteBackend
+from rlaif.reward.liv import LIVEncoder, LIVReward, TextEncoder, train_liv
 from rlaif.reward.loss import PreferenceLoss
 from rlaif.reward.model import RewardModel, RewardModelConfig, RewardNet, load_reward_model, save_reward_model
 from rlaif.reward.transform import RewardModelTransform
 
 __all__ = [
+    "CriticLabeller",
+    "LIVEncoder",
+    "LIVReward",
+    "Label",
+    "LabelCache",
+    "OracleBackend",
     "PreferenceLoss",
+    "RemoteBackend",
     "RewardModel",
     "RewardModelConfig",
     "RewardModelTransform",
     "RewardNet",
+    "TextEncoder",
     "load_reward_model",
     "save_reward_model",
+    "train_liv",
 ]
