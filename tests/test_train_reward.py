@@ -26,7 +26,8 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
     assert metrics["label_agreement_with_ground_truth"] == 1.0 and metrics["abstained"] == 0
     assert 0.0 <= metrics["final_val_agreement"] <= 1.0
     quality = json.loads((tmp_path / "ref" / "reward_quality.json").read_text())["summary"]
-    assert set(quality) == {"env dense", "sparse (trivial)", "reward model (oracle)"}
+    assert set(quality) == {"env dense", "sparse (trivial)", "LIV compact (text goal)", "LIV compact (goal frames)",
+                            "reward model (oracle)"}
     assert all(0.0 <= v["pairwise_agreement"] <= 1.0 for v in quality.values())
     assert (tmp_path / "ref" / "reward_quality.png").stat().st_size > 1000
     model = load_reward_model(tmp_path / "ref" / "reward_model")
