@@ -1,10 +1,16 @@
-"""The ``rlaif`` command: one sub-command per recipe (``rlaif COMMAND --help``)."""
+"""The ``rlaif`` command: one sub-command per recipe (``rlaif COMMAND --help``).
+
+Each recipe module defines ``CONFIG`` (a dataclass of documented fields) and
+``run(config)``; this parses the command line into ``CONFIG`` and runs it.
+"""
 
 from __future__ import annotations
 
 import importlib
 import sys
 from typing import Sequence
+
+from recipes._config import parse_config
 
 COMMANDS = {
     "collect": ("recipes.collect", "record graded-quality Meta-World episodes into a trajectory store"),
@@ -29,7 +35,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rlaif: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[command][0])
-    return int(module.main(rest) or 0)
+    module.run(parse_config(module.CONFIG, rest, prog=f"rlaif {command}"))
+    return 0
 
 
 if __name__ == "__main__":

@@ -10,13 +10,11 @@ same arguments, it finishes the missing episodes and nothing else.
 from __future__ import annotations
 
 import json
-import sys
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Sequence
 
 import rlaif  # noqa: F401  (selects the headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, parse_config, start_run
+from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS
 from rlaif.utils import contact_sheet, write_mp4, write_png
@@ -89,10 +87,5 @@ def run(config: CollectConfig) -> dict:
     return summary
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    run(parse_config(CollectConfig, argv, prog="rlaif collect"))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+CONFIG = CollectConfig
+"""What ``rlaif`` parses the command line into before calling :func:`run` (see ``recipes/cli.py``)."""

@@ -19,13 +19,12 @@ Presets (every field can still be overridden):
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, parse_config, start_run
+from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
 from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 from rlaif.envs import TEST_TASKS, TRAIN_TASKS
@@ -106,10 +105,5 @@ def run(config: DatasetRecipeConfig) -> dict:
     return card
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    run(parse_config(DatasetRecipeConfig, argv, prog="rlaif dataset"))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+CONFIG = DatasetRecipeConfig
+"""What ``rlaif`` parses the command line into before calling :func:`run` (see ``recipes/cli.py``)."""

@@ -20,16 +20,15 @@ import json
 import os
 import random
 import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import torch
 from tqdm.auto import tqdm
 
-from recipes._config import cfg, parse_config, start_run
+from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
 from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
@@ -230,10 +229,5 @@ def run(config: TrainRewardConfig) -> dict:
     return metrics
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    run(parse_config(TrainRewardConfig, argv, prog="rlaif train-reward"))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+CONFIG = TrainRewardConfig
+"""What ``rlaif`` parses the command line into before calling :func:`run` (see ``recipes/cli.py``)."""

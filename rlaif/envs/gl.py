@@ -19,7 +19,7 @@ import importlib
 import os
 import sys
 
-__all__ = ["GL_BACKENDS", "GLBackendError", "select_gl_backend", "import_mujoco", "current_gl_backend"]
+__all__ = ["GL_BACKENDS", "GLBackendError", "select_gl_backend", "import_mujoco"]
 
 GL_BACKENDS = ("egl", "osmesa", "glfw")
 
@@ -60,12 +60,6 @@ def _has_gpu_egl() -> bool:
 
 def _auto_backend() -> str:
     return "egl" if _has_gpu_egl() else "osmesa"
-
-
-def current_gl_backend() -> str | None:
-    """The backend MuJoCo was (or will be) imported with, or ``None`` if unset."""
-    value = os.environ.get("MUJOCO_GL", "").lower().strip()
-    return value or None
 
 
 def _context_backend(mujoco_module) -> str | None:
