@@ -15,6 +15,8 @@ from recipes._config import parse_config
 COMMANDS = {
     "collect": ("recipes.collect", "record graded-quality Meta-World episodes into a trajectory store"),
     "dataset": ("recipes.dataset", "build the critic's instruction dataset (collects trajectories if needed)"),
+    "finetune": ("recipes.finetune", "fine-tune the CriticGPT video critic (LoRA + projector; torchrun for DDP)"),
+    "evaluate-critic": ("recipes.evaluate_critic", "Table 1: judgement accuracy of critic checkpoints per split"),
     "train-reward": ("recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
 }
 

@@ -1,0 +1,114 @@
+"""``rlaif evaluate-critic``: the seed paper's Table 1 for fine-tuned critics (and zero-shot LLaVA-1.5).
+
+For the first fine-tuning run given (``--runs``; the paper's batch 32) at each
+of its checkpoints at 12.5 / 25 / 50 / 100 % of training, and for the final
+checkpoint of every further run (e.g. batch 64), generate the critic's reply to every
+non-tie pair of each split, parse the verdict, and score accuracy against the
+ground truth (abstentions count as wrong and are reported). Further runs give
+the "CriticGPT (bs=N)" rows. ``--llava-dir`` adds the zero-shot LLaVA-1.5 row (no adapter).
+Writes ``OUT/table1.{md,csv,json}``, every reply in ``OUT/replies/ROW/SPLIT.jsonl``
+(a rerun reuses them: nothing is generated twice) and prints the table.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import rlaif  # noqa: F401
+import torch
+
+from recipes._config import cfg, start_run
+from recipes.finetune import FRACTIONS
+from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
+from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, score, write_table1
+from rlaif.data.dataset import InstructionDataset
+
+
+@dataclass
+class EvaluateCriticConfig:
+    """Reproduce Table 1: judgement accuracy of critic checkpoints on every dataset split."""
+
+    out: str = cfg("runs/critic_eval", "output directory")
+    runs: tuple[str, ...] = cfg(("runs/critic",), "fine-tuning run directories (rlaif finetune --out)")
+    dataset: str = cfg("runs/dataset", "the instruction dataset")
+    splits: tuple[str, ...] = cfg((), "splits (columns), in order; default: every Table 1 split the dataset has")
+    fractions: tuple[float, ...] = cfg(FRACTIONS, "checkpoints of the first run to score (fractions of training)")
+    max_pairs: Optional[int] = cfg(200, "non-tie pairs per split at most (None = all); the train split is large")
+    llava_dir: Optional[str] = cfg(None, "local llava-hf LLaVA-1.5 directory: adds the zero-shot row")
+    batch_size: int = cfg(16, "pairs per generation batch")
+    max_new_tokens: int = cfg(160, "tokens generated per reply")
+    device: str = cfg("cpu", "cpu or cuda")
+    threads: int = cfg(0, "torch threads; 0 = default")
+    progress: bool = cfg(True, "show progress bars")
+
+
+CONFIG = EvaluateCriticConfig
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+
+
+def rows_of(config: EvaluateCriticConfig) -> list[tuple[str, CriticSpec, Optional[Path]]]:
+    """(row name, how to build its critic, checkpoint or None for zero-shot) in the paper's order."""
+    rows = []
+    for i, run in enumerate(config.runs):
+        run = Path(run)
+        spec_path = run / "critic.json"
+        if not spec_path.exists():
+            raise FileNotFoundError(f"{run} is not a fine-tuning run (no critic.json); run `rlaif finetune --out {run}`")
+        spec = CriticSpec(**json.loads(spec_path.read_text()))
+        batch_size = json.loads((run / "config.json").read_text())["batch_size"]
+        fracs = config.fractions if i == 0 else (1.0,)  # the first run is the reference (paper: batch 32)
+        for f in sorted(fracs):
+            ckpt = run / "checkpoints" / f"frac_{f:g}"
+            if not (ckpt / "trainable.safetensors").exists():
+                raise FileNotFoundError(f"{ckpt} is missing: is the run at {run} finished? (rerun rlaif finetune to resume)")
+            if i == 0:
+                name = "CriticGPT" if f == 1.0 else f"CriticGPT ({100 * f:g}%)"
+            else:
+                name = f"CriticGPT (bs={batch_size})"
+            rows.append((name, spec, ckpt))
+    rows.sort(key=lambda r: (r[0] == "CriticGPT", r[0]))  # the final row last, as in the paper
+    if config.llava_dir:
+        rows.insert(0, ("LLaVA-1.5", CriticSpec(backbone="llava", path=config.llava_dir), None))
+    return rows
+
+
+def run(config: EvaluateCriticConfig) -> dict:
+    out = start_run(config)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    splits = config.splits
+    if not splits:
+        have = InstructionDataset(config.dataset, "train").manifest["splits"]
+        splits = tuple(s for s in TABLE1_COLUMNS if s in have)
+    datasets = {s: InstructionDataset(config.dataset, s) for s in splits}
+    table: dict = {}
+    for name, spec, ckpt in rows_of(config):
+        critic = None
+        table[name] = {}
+        for split, ds in datasets.items():
+            path = out / "replies" / _slug(name) / f"{split}.jsonl"
+            if path.exists():
+                records = [json.loads(x) for x in path.read_text().splitlines()]
+            else:
+                if critic is None:
+                    critic = build_critic(spec, lora=ckpt is not None, device=config.device)
+                    if ckpt is not None:
+                        load_trainable(critic, ckpt)
+                    critic.eval()
+                records = judge_split(critic, ds, max_pairs=config.max_pairs, batch_size=config.batch_size,
+                                      max_new_tokens=config.max_new_tokens, progress=config.progress)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+                tmp.rename(path)
+            table[name][split] = score(split, records)
+    paths = write_table1(out, table)
+    print(paths["md"].read_text())
+    return {name: {s: v.to_dict() for s, v in r.items()} for name, r in table.items()}

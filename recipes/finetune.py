@@ -1,0 +1,293 @@
+"""``rlaif finetune``: fine-tune CriticGPT on the instruction dataset (seed §3.2).
+
+Backbone: ``--backbone compact`` (default; the CPU route of
+:mod:`rlaif.critic.compact`: the vision encoder, tokenizer and LM are first
+pretrained from the dataset's training split and trajectories and saved in
+``OUT/backbone/``, or taken from ``--backbone-dir``) or ``--backbone llava
+--llava-dir DIR`` (a local ``llava-hf`` LLaVA-1.5 checkpoint). Then the paper's
+recipe: vision encoder and LM frozen, LoRA on the LM's projections, the
+projector trained, loss on the assistant's answer only.
+
+Writes ``OUT/checkpoints/frac_0.125|0.25|0.5|1/`` (adapters + projector,
+safetensors; Table 1's rows), ``OUT/state/`` (resume: trainable weights,
+optimizer, scheduler, step), ``OUT/metrics.json``, TorchRL CSV logs. A killed run
+resumes from its last state. Data parallel: ``torchrun --nproc-per-node N -m
+recipes.cli finetune ...`` (gloo on CPU, nccl on GPUs); the global batch is split
+over processes and the loss is averaged over the whole batch's answer tokens,
+so N processes compute the same update as one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import rlaif  # noqa: F401  (headless GL backend first)
+import torch
+import torch.distributed as dist
+from tqdm.auto import tqdm
+
+from recipes._config import cfg, config_to_dict
+from rlaif.critic import (
+    CompactConfig, CompactVisionEncoder, build_compact_lm, pretrain_lm, pretrain_vision, save_compact_backbone,
+    train_tokenizer, vision_targets,
+)
+from rlaif.critic.checkpoint import CriticSpec, atomic_dir, build_critic, load_trainable, save_trainable
+from rlaif.critic.compact import lm_pretraining_text
+from rlaif.critic.data import encode_split, epoch_batches, split_text, take
+from rlaif.data.dataset import InstructionDataset
+
+FRACTIONS = (0.125, 0.25, 0.5, 1.0)
+
+
+@dataclass
+class FinetuneConfig:
+    """Fine-tune the CriticGPT video critic (LoRA + projector) on an instruction dataset."""
+
+    out: str = cfg("runs/critic", "output directory")
+    dataset: str = cfg("runs/dataset", "dataset built by `rlaif dataset`")
+    backbone: str = cfg("compact", "'compact' (pretrained here from the dataset) or 'llava' (--llava-dir)")
+    llava_dir: Optional[str] = cfg(None, "local llava-hf LLaVA-1.5 checkpoint directory (backbone llava)")
+    backbone_dir: Optional[str] = cfg(None, "compact backbone to reuse; default OUT/backbone, built if missing")
+    seed: int = cfg(0, "seed of initialisation and batch order")
+    batch_size: int = cfg(32, "global batch size (paper: 32; the bs=64 row of Table 1: 64)")
+    micro_batch: int = cfg(8, "samples per forward pass per process (gradient accumulation up to batch_size)")
+    epochs: float = cfg(8.0, "passes over the training split (fractional allowed)")
+    lr: float = cfg(5e-4, "peak learning rate of the LoRA adapters (LLaVA-1.5 LoRA: 2e-4)")
+    projector_lr: float = cfg(1e-3, "peak learning rate of the projector (LLaVA-1.5 LoRA: 2e-5 on a pretrained one)")
+    warmup_ratio: float = cfg(0.03, "linear warm-up share of the steps, then cosine decay (as LLaVA)")
+    weight_decay: float = cfg(0.0, "AdamW weight decay")
+    lora_rank: int = cfg(16, "LoRA rank (LLaVA-1.5 LoRA: 128)")
+    lora_alpha: float = cfg(32.0, "LoRA alpha (LLaVA-1.5 LoRA: 256)")
+    lora_dropout: float = cfg(0.05, "LoRA dropout")
+    tokens_per_frame: int = cfg(4, "pooled visual tokens per frame (a square)")
+    save_every: int = cfg(10, "optimizer steps between resume states")
+    # compact backbone pretraining
+    vision_steps: int = cfg(800, "compact: vision-encoder pretraining steps")
+    lm_steps: int = cfg(400, "compact: LM pretraining steps")
+    vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
+    lm_dim: int = cfg(128, "compact: LM width")
+    lm_layers: int = cfg(4, "compact: LM layers")
+    lm_heads: int = cfg(4, "compact: LM attention heads")
+    lm_ffn: int = cfg(384, "compact: LM MLP width")
+    vision_dim: int = cfg(128, "compact: vision feature width")
+    vision_channels: int = cfg(32, "compact: vision CNN first-stage channels")
+    dtype: str = cfg("float32", "weights dtype of the llava backbone: float32, bfloat16, float16")
+    device: str = cfg("cpu", "cpu or cuda (with torchrun: one GPU per process)")
+    threads: int = cfg(0, "torch threads per process; 0 = torch's default")
+    progress: bool = cfg(True, "show progress bars")
+
+    def __post_init__(self) -> None:
+        if self.backbone not in ("compact", "llava"):
+            raise ValueError(f"backbone must be 'compact' or 'llava', got {self.backbone!r}")
+        if self.backbone == "llava" and not self.llava_dir:
+            raise ValueError("backbone 'llava' needs --llava-dir DIR (a local llava-hf LLaVA-1.5 checkpoint)")
+        if self.batch_size < 1 or self.micro_batch < 1 or self.epochs <= 0:
+            raise ValueError("batch_size, micro_batch and epochs must be positive")
+
+
+CONFIG = FinetuneConfig
+
+
+# ------------------------------------------------------------------ helpers
+def _dist() -> tuple[int, int]:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("RLAIF_DDP_BACKEND") != "gloo"
+                                else "gloo")
+    if dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path) -> Path:
+    """The compact backbone (tokenizer, LM, vision encoder) from the training split alone; skipped if present."""
+    path = Path(config.backbone_dir) if config.backbone_dir else out / "backbone"
+    if (path / "backbone.json").exists():
+        return path
+    if config.backbone_dir:
+        raise FileNotFoundError(f"--backbone-dir {path} has no backbone.json; leave it unset to build one in OUT")
+    from rlaif.collect import TrajectoryStore
+
+    torch.manual_seed(config.seed)
+    texts = lm_pretraining_text(train.entries)
+    tokenizer = train_tokenizer(texts, vocab_size=config.vocab_size)
+    sizes = CompactConfig(vision_channels=config.vision_channels, vision_dim=config.vision_dim, lm_dim=config.lm_dim,
+                          lm_layers=config.lm_layers, lm_heads=config.lm_heads, lm_ffn=config.lm_ffn,
+                          vocab_size=config.vocab_size)
+    lm = build_compact_lm(tokenizer, sizes)
+    lm_losses = pretrain_lm(lm, tokenizer, texts, steps=config.lm_steps, seed=config.seed, progress=config.progress)
+    store = TrajectoryStore(train.manifest["store"]["root"])
+    episode_ids = sorted({e for entry in train.entries for e in entry["episodes"]})  # training split only
+    frames, targets = vision_targets(store.load(e) for e in episode_ids)
+    encoder = CompactVisionEncoder(channels=config.vision_channels, dim=config.vision_dim)
+    vision_losses = pretrain_vision(encoder, frames, targets, steps=config.vision_steps, seed=config.seed,
+                                    progress=config.progress)
+    summary = {"lm_loss_first": lm_losses[0], "lm_loss_last": sum(lm_losses[-50:]) / len(lm_losses[-50:]),
+               "vision_loss_first": vision_losses[0],
+               "vision_loss_last": sum(vision_losses[-50:]) / len(vision_losses[-50:]),
+               "vision_frames": int(len(frames)), "vision_episodes": len(episode_ids), "lm_texts": len(texts),
+               "vocab": len(tokenizer), "sizes": sizes.__dict__}
+
+    def write(tmp: Path) -> None:
+        save_compact_backbone(tmp, encoder, lm, tokenizer)
+        (tmp / "backbone.json").write_text(json.dumps(summary, indent=2))
+
+    atomic_dir(path, write)
+    return path
+
+
+def _make_optimizer(critic: CriticGPT, config: FinetuneConfig, total_steps: int):
+    lora = [p for n, p in critic.named_parameters() if p.requires_grad and ".lora_" in n]
+    proj = [p for n, p in critic.named_parameters() if p.requires_grad and ".lora_" not in n]
+    opt = torch.optim.AdamW([{"params": lora, "lr": config.lr}, {"params": proj, "lr": config.projector_lr}],
+                            weight_decay=config.weight_decay)
+    warmup = max(1, int(round(config.warmup_ratio * total_steps)))
+
+    def schedule(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total_steps - warmup)))
+
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, schedule)
+
+
+def fraction_steps(total_steps: int) -> dict[float, int]:
+    return {f: max(1, int(round(f * total_steps))) for f in FRACTIONS}
+
+
+def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None) -> CriticSpec:
+    path = config.llava_dir if config.backbone == "llava" else str(config.backbone_dir or out / "backbone")
+    return CriticSpec(backbone=config.backbone, path=str(Path(path).resolve()), tokens_per_frame=config.tokens_per_frame,
+                      lora_rank=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=config.lora_dropout,
+                      dtype=config.dtype, seed=config.seed, frames_shape=frames_shape)
+
+
+
+
+# ---------------------------------------------------------------------- run
+def run(config: FinetuneConfig) -> dict:
+    rank, world = _dist()
+    if world > 1 and config.device == "cuda":
+        config.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.cuda.set_device(config.device)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    out = Path(config.out)
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    train = InstructionDataset(config.dataset, "train")
+    if config.backbone == "compact":
+        if rank == 0:
+            build_backbone(config, train, out)
+        if world > 1:
+            dist.barrier()
+    spec = critic_spec(config, out, frames_shape=train.manifest["segment_frames_shape"])
+    if rank == 0:
+        (out / "critic.json").write_text(json.dumps(asdict(spec), indent=2))
+    critic = build_critic(spec, device=config.device)
+    critic.train()
+    if rank == 0:
+        print(f"critic {critic.name}: {critic.parameter_report()}", file=sys.stderr)
+
+    features = encode_split(critic, train, progress=config.progress and rank == 0)
+    prompts, answers = split_text(train)
+    steps_per_epoch = len(train) // config.batch_size
+    if steps_per_epoch == 0:
+        raise ValueError(f"the training split has {len(train)} samples, fewer than one batch of {config.batch_size}")
+    total_steps = max(1, int(round(config.epochs * steps_per_epoch)))
+    milestones = fraction_steps(total_steps)
+    opt, sched = _make_optimizer(critic, config, total_steps)
+    model = critic
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(critic)
+
+    step = 0
+    state_dir = out / "state"
+    if (state_dir / "meta.json").exists():
+        meta = load_trainable(critic, state_dir)
+        opt.load_state_dict(torch.load(state_dir / "optim.pt", weights_only=True))
+        sched.load_state_dict(torch.load(state_dir / "sched.pt", weights_only=True))
+        torch.set_rng_state(torch.load(state_dir / "rng.pt", weights_only=True))
+        step = int(meta["step"])
+        if rank == 0 and (out / "loss.jsonl").exists():  # drop log lines of steps the kill undid
+            kept = [x for x in (out / "loss.jsonl").read_text().splitlines() if json.loads(x)["step"] <= step]
+            (out / "loss.jsonl").write_text("".join(k + "\n" for k in kept))
+        if rank == 0:
+            print(f"resuming from step {step}/{total_steps}", file=sys.stderr)
+
+    logger = None
+    if rank == 0:
+        from torchrl.record.loggers import CSVLogger
+
+        logger = CSVLogger(exp_name="finetune", log_dir=str(out / "logs"))
+    bar = tqdm(total=total_steps, initial=step, desc="finetune", disable=not (config.progress and rank == 0))
+    history_path = out / "loss.jsonl"
+    t0 = time.time()
+    per_rank = config.batch_size // world
+    while step < total_steps:
+        epoch, within = divmod(step, steps_per_epoch)
+        batch = epoch_batches(len(train), config.batch_size, seed=config.seed, epoch=epoch, rank=rank, world=world,
+                              drop_last=True)[within]
+        assert len(batch) == per_rank
+        # Answer tokens of the whole global batch, so every micro-batch's sum is scaled the same everywhere.
+        enc = critic.tokenize(take(prompts, batch), take(answers, batch))
+        count = (enc["labels"] != -100).sum().float()
+        if world > 1:
+            dist.all_reduce(count)
+        opt.zero_grad(set_to_none=True)
+        total = torch.zeros(())
+        micro = [list(range(s, min(s + config.micro_batch, per_rank))) for s in range(0, per_rank, config.micro_batch)]
+        for i, m in enumerate(micro):
+            ctx = model.no_sync() if (world > 1 and i < len(micro) - 1) else contextlib.nullcontext()
+            with ctx:
+                loss_sum, _ = model(enc["input_ids"][m].to(config.device), enc["attention_mask"][m].to(config.device),
+                                    enc["labels"][m].to(config.device), features[[batch[j] for j in m]].to(config.device))
+                (loss_sum * world / count).backward()  # DDP averages over ranks: * world gives the global mean
+            total += loss_sum.detach().cpu()
+        if world > 1:
+            dist.all_reduce(total)
+        loss = float(total / count)
+        torch.nn.utils.clip_grad_norm_([p for p in critic.parameters() if p.requires_grad], 1.0)
+        opt.step()
+        sched.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.3f}")
+        if rank == 0:
+            logger.log_scalar("loss", loss, step=step)
+            logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
+            with history_path.open("a") as f:
+                f.write(json.dumps({"step": step, "loss": loss}) + "\n")
+            meta = {"step": step, "total_steps": total_steps, "epoch": step / steps_per_epoch, "loss": loss,
+                    "batch_size": config.batch_size, "backbone": config.backbone, "critic": critic.name}
+            for frac, s in milestones.items():
+                if s == step:
+                    save_trainable(out / "checkpoints" / f"frac_{frac:g}", critic, {**meta, "fraction": frac})
+            if step % config.save_every == 0 or step == total_steps:
+                def extra(tmp: Path) -> None:
+                    torch.save(opt.state_dict(), tmp / "optim.pt")
+                    torch.save(sched.state_dict(), tmp / "sched.pt")
+                    torch.save(torch.get_rng_state(), tmp / "rng.pt")
+
+                save_trainable(state_dir, critic, meta, extra)
+    bar.close()
+    result = {"total_steps": total_steps, "steps_per_epoch": steps_per_epoch, "world_size": world,
+              "seconds_this_process": time.time() - t0, "parameters": critic.parameter_report(),
+              "checkpoints": {f"{f:g}": str(out / "checkpoints" / f"frac_{f:g}") for f in FRACTIONS}}
+    if rank == 0:
+        lines = [json.loads(x) for x in history_path.read_text().splitlines()] if history_path.exists() else []
+        result["final_loss"] = lines[-1]["loss"] if lines else None
+        (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return result

@@ -1,0 +1,122 @@
+"""Table 1 of the seed paper: the critic's judgement accuracy against ground truth, per dataset split.
+
+Protocol (seed, "Performance of CriticGPT"): pairs whose ground truth is a tie
+(verdict 0) are excluded, so every remaining pair has a right answer, 1 or 2.
+The verdict is parsed from the generated reply by
+:func:`rlaif.data.templates.parse_verdict`; a reply with no parsable verdict is
+an *abstention*: it counts as wrong in the accuracy and is reported as its own
+rate; a "0" (comparable) answer on a non-tie pair is wrong.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tqdm.auto import tqdm
+
+from rlaif.critic.model import CriticGPT
+from rlaif.data.dataset import InstructionDataset
+from rlaif.data.templates import parse_verdict
+
+__all__ = ["TABLE1_COLUMNS", "SplitScore", "judge_split", "score", "table1_markdown", "write_table1"]
+
+TABLE1_COLUMNS = {
+    "train": "Train.",
+    "test": "Test",
+    "hard_test": "Hard Test",
+    "plate-slide-side": "plate-slide-side",
+    "button-press-topdown-wall": "button-press-topdown-wall",
+    "button-press-hard": "button-press (hard)",
+}
+"""Dataset split -> the paper's column name, in the paper's order."""
+
+
+@dataclass
+class SplitScore:
+    split: str
+    pairs: int
+    """Non-tie pairs judged."""
+    correct: int
+    abstained: int
+    said_tie: int
+    """Replies answering 0 (comparable) on a pair that has a right answer."""
+
+    @property
+    def accuracy(self) -> float:
+        return self.correct / self.pairs if self.pairs else float("nan")
+
+    @property
+    def abstention_rate(self) -> float:
+        return self.abstained / self.pairs if self.pairs else float("nan")
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "accuracy": self.accuracy, "abstention_rate": self.abstention_rate}
+
+
+def judge_split(critic: CriticGPT, dataset: InstructionDataset, *, max_pairs: int | None = None,
+                batch_size: int = 16, max_new_tokens: int = 160, progress: bool = True) -> list[dict]:
+    """Generate the critic's reply for the split's non-tie pairs (the first ``max_pairs``, in file order)."""
+    idx = [i for i, e in enumerate(dataset.entries) if e["verdict"] != 0]
+    if max_pairs is not None:
+        idx = idx[:max_pairs]
+    records = []
+    for s in tqdm(range(0, len(idx), batch_size), desc=f"judge {dataset.split}", disable=not progress):
+        chunk = idx[s:s + batch_size]
+        items = [dataset[i] for i in chunk]
+        frames = torch.stack([it["frames"] for it in items])
+        replies = critic.generate([it["prompt"] for it in items], frames=frames, max_new_tokens=max_new_tokens)
+        for i, it, reply in zip(chunk, items, replies):
+            records.append({"index": i, "id": it["id"], "truth": int(it["verdict"]), "reply": reply,
+                            "verdict": parse_verdict(reply)})
+    return records
+
+
+def score(split: str, records: Sequence[dict]) -> SplitScore:
+    return SplitScore(
+        split=split, pairs=len(records),
+        correct=sum(r["verdict"] == r["truth"] for r in records),
+        abstained=sum(r["verdict"] is None for r in records),
+        said_tie=sum(r["verdict"] == 0 for r in records),
+    )
+
+
+def table1_markdown(rows: dict[str, dict[str, SplitScore]], columns: dict[str, str] = TABLE1_COLUMNS) -> str:
+    """The paper's layout: one row per model, one column per split; accuracy (abstention rate in brackets)."""
+    cols = [c for c in columns if any(c in r for r in rows.values())]
+    lines = ["| Model \\ Dataset | " + " | ".join(columns[c] for c in cols) + " |",
+             "|---|" + "---:|" * len(cols)]
+    for name, scores in rows.items():
+        cells = []
+        for c in cols:
+            s = scores.get(c)
+            cells.append("" if s is None else f"{s.accuracy:.3f}" + (f" ({s.abstention_rate:.0%} abst.)"
+                                                                     if s.abstained else ""))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    n = {c: max((r[c].pairs for r in rows.values() if c in r), default=0) for c in cols}
+    lines.append("")
+    lines.append("Pairs per column (ties excluded): " + ", ".join(f"{columns[c]} {n[c]}" for c in cols) + ".")
+    return "\n".join(lines)
+
+
+def write_table1(out: str | Path, rows: dict[str, dict[str, SplitScore]]) -> dict[str, Path]:
+    """``table1.md``, ``table1.csv`` (one line per model x split) and ``table1.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"md": out / "table1.md", "csv": out / "table1.csv", "json": out / "table1.json"}
+    paths["md"].write_text(table1_markdown(rows) + "\n")
+    with paths["csv"].open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["model", "split", "column", "pairs", "correct", "accuracy", "abstained", "abstention_rate",
+                    "said_tie"])
+        for name, scores in rows.items():
+            for split, s in scores.items():
+                w.writerow([name, split, TABLE1_COLUMNS.get(split, split), s.pairs, s.correct, f"{s.accuracy:.4f}",
+                            s.abstained, f"{s.abstention_rate:.4f}", s.said_tie])
+    paths["json"].write_text(json.dumps({n: {k: v.to_dict() for k, v in r.items()} for n, r in rows.items()},
+                                        indent=2))
+    return paths

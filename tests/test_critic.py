@@ -1,0 +1,201 @@
+"""CriticGPT components: LoRA, the video splice and label masking, the HF LLaVA round trip, compact backbones."""
+
+import json
+
+import pytest
+import torch
+from torch import nn
+
+from rlaif.critic import (
+    IGNORE_INDEX, VIDEO_TOKEN_INDEX, CompactVisionEncoder, LoRAConfig, LoRALinear, apply_lora, build_compact_lm,
+    check_llava_dir, load_compact_critic, load_llava_critic, load_lora_state_dict, lora_state_dict, merge_lora,
+    save_compact_backbone, splice_video, tokenize_example, train_tokenizer, unmerge_lora,
+)
+from rlaif.critic.compact import CompactConfig
+from rlaif.critic.splice import to_left_padding
+
+TEXTS = [
+    "A chat between a curious human and an artificial intelligence assistant. USER: Two robot trajectories try to "
+    "press a button. Which is better? ASSISTANT: Trajectory 1 completes the task at step 40. Answer: 1",
+    "USER: The robot should open a drawer. ASSISTANT: Neither completes the task. Answer: 2",
+] * 10
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    return train_tokenizer(TEXTS, vocab_size=320)
+
+
+def _tiny_llava(tokenizer, path):
+    from transformers import CLIPVisionConfig, LlamaConfig, LlavaConfig, LlavaForConditionalGeneration
+
+    torch.manual_seed(0)
+    vc = CLIPVisionConfig(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2,
+                          image_size=32, patch_size=8, projection_dim=32)
+    tc = LlamaConfig(vocab_size=len(tokenizer), hidden_size=48, intermediate_size=96, num_hidden_layers=2,
+                     num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=512,
+                     bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
+                     pad_token_id=tokenizer.pad_token_id)
+    config = LlavaConfig(vision_config=vc, text_config=tc, image_token_index=len(tokenizer) - 1,
+                         projector_hidden_act="gelu", vision_feature_layer=-2, vision_feature_select_strategy="default")
+    model = LlavaForConditionalGeneration(config)
+    model.save_pretrained(path)
+    tokenizer.save_pretrained(path)
+    return model
+
+
+@pytest.fixture(scope="module")
+def llava_dir(tokenizer, tmp_path_factory):
+    path = tmp_path_factory.mktemp("llava") / "tiny-llava-hf"
+    _tiny_llava(tokenizer, path)
+    return path
+
+
+# ---------------------------------------------------------------- LoRA
+def test_lora_is_identity_at_init_and_merge_equals_unmerged():
+    torch.manual_seed(0)
+    base = nn.Sequential(nn.Linear(8, 16), nn.ReLU(), nn.Linear(16, 4))
+    x = torch.randn(5, 8)
+    ref = base(x)
+    names = apply_lora(base, LoRAConfig(rank=2, alpha=4.0, dropout=0.0, target=r"^(0|2)$"))
+    assert names == ["0", "2"] and isinstance(base[0], LoRALinear)
+    assert torch.equal(base(x), ref)  # B = 0
+    with torch.no_grad():
+        for m in (base[0], base[2]):
+            m.lora_B.normal_()
+    y = base(x)
+    assert not torch.allclose(y, ref)
+    merge_lora(base)
+    assert torch.allclose(base(x), y, atol=1e-5)
+    unmerge_lora(base)
+    assert torch.allclose(base(x), y, atol=1e-6)
+    assert not base[0].base.weight.requires_grad and base[0].lora_A.requires_grad
+
+
+def test_lora_trains_only_adapters_and_state_round_trips():
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(8, 8), nn.Linear(8, 2))
+    apply_lora(model, LoRAConfig(rank=2, target=r"^0$"))
+    model(torch.randn(3, 8)).sum().backward()
+    with_grad = sorted(n for n, p in model.named_parameters() if p.grad is not None)
+    assert with_grad == ["0.lora_A", "0.lora_B"]
+    state = lora_state_dict(model)
+    assert set(state) == {"0.lora_A", "0.lora_B"}
+    other = nn.Sequential(nn.Linear(8, 8), nn.Linear(8, 2))
+    other.load_state_dict({k.replace(".base", ""): v for k, v in model.state_dict().items() if "lora" not in k})
+    apply_lora(other, LoRAConfig(rank=2, target=r"^0$"))
+    with torch.no_grad():
+        model[0].lora_B.fill_(0.3)
+    load_lora_state_dict(other, lora_state_dict(model))
+    x = torch.randn(4, 8)
+    other.eval(), model.eval()  # no adapter dropout
+    assert torch.allclose(other(x), model(x))
+    with pytest.raises(KeyError, match="another LoRA target"):
+        load_lora_state_dict(other, {"0.lora_A": state["0.lora_A"]})
+    with pytest.raises(ValueError, match="matches no nn.Linear"):
+        apply_lora(nn.Sequential(nn.Linear(2, 2)), LoRAConfig(target="q_proj"))
+
+
+# -------------------------------------------------------- splice, masks
+def test_splice_places_video_at_each_rows_placeholder():
+    d = 3
+    ids = torch.tensor([[5, VIDEO_TOKEN_INDEX, 6, 0], [7, 8, VIDEO_TOKEN_INDEX, 9]])
+    mask = torch.tensor([[1, 1, 1, 0], [1, 1, 1, 1]])
+    labels = torch.tensor([[IGNORE_INDEX, IGNORE_INDEX, 6, IGNORE_INDEX], [IGNORE_INDEX, IGNORE_INDEX, IGNORE_INDEX, 9]])
+    text = ids.clamp(min=0).float()[..., None].expand(-1, -1, d)  # embedding = the token id
+    video = -torch.arange(1, 5).float().reshape(2, 2, 1).expand(-1, -1, d)  # row 0: -1,-2 ; row 1: -3,-4
+    emb, m, lab = splice_video(text, ids, mask, video, labels)
+    assert emb[..., 0].tolist() == [[5, -1, -2, 6, 0], [7, 8, -3, -4, 9]]
+    assert m.tolist() == [[1, 1, 1, 1, 0], [1, 1, 1, 1, 1]]
+    assert lab.tolist() == [[-100, -100, -100, 6, -100], [-100, -100, -100, -100, 9]]
+    left, lm = to_left_padding(emb, m)
+    assert left[..., 0].tolist() == [[0, 5, -1, -2, 6], [7, 8, -3, -4, 9]] and lm.tolist()[0] == [0, 1, 1, 1, 1]
+    with pytest.raises(ValueError, match="exactly one video placeholder"):
+        splice_video(text, torch.tensor([[5, 6, 7, 0], [7, 8, VIDEO_TOKEN_INDEX, 9]]), mask, video)
+
+
+def test_labels_cover_the_answer_only(tokenizer):
+    ids, labels = tokenize_example(tokenizer, "<video>\nWhich trajectory is better?", "Trajectory 1. Answer: 1")
+    assert ids[0] == tokenizer.bos_token_id and ids.count(VIDEO_TOKEN_INDEX) == 1
+    answer = [t for t, lab in zip(ids, labels) if lab != IGNORE_INDEX]
+    assert answer[-1] == tokenizer.eos_token_id
+    assert tokenizer.decode(answer[:-1]).strip() == "Trajectory 1. Answer: 1"
+    assert all(lab == IGNORE_INDEX for lab in labels[: ids.index(VIDEO_TOKEN_INDEX) + 1])
+    with pytest.raises(ValueError, match="exactly once"):
+        tokenize_example(tokenizer, "no placeholder", "x")
+    with pytest.raises(ValueError, match="exceeds max_length"):
+        tokenize_example(tokenizer, "<video> q", "a " * 50, max_length=10)
+
+
+# ------------------------------------------------------ HF LLaVA path
+def test_llava_checkpoint_round_trip_and_zero_shot(tokenizer, llava_dir):
+    from transformers import LlavaForConditionalGeneration
+
+    saved = LlavaForConditionalGeneration.from_pretrained(llava_dir)
+    critic = load_llava_critic(llava_dir, lora=None, tokens_per_frame=4)
+    ref = saved.state_dict()
+    for k, v in critic.lm.state_dict().items():
+        assert torch.equal(v, ref[k]), k  # every weight came back from disk
+    assert critic.projector.projector is critic.lm.model.multi_modal_projector  # LLaVA's own projector
+    frames = torch.randint(0, 256, (3, 2, 3, 3, 32, 32), dtype=torch.uint8)
+    prompts = ["<video>\nWhich is better?", "Compare the two trajectories of the robot\n<video>", "x <video> y"]
+    batched = critic.generate(prompts, frames=frames, max_new_tokens=6)
+    single = [critic.generate([p], frames=frames[i:i + 1], max_new_tokens=6)[0] for i, p in enumerate(prompts)]
+    assert batched == single and all(isinstance(s, str) for s in batched)  # left padding changes nothing
+
+
+def test_llava_lora_grads_reach_only_adapters_and_projector(llava_dir):
+    critic = load_llava_critic(llava_dir, lora=LoRAConfig(rank=4), tokens_per_frame=4)
+    assert critic.lora_names and all("vision_tower" not in n for n in critic.lora_names)
+    frames = torch.randint(0, 256, (2, 2, 3, 3, 32, 32), dtype=torch.uint8)
+    enc = critic.tokenize(["<video>\nWhich is better?", "Compare them <video>"], ["Answer: 1", "Answer: 2"])
+    total, count = critic(**enc, features=critic.encode_frames(frames))
+    assert int(count) == int((enc["labels"] != IGNORE_INDEX).sum())
+    (total / count).backward()
+    grads = {n for n, p in critic.named_parameters() if p.grad is not None}
+    assert grads and all(".lora_" in n or n.startswith("projector.") for n in grads)
+    assert any(".lora_B" in n for n in grads) and "projector.markers" in grads
+    assert all(not p.requires_grad for n, p in critic.named_parameters()
+               if ".lora_" not in n and not n.startswith("projector."))
+
+
+def test_check_llava_dir_errors(tmp_path, llava_dir):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        check_llava_dir(tmp_path / "nope")
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "llama"}))
+    with pytest.raises(ValueError, match="expected 'llava'"):
+        check_llava_dir(tmp_path)
+    assert check_llava_dir(llava_dir) == llava_dir
+
+
+# --------------------------------------------------- compact backbones
+def test_tokenizer_handles_words_it_never_saw(tokenizer):
+    text = "The goal is to reach a coffee-button behind a wall. Answer: 2"
+    ids = tokenizer(text, add_special_tokens=False)["input_ids"]
+    assert tokenizer.unk_token_id not in ids and tokenizer.decode(ids) == text
+
+
+def test_compact_backbone_save_load_gives_the_same_model(tokenizer, tmp_path):
+    torch.manual_seed(0)
+    enc = CompactVisionEncoder(channels=8, dim=16)
+    grid = enc(torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8))
+    assert grid.shape == (2, 4, 4, 16)
+    lm = build_compact_lm(tokenizer, CompactConfig(lm_dim=32, lm_layers=1, lm_heads=2, lm_ffn=64, max_positions=256))
+    path = save_compact_backbone(tmp_path / "bb", enc, lm, tokenizer)
+    a = load_compact_critic(path, tokens_per_frame=4, seed=3)
+    b = load_compact_critic(path, tokens_per_frame=4, seed=3)
+    assert a.projector.num_tokens(5) == 2 * (1 + 5 * 4)
+    frames = torch.randint(0, 256, (1, 2, 5, 3, 32, 32), dtype=torch.uint8)
+    tok = a.tokenize(["<video> which?"], ["Answer: 1"])
+    with torch.no_grad():
+        la, _ = a(**tok, features=a.encode_frames(frames))
+        lb, _ = b(**tok, features=b.encode_frames(frames))
+    assert torch.equal(la, lb)  # same backbone from disk, same seeded projector/adapters
+    b.load_trainable_state_dict({k: v + 0.1 for k, v in a.trainable_state_dict().items()})
+    with torch.no_grad():
+        assert not torch.equal(b(**tok, features=b.encode_frames(frames))[0], la)
+    with pytest.raises(FileNotFoundError, match="vision.json is missing"):
+        (path / "vision.json").unlink()
+        load_compact_critic(path)
+    with pytest.raises(ValueError, match="uint8"):
+        a.encode_frames(frames.float())

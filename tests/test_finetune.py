@@ -1,0 +1,139 @@
+"""`rlaif finetune` / `rlaif evaluate-critic` on a tiny real dataset: smoke, DDP parity (gloo), SIGKILL resume."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
+from rlaif.data import DatasetConfig, build_dataset
+
+TINY = ["--vision-steps", "3", "--lm-steps", "3", "--vocab-size", "300", "--lm-dim", "32", "--lm-layers", "1",
+        "--lm-heads", "2", "--lm-ffn", "64", "--vision-dim", "16", "--vision-channels", "8", "--batch-size", "4",
+        "--micro-batch", "2", "--lora-rank", "2", "--tokens-per-frame", "1", "--lora-dropout", "0", "--no-progress",
+        "--threads", "1"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("critic_data")
+    specs = plan_episodes(("plate-slide-side", "reach"), 6, (0.0, 0.5, 1.0), seed=0)
+    collect_episodes(str(root / "store"), specs, settings=RecordingSettings(image_size=32, frame_stride=10),
+                     progress=False)
+    config = DatasetConfig(pairs_per_task=16, hard_pairs_per_task=4, segment_length=200, frame_stride=20,
+                           num_frames=3, train_tasks=("plate-slide-side",), test_tasks=("reach",),
+                           per_task_sets=(), video_scale=1, write_videos=False)
+    build_dataset(root / "store", root / "dataset", config, progress=False)
+    return root / "dataset"
+
+
+def _finetune(out, dataset, *extra, torchrun=0, check=True):
+    if torchrun:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(torchrun), "--master-port",
+               str(29500 + os.getpid() % 1000), "-m", "recipes.cli", "finetune"]
+    else:
+        cmd = [sys.executable, "-m", "recipes.cli", "finetune"]
+    proc = subprocess.run(cmd + ["--out", str(out), "--dataset", str(dataset), *TINY, *extra],
+                          capture_output=True, text=True, env={**os.environ, "RLAIF_DDP_BACKEND": "gloo"})
+    if check:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _losses(out):
+    return [json.loads(x)["loss"] for x in (Path(out) / "loss.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def reference(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ft") / "ref"
+    _finetune(out, dataset, "--epochs", "2")
+    return out
+
+
+def test_finetune_writes_fraction_checkpoints(reference):
+    metrics = json.loads((reference / "metrics.json").read_text())
+    assert metrics["total_steps"] == 8 and metrics["steps_per_epoch"] == 4
+    for frac, step in (("0.125", 1), ("0.25", 2), ("0.5", 4), ("1", 8)):
+        meta = json.loads((reference / "checkpoints" / f"frac_{frac}" / "meta.json").read_text())
+        assert meta["step"] == step
+        state = load_file(str(reference / "checkpoints" / f"frac_{frac}" / "trainable.safetensors"))
+        assert any(".lora_B" in k for k in state) and any(k.startswith("projector.") for k in state)
+        assert not any("base" in k.split(".")[-2:] for k in state)  # adapters and projector only
+    early = load_file(str(reference / "checkpoints" / "frac_0.125" / "trainable.safetensors"))
+    final = load_file(str(reference / "checkpoints" / "frac_1" / "trainable.safetensors"))
+    assert any(not torch.equal(early[k], final[k]) for k in final)
+    assert (reference / "backbone" / "backbone.json").exists()
+    assert len(_losses(reference)) == 8
+
+
+def test_ddp_two_processes_match_one(reference, dataset, tmp_path):
+    out = tmp_path / "ddp"
+    shutil.copytree(reference / "backbone", out / "backbone")  # same frozen backbone
+    _finetune(out, dataset, "--epochs", "2", torchrun=2)
+    assert json.loads((out / "metrics.json").read_text())["world_size"] == 2
+    one, two = _losses(reference), _losses(out)
+    assert len(two) == len(one)
+    assert max(abs(a - b) for a, b in zip(one, two)) < 1e-4, (one, two)
+    a = load_file(str(reference / "checkpoints" / "frac_1" / "trainable.safetensors"))
+    b = load_file(str(out / "checkpoints" / "frac_1" / "trainable.safetensors"))
+    assert all(torch.allclose(a[k], b[k], atol=1e-5) for k in a)
+
+
+def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path):
+    out = tmp_path / "killed"
+    shutil.copytree(reference / "backbone", out / "backbone")
+    cmd = [sys.executable, "-m", "recipes.cli", "finetune", "--out", str(out), "--dataset", str(dataset), *TINY,
+           "--epochs", "2", "--save-every", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / "state" / "meta.json").exists():
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert (out / "state" / "meta.json").exists()
+    stopped = json.loads((out / "state" / "meta.json").read_text())["step"]
+    assert stopped < 8
+    done = _finetune(out, dataset, "--epochs", "2", "--save-every", "2")
+    assert f"resuming from step {stopped}" in done.stderr
+    a = load_file(str(reference / "checkpoints" / "frac_1" / "trainable.safetensors"))
+    b = load_file(str(out / "checkpoints" / "frac_1" / "trainable.safetensors"))
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)  # nothing lost, nothing repeated
+    assert _losses(out) == pytest.approx(_losses(reference), abs=1e-6)
+
+
+def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
+    out = tmp_path / "eval"
+    cmd = [sys.executable, "-m", "recipes.cli", "evaluate-critic", "--out", str(out), "--runs", str(reference),
+           "--dataset", str(dataset), "--max-pairs", "3",
+           "--max-new-tokens", "8", "--fractions", "0.5,1", "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads((out / "table1.json").read_text())
+    assert list(table) == ["CriticGPT (50%)", "CriticGPT"]
+    for row in table.values():
+        assert set(row) == {"train", "test"}  # the Table 1 splits this dataset has
+        for s in row.values():
+            assert 0 < s["pairs"] <= 3 and s["correct"] + s["abstained"] + s["said_tie"] <= s["pairs"]
+            assert s["accuracy"] == pytest.approx(s["correct"] / s["pairs"])
+    md = (out / "table1.md").read_text()
+    assert "| Model \\ Dataset | Train. | Test |" in md and "| CriticGPT |" in md
+    replies = (out / "replies" / "criticgpt" / "test.jsonl").read_text().splitlines()
+    assert all(json.loads(r)["truth"] in (1, 2) for r in replies)  # ties excluded
+    again = subprocess.run(cmd, capture_output=True, text=True)  # cached replies: same table, no generation
+    assert again.returncode == 0 and json.loads((out / "table1.json").read_text()) == table
+
+
+def test_bad_input_fails_early(dataset, tmp_path):
+    proc = _finetune(tmp_path / "x", dataset, "--backbone", "llava", check=False)
+    assert proc.returncode != 0 and "--llava-dir" in proc.stderr
+    proc = _finetune(tmp_path / "y", tmp_path / "nowhere", check=False)
+    assert proc.returncode != 0 and "not a finished dataset" in proc.stderr
