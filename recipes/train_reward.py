@@ -3,8 +3,8 @@
 Steps: collect graded episodes of one task (unless ``--store`` is given) ->
 split episodes into train / validation -> cut segment pairs -> label the
 training pairs with the critic (``oracle`` by default: the dataset's
-ground-truth rule with optional B-Pref noise; ``remote``: an OpenAI-compatible
-endpoint) through the label cache -> train the ensemble with
+ground-truth rule with optional B-Pref noise; ``criticgpt``: a fine-tuned
+critic from ``rlaif finetune``; ``remote``: an OpenAI-compatible endpoint) through the label cache -> train the ensemble with
 :class:`~rlaif.reward.PreferenceLoss` -> report agreement with the ground-truth
 rule on held-out pairs. Writes ``OUT/reward_model/`` (safetensors + json),
 ``OUT/labels.jsonl``, ``OUT/metrics.json``, ``OUT/reward_quality.{json,png}``
@@ -55,7 +55,9 @@ class TrainRewardConfig:
     segment_frames: int = cfg(10, "frames per segment (x the store's stride = steps)")
     train_pairs: int = cfg(600, "labelled training pairs")
     val_pairs: int = cfg(200, "validation pairs (scored against the ground-truth rule)")
-    critic: str = cfg("oracle", "'oracle' or 'remote'")
+    critic: str = cfg("oracle", "'oracle', 'criticgpt' (--critic-run) or 'remote' (--endpoint)")
+    critic_run: Optional[str] = cfg(None, "criticgpt: a `rlaif finetune` run directory")
+    critic_checkpoint: str = cfg("frac_1", "criticgpt: which checkpoint of the run (frac_0.125 ... frac_1)")
     mistake_rate: float = cfg(0.0, "oracle: B-Pref mistake probability")
     skip_threshold: float = cfg(0.0, "oracle: abstain when both segments fail below this progress")
     myopic_fraction: float = cfg(1.0, "oracle: judge only this last fraction of each segment")
@@ -72,9 +74,10 @@ class TrainRewardConfig:
 
     def __post_init__(self) -> None:
         get_task(self.task)
-        if self.critic not in ("oracle", "remote"):
-            raise ValueError(f"critic must be 'oracle' or 'remote' (the CriticGPT backend comes with the critic stage), "
-                             f"got {self.critic!r}")
+        if self.critic not in ("oracle", "criticgpt", "remote"):
+            raise ValueError(f"critic must be 'oracle', 'criticgpt' or 'remote', got {self.critic!r}")
+        if self.critic == "criticgpt" and not self.critic_run:
+            raise ValueError("--critic criticgpt needs --critic-run DIR (a `rlaif finetune` output directory)")
         if self.critic == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--critic remote needs --endpoint and --remote-model")
         if not 0.0 < self.val_fraction < 1.0:
@@ -101,6 +104,10 @@ def _labeller(config: TrainRewardConfig, out: Path) -> CriticLabeller:
     if config.critic == "oracle":
         backend = OracleBackend(mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
                                 myopic_fraction=config.myopic_fraction, seed=config.seed)
+    elif config.critic == "criticgpt":
+        from rlaif.critic.backend import CriticGPTBackend
+
+        backend = CriticGPTBackend.from_run(config.critic_run, checkpoint=config.critic_checkpoint, task=config.task)
     else:
         backend = RemoteBackend(config.endpoint, config.remote_model, task=config.task)
     return CriticLabeller(backend, cache=out / "labels.jsonl")

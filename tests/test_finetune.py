@@ -137,3 +137,28 @@ def test_bad_input_fails_early(dataset, tmp_path):
     assert proc.returncode != 0 and "--llava-dir" in proc.stderr
     proc = _finetune(tmp_path / "y", tmp_path / "nowhere", check=False)
     assert proc.returncode != 0 and "not a finished dataset" in proc.stderr
+
+
+def test_criticgpt_backend_labels_pairs_through_the_labeller(reference, dataset, tmp_path):
+    from tensordict import TensorDict
+
+    from rlaif.critic.backend import CriticGPTBackend
+    from rlaif.data.dataset import InstructionDataset
+    from rlaif.reward.labeller import CriticLabeller
+
+    backend = CriticGPTBackend.from_run(reference, task="reach", max_new_tokens=12, batch_size=2)
+    assert backend.num_frames == 3 and backend.image_size == 32  # from the run's dataset
+    items = InstructionDataset(dataset, "test")
+    frames = torch.stack([items[i]["frames"] for i in range(3)])  # (3, 2, K, 3, 32, 32)
+    seg = lambda k: {"pixels": torch.cat([frames[:, k], frames[:, k]], 1)}  # 2K frames: subsampled back to K
+    pairs = TensorDict({"segment_0": seg(0), "segment_1": seg(1)}, batch_size=[3])
+    labeller = CriticLabeller(backend, cache=tmp_path / "labels.jsonl")
+    out = labeller(pairs.clone())
+    pref = out["preference"]
+    assert pref.shape == (3,) and all(p in (0.0, 0.5, 1.0) or p != p for p in pref.tolist())
+    assert out["abstained"].tolist() == [p != p for p in pref.tolist()]
+    assert all(isinstance(t, str) for t in out["critic_text"].tolist()) and "criticgpt" in out["critic"]
+    again = CriticLabeller(backend, cache=tmp_path / "labels.jsonl")(pairs.clone())
+    assert again["preference"].nan_to_num(7).tolist() == pref.nan_to_num(7).tolist()
+    with pytest.raises(FileNotFoundError, match="no critic.json"):
+        CriticGPTBackend.from_run(tmp_path)

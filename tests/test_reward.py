@@ -95,6 +95,53 @@ def test_members_differ_and_checkpoint_roundtrip(tmp_path):
         load_reward_model(tmp_path)
 
 
+@pytest.mark.parametrize("size,channels,ensemble", [(84, 16, 3), (64, 8, 2), (33, 8, 1)])
+def test_fused_inference_equals_the_members(size, channels, ensemble):
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=channels, hidden=16, ensemble_size=ensemble))
+    x = torch.randint(0, 256, (2, 3, 3, size, size), dtype=torch.uint8)
+    ref = model.members(x)
+    fast = model.fast_members(x)
+    assert fast.shape == ref.shape == (ensemble, 2, 3, 1) and not fast.requires_grad
+    assert torch.allclose(fast, ref, atol=1e-5, rtol=1e-5)
+    assert torch.allclose(model.predict(x), ref.mean(0), atol=1e-5, rtol=1e-5)
+    with torch.no_grad():  # forward without grad takes the fused path; with grad, the vmapped one
+        assert torch.allclose(model(TensorDict({"pixels": x}, [2, 3]))["reward"], ref.mean(0), atol=1e-5)
+    assert model(TensorDict({"pixels": x}, [2, 3]))["reward"].requires_grad
+    with pytest.raises(TypeError, match="uint8"):
+        model.predict(x.float())
+
+
+def test_fused_weights_follow_training_and_loading(tmp_path):
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=3))
+    x = torch.randint(0, 256, (4, 3, 32, 32), dtype=torch.uint8)
+    before = model.predict(x)
+    opt = torch.optim.Adam(model.trainable_parameters(), lr=0.05)
+    model.members(x).pow(2).sum().backward()
+    opt.step()
+    after = model.predict(x)  # the in-place update invalidates the cached fused weights
+    assert not torch.allclose(after, before) and torch.allclose(after, model.members(x).mean(0), atol=1e-5)
+    other = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=3))
+    other.predict(x)  # build its cache, then overwrite the weights
+    other.load_state_dict(model.state_dict())
+    assert torch.allclose(other.predict(x), after, atol=1e-6)
+    save_reward_model(tmp_path / "rm", model)  # the saved format has no fused weights in it
+    assert set(load_reward_model(tmp_path / "rm").state_dict()) == set(model.state_dict())
+    assert torch.allclose(load_reward_model(tmp_path / "rm").predict(x), after, atol=1e-6)
+
+
+def test_transform_uses_the_fast_path_and_matches_the_members():
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=3))
+    env = TransformedEnv(_env(), RewardModelTransform(model))
+    td = env.rollout(3)
+    assert torch.allclose(td["next", "reward"], model.members(td["next", "pixels"]).mean(0), atol=1e-5)
+    calls = []
+    model.predict = lambda px: calls.append(px.shape) or torch.zeros(px.shape[0], 1)
+    env.rollout(2)
+    assert calls and all(s[0] == 1 for s in calls)
+
+
 # ------------------------------------------------------------ transform contract
 def _env(size=32):
     return make_metaworld_env("reach", image_size=size, seed=0)

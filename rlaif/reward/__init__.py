@@ -2,16 +2,20 @@
 
 from rlaif.reward.labeller import CriticLabeller, Label, LabelCache, OracleBackend, RemoteBackend
 from rlaif.reward.liv import LIVEncoder, LIVReward, TextEncoder, train_liv
+from rlaif.reward.liv_official import LIVCLIP, LIVCLIPConfig, OfficialLIVReward, load_liv_official
 from rlaif.reward.loss import PreferenceLoss
 from rlaif.reward.model import RewardModel, RewardModelConfig, RewardNet, load_reward_model, save_reward_model
 from rlaif.reward.transform import RewardModelTransform
 
 __all__ = [
     "CriticLabeller",
+    "LIVCLIP",
+    "LIVCLIPConfig",
     "LIVEncoder",
     "LIVReward",
     "Label",
     "LabelCache",
+    "OfficialLIVReward",
     "OracleBackend",
     "PreferenceLoss",
     "RemoteBackend",
@@ -20,6 +24,7 @@ __all__ = [
     "RewardModelTransform",
     "RewardNet",
     "TextEncoder",
+    "load_liv_official",
     "load_reward_model",
     "save_reward_model",
     "train_liv",

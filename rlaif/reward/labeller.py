@@ -14,7 +14,7 @@ Backends share one interface, ``label(pairs, hashes, segment_keys, pixels_key) -
   in each segment), with B-Pref's simulated-teacher imperfections;
 * :class:`RemoteBackend` - an OpenAI-compatible multimodal chat endpoint
   (vLLM, SGLang, ...), frames sent as PNG images;
-* the CriticGPT backend comes with the critic stage (issue 4).
+* :class:`rlaif.critic.backend.CriticGPTBackend` - a fine-tuned CriticGPT, batched.
 
 Labels are cached in a JSON-lines file keyed by a SHA-256 of the pair's pixels
 and the backend's identity, so nothing is labelled twice and an interrupted

@@ -11,9 +11,10 @@ reward of a frame is ``S(phi(o), phi(goal))``, the goal being the text of the
 task (LIV's language goal) or goal frames (mean embedding of successful final
 frames).
 
-The official LIV weights (a CLIP ResNet-50) cannot be downloaded here, and
-loading them needs CLIP's architecture; that loader is not written yet. What
-runs on this CPU is a compact LIV: a small CNN image encoder and a hashed
+The official LIV weights (a CLIP ResNet-50) load with
+:func:`rlaif.reward.liv_official.load_liv_official` when a user has them; they
+cannot be downloaded here (the loader is tested on small checkpoints of the
+same layout). What runs on this CPU is a compact LIV: a small CNN image encoder and a hashed
 bag-of-words text encoder trained with LIV's objective on our own trajectory
 videos. Any result labelled "LIV" in this project comes from that compact
 model unless it says otherwise.
@@ -32,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-__all__ = ["LIVEncoder", "TextEncoder", "liv_loss", "train_liv", "LIVReward"]
+__all__ = ["LIVEncoder", "TextEncoder", "liv_loss", "train_liv", "LIVReward", "save_liv", "load_liv"]
 
 
 class LIVEncoder(nn.Module):
@@ -146,3 +147,40 @@ class LIVReward(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.rewards(tensordict.get(self.in_keys[0])).unsqueeze(-1))
         return tensordict
+
+
+def save_liv(path, reward: LIVReward, extra: dict | None = None):
+    """Write a :class:`LIVReward` (encoder + goal embedding) as ``liv.safetensors`` + ``liv.json`` in ``path``."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    linear = reward.encoder.net[-1]
+    meta = {"dim": linear.out_features, "channels": reward.encoder.net[0].out_channels,
+            "in_key": reward.in_keys[0], "out_key": reward.out_keys[0], **(extra or {})}
+    tmp = path / "liv.safetensors.tmp"
+    save_file({k: v.detach().contiguous() for k, v in reward.state_dict().items()}, str(tmp))
+    tmp.replace(path / "liv.safetensors")
+    (path / "liv.json").write_text(json.dumps(meta, indent=2))
+    return path
+
+
+def load_liv(path) -> LIVReward:
+    """Load a :class:`LIVReward` written by :func:`save_liv` (safetensors: no pickle)."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    meta_path, weights = path / "liv.json", path / "liv.safetensors"
+    if not meta_path.exists() or not weights.exists():
+        raise FileNotFoundError(f"{path} is not a LIV reward directory (needs liv.json and liv.safetensors)")
+    meta = json.loads(meta_path.read_text())
+    reward = LIVReward(LIVEncoder(meta["dim"], meta["channels"]), torch.zeros(meta["dim"]),
+                       in_key=meta["in_key"], out_key=meta["out_key"])
+    reward.load_state_dict(load_file(str(weights)))
+    return reward.eval()

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import EnsembleModule, TensorDictModule, TensorDictModuleBase
 from torch import nn
@@ -54,6 +55,11 @@ class RewardNet(nn.Module):
         return self.head(self.convs(x)).reshape(*lead, 1)
 
 
+# RewardNet's parameters, in layer order (the fused path relies on this layout).
+_FUSED_KEYS = [(part, idx, kind) for part, idx in (("convs", "0"), ("convs", "2"), ("convs", "4"), ("convs", "6"),
+                                                   ("head", "1"), ("head", "3")) for kind in ("weight", "bias")]
+
+
 class RewardModel(TensorDictModuleBase):
     """Ensemble reward model: reads ``pixels``, writes ``reward`` (the members' mean).
 
@@ -69,6 +75,16 @@ class RewardModel(TensorDictModuleBase):
     :meth:`members` returns every member's reward, ``[E, ..., 1]``, which the
     preference loss trains.
 
+    Inference (:meth:`predict`, :meth:`fast_members`, and ``forward`` when
+    gradients are off, as inside :class:`~rlaif.reward.RewardModelTransform`)
+    takes a fused path instead of the vmapped one: the members' weights are
+    stacked into one convolution per layer (the first shared across members,
+    the others grouped with ``groups=E``) and one batched matmul per head
+    layer, in channels-last layout, with the ``/255 - 0.5`` input scaling
+    folded into the first layer. The result equals :meth:`members` to float
+    tolerance; the fused weights are rebuilt whenever a parameter changes
+    (optimizer step, ``load_state_dict``), and nothing about them is saved.
+
     Examples:
         >>> model = RewardModel(RewardModelConfig(ensemble_size=3))
         >>> td = TensorDict({"pixels": torch.zeros(5, 3, 64, 64, dtype=torch.uint8)}, [5])
@@ -76,6 +92,8 @@ class RewardModel(TensorDictModuleBase):
         torch.Size([5, 1])
         >>> model.members(td["pixels"]).shape
         torch.Size([3, 5, 1])
+        >>> model.predict(td["pixels"]).shape  # no grad, fused members
+        torch.Size([5, 1])
     """
 
     def __init__(self, config: RewardModelConfig | None = None, *, in_key="pixels", out_key="reward") -> None:
@@ -88,6 +106,7 @@ class RewardModel(TensorDictModuleBase):
         # The template module's own parameters are unused by the ensemble's call: drop them from training.
         for p in net.parameters():
             p.requires_grad_(False)
+        self._fused: tuple | None = None  # (parameters, their versions, fused weights)
 
     def members(self, pixels: torch.Tensor) -> torch.Tensor:
         """Every member's reward for ``pixels`` ``[..., 3, H, W]``: ``[E, ..., 1]``."""
@@ -97,8 +116,61 @@ class RewardModel(TensorDictModuleBase):
         return out.reshape(out.shape[0], *lead, 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_key, self.members(tensordict.get(self.in_key)).mean(0))
+        pixels = tensordict.get(self.in_key)
+        reward = self.members(pixels).mean(0) if torch.is_grad_enabled() else self.predict(pixels)
+        tensordict.set(self.out_key, reward)
         return tensordict
+
+    # ------------------------------------------------------------------ inference
+    def _fused_weights(self) -> list[torch.Tensor]:
+        """The members' stacked weights laid out for one grouped pass; cached until a parameter changes."""
+        p = self.ensemble.params_td
+        # Checking the parameters' identities and in-place versions is cheap (a TensorDict lookup per leaf is not).
+        # The cache holds the parameters themselves, so an identity can't be reused by a replacement tensor.
+        params = tuple(p.parameters())
+        versions = tuple((t._version, t.data_ptr()) for t in params)  # data_ptr: `.to()` swaps `.data` in place
+        if (self._fused is not None and len(params) == len(_FUSED_KEYS) and self._fused[1] == versions
+                and all(a is b for a, b in zip(self._fused[0], params))):
+            return self._fused[2]
+        leaves = [p.get(("module",) + k) for k in _FUSED_KEYS]
+        with torch.no_grad():
+            w0, b0, w2, b2, w4, b4, w6, b6, h1w, h1b, h3w, h3b = (t.detach() for t in leaves)
+            e, c = w0.shape[:2]
+            cl = torch.channels_last
+            fused = [
+                # conv(x / 255 - 0.5) = conv'(x): w' = w / 255, b' = b - 0.5 * sum(w) (exact: no padding).
+                (w0 / 255.0).reshape(e * c, *w0.shape[2:]).contiguous(memory_format=cl),
+                (b0 - 0.5 * w0.sum((2, 3, 4))).reshape(e * c),
+                *(t for w, b in ((w2, b2), (w4, b4), (w6, b6))
+                  for t in (w.reshape(e * c, *w.shape[2:]).contiguous(memory_format=cl), b.reshape(e * c))),
+                h1w.transpose(1, 2).contiguous(), h1b.unsqueeze(1).contiguous(),  # (E, K, H), (E, 1, H)
+                h3w.transpose(1, 2).contiguous(), h3b.unsqueeze(1).contiguous(),  # (E, H, 1), (E, 1, 1)
+            ]
+        self._fused = (params, versions, fused)
+        return fused
+
+    @torch.no_grad()
+    def fast_members(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Like :meth:`members` (``[E, ..., 1]``) through the fused inference path, without gradients."""
+        if pixels.dtype != torch.uint8:
+            raise TypeError(f"RewardModel expects uint8 pixels, got {pixels.dtype}")
+        w0, b0, w2, b2, w4, b4, w6, b6, h1w, h1b, h3w, h3b = self._fused_weights()
+        e = h1w.shape[0]
+        lead = pixels.shape[:-3]
+        x = pixels.reshape(-1, *pixels.shape[-3:]).to(w0.dtype, memory_format=torch.channels_last)  # (N, 3, H, W)
+        n = x.shape[0]
+        x = F.conv2d(x, w0, b0, stride=2).relu_()  # (N, E*C, H', W'): every member reads the same frame
+        x = F.conv2d(x, w2, b2, stride=2, groups=e).relu_()
+        x = F.conv2d(x, w4, b4, stride=2, groups=e).relu_()
+        x = F.conv2d(x, w6, b6, stride=1, groups=e).relu_()
+        x = F.adaptive_avg_pool2d(x, 4).reshape(n, e, -1).transpose(0, 1)  # (E, N, C*16), RewardNet's flatten order
+        x = torch.baddbmm(h1b, x, h1w).relu_()  # (E, N, hidden)
+        out = torch.baddbmm(h3b, x, h3w).tanh_()  # (E, N, 1)
+        return out.reshape(e, *lead, 1)
+
+    def predict(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The ensemble's mean reward ``[..., 1]`` for uint8 ``pixels`` ``[..., 3, H, W]``, without gradients."""
+        return self.fast_members(pixels).mean(0)
 
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]

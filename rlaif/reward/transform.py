@@ -27,7 +27,10 @@ class RewardModelTransform(Transform):
 
     Args:
         reward_model: a TensorDict module that reads ``in_key`` and writes
-            ``out_key`` (e.g. :class:`~rlaif.reward.RewardModel`).
+            ``out_key`` (e.g. :class:`~rlaif.reward.RewardModel`). If it also
+            has a ``predict(pixels)`` method (frames ``[N, 3, H, W]`` ->
+            rewards ``[N, 1]``), as :class:`~rlaif.reward.RewardModel` does,
+            that is called instead, sparing a TensorDict per step.
         in_key: the frame key. Defaults to ``"pixels"``.
         out_key: the reward key written. Defaults to ``"reward"``.
 
@@ -57,7 +60,11 @@ class RewardModelTransform(Transform):
     @torch.no_grad()
     def _reward(self, pixels: torch.Tensor) -> torch.Tensor:
         flat = pixels.reshape(-1, *pixels.shape[-3:])
-        out = self.reward_model(TensorDict({self._model_in: flat}, batch_size=[flat.shape[0]])).get(self._model_out)
+        predict = getattr(self.reward_model, "predict", None)
+        if callable(predict):  # the tensor fast path: no TensorDict built per step
+            out = predict(flat)
+        else:
+            out = self.reward_model(TensorDict({self._model_in: flat}, batch_size=[flat.shape[0]])).get(self._model_out)
         return out.reshape(*pixels.shape[:-3], 1).to(torch.float32)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
