@@ -241,8 +241,11 @@ class CriticGPT(nn.Module):
     # -------------------------------------------------------- inference
     @torch.no_grad()
     def generate(self, prompts: Sequence[str], *, frames: torch.Tensor | None = None,
-                 features: torch.Tensor | None = None, max_new_tokens: int = 160) -> list[str]:
-        """Greedy replies for a batch (left-padded, KV-cached, through transformers' ``generate``)."""
+                 features: torch.Tensor | None = None, max_new_tokens: int = 160, **generate_kwargs) -> list[str]:
+        """Greedy replies for a batch (left-padded, KV-cached, through transformers' ``generate``).
+
+        ``generate_kwargs`` go to ``generate`` (e.g. ``min_new_tokens`` for benchmarks).
+        """
         if features is None:
             if frames is None:
                 raise ValueError("give frames or features")
@@ -258,7 +261,8 @@ class CriticGPT(nn.Module):
         try:
             out = self.lm.generate(inputs_embeds=embeds, attention_mask=mask,
                                    max_new_tokens=max_new_tokens, do_sample=False,
-                                   pad_token_id=self.tokenizer.pad_token_id, eos_token_id=self.tokenizer.eos_token_id)
+                                   pad_token_id=self.tokenizer.pad_token_id, eos_token_id=self.tokenizer.eos_token_id,
+                                   **generate_kwargs)
         finally:
             self.train(was_training)
         return self.tokenizer.batch_decode(out, skip_special_tokens=True)
