@@ -37,9 +37,10 @@ from tqdm.auto import tqdm
 
 from recipes._config import cfg, config_to_dict
 from rlaif.critic import (
-    CompactConfig, CompactVisionEncoder, build_compact_lm, pretrain_lm, pretrain_vision, save_compact_backbone,
-    train_tokenizer, vision_targets,
+    CompactConfig, CompactVisionEncoder, CriticGPT, VideoProjector, build_compact_lm, mlp2x_gelu, pretrain_lm,
+    pretrain_vision, save_compact_backbone, train_tokenizer, vision_targets,
 )
+from rlaif.critic.compact import pretrain_multimodal
 from rlaif.critic.checkpoint import CriticSpec, atomic_dir, build_critic, load_trainable, save_trainable
 from rlaif.critic.compact import lm_pretraining_text
 from rlaif.critic.data import encode_split, epoch_batches, split_text, take
@@ -69,10 +70,13 @@ class FinetuneConfig:
     lora_alpha: float = cfg(32.0, "LoRA alpha (LLaVA-1.5 LoRA: 256)")
     lora_dropout: float = cfg(0.05, "LoRA dropout")
     tokens_per_frame: int = cfg(4, "pooled visual tokens per frame (a square)")
+    standardize_features: bool = cfg(True, "centre/scale the vision features by the training split's statistics "
+                                           "(saved with the projector; turn off for LLaVA's pretrained projector)")
     save_every: int = cfg(10, "optimizer steps between resume states")
     # compact backbone pretraining
     vision_steps: int = cfg(800, "compact: vision-encoder pretraining steps")
-    lm_steps: int = cfg(400, "compact: LM pretraining steps")
+    lm_steps: int = cfg(400, "compact: LM pretraining steps (text of the training split)")
+    mm_steps: int = cfg(500, "compact: stage-1 steps, LM + projector on single-trajectory video captions")
     vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
     lm_dim: int = cfg(128, "compact: LM width")
     lm_layers: int = cfg(4, "compact: LM layers")
@@ -130,14 +134,27 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     encoder = CompactVisionEncoder(channels=config.vision_channels, dim=config.vision_dim)
     vision_losses = pretrain_vision(encoder, frames, targets, steps=config.vision_steps, seed=config.seed,
                                     progress=config.progress)
-    summary = {"lm_loss_first": lm_losses[0], "lm_loss_last": sum(lm_losses[-50:]) / len(lm_losses[-50:]),
-               "vision_loss_first": vision_losses[0],
-               "vision_loss_last": sum(vision_losses[-50:]) / len(vision_losses[-50:]),
+    # Stage 1 (LLaVA's pretraining analogue): LM + projector learn to read video tokens on captions.
+    projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
+                               tokens_per_frame=config.tokens_per_frame,
+                               init_std=float(lm.get_input_embeddings().weight.detach().std()))
+    stage1 = CriticGPT(encoder, projector, lm, tokenizer, lora=None)
+    features = encode_split(stage1, train, progress=config.progress)
+    projector.set_feature_stats(features)
+    mm = pretrain_multimodal(stage1, features, train.entries, steps=config.mm_steps, seed=config.seed,
+                             progress=config.progress)
+    tail = lambda xs: sum(xs[-50:]) / len(xs[-50:])  # noqa: E731
+    summary = {"lm_loss_first": lm_losses[0], "lm_loss_last": tail(lm_losses),
+               "vision_loss_first": vision_losses[0], "vision_loss_last": tail(vision_losses),
+               "caption_loss_first": mm["losses"][0] if mm["losses"] else None,
+               "caption_loss_last": tail(mm["losses"]) if mm["losses"] else None,
+               "caption_check_loss_own_video": mm["check_loss_own_video"],
+               "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
                "vision_frames": int(len(frames)), "vision_episodes": len(episode_ids), "lm_texts": len(texts),
                "vocab": len(tokenizer), "sizes": sizes.__dict__}
 
     def write(tmp: Path) -> None:
-        save_compact_backbone(tmp, encoder, lm, tokenizer)
+        save_compact_backbone(tmp, encoder, lm, tokenizer, projector=projector)
         (tmp / "backbone.json").write_text(json.dumps(summary, indent=2))
 
     atomic_dir(path, write)
@@ -199,6 +216,8 @@ def run(config: FinetuneConfig) -> dict:
         print(f"critic {critic.name}: {critic.parameter_report()}", file=sys.stderr)
 
     features = encode_split(critic, train, progress=config.progress and rank == 0)
+    if config.standardize_features:
+        critic.projector.set_feature_stats(features)
     prompts, answers = split_text(train)
     steps_per_epoch = len(train) // config.batch_size
     if steps_per_epoch == 0:

@@ -199,3 +199,32 @@ def test_compact_backbone_save_load_gives_the_same_model(tokenizer, tmp_path):
         load_compact_critic(path)
     with pytest.raises(ValueError, match="uint8"):
         a.encode_frames(frames.float())
+
+
+def test_projector_single_trajectory_and_feature_stats_are_saved(tokenizer, tmp_path):
+    from rlaif.critic import VideoProjector, mlp2x_gelu
+
+    torch.manual_seed(0)
+    proj = VideoProjector(mlp2x_gelu(6, 8), 8, tokens_per_frame=1, max_frames=4)
+    feats = torch.randn(3, 2, 4, 1, 6) * 5 + 2
+    assert proj(feats).shape == (3, 2 * (1 + 4), 8) and proj(feats[:, :1]).shape == (3, 1 + 4, 8)
+    proj.set_feature_stats(feats)
+    z = (feats - proj.feature_mean) / proj.feature_std
+    assert torch.allclose(z.reshape(-1, 6).mean(0), torch.zeros(6), atol=1e-5)
+    fresh = VideoProjector(mlp2x_gelu(6, 8), 8, tokens_per_frame=1, max_frames=4)
+    fresh.load_state_dict(proj.state_dict())  # (C,) statistics load into the scalar defaults
+    assert torch.equal(fresh(feats), proj(feats))
+    with pytest.raises(ValueError, match="1 or 2 trajectories"):
+        proj(torch.randn(1, 3, 4, 1, 6))
+
+
+def test_caption_examples_describe_one_trajectory_each():
+    from rlaif.critic.compact import caption_examples
+
+    outcome = {"length": 250, "success": True, "first_success": 40, "progress": 1.0, "improvement": 0.5,
+               "final_distance": 0.0, "grasp_fraction": 0.0, "near_fraction": 1.0, "mean_reward": 8.0}
+    fail = {**outcome, "success": False, "first_success": -1, "progress": 0.3}
+    entries = [{"task": "reach", "outcomes": [outcome, fail]}]
+    ex = caption_examples(entries)
+    assert [(i, k) for i, k, _, _ in ex] == [(0, 0), (0, 1)]
+    assert "<video>" in ex[0][2] and "40 of 250" in ex[0][3] and "30%" in ex[1][3]

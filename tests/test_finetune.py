@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
 from rlaif.data import DatasetConfig, build_dataset
 
-TINY = ["--vision-steps", "3", "--lm-steps", "3", "--vocab-size", "300", "--lm-dim", "32", "--lm-layers", "1",
+TINY = ["--vision-steps", "3", "--lm-steps", "3", "--mm-steps", "3", "--vocab-size", "300", "--lm-dim", "32", "--lm-layers", "1",
         "--lm-heads", "2", "--lm-ffn", "64", "--vision-dim", "16", "--vision-channels", "8", "--batch-size", "4",
         "--micro-batch", "2", "--lora-rank", "2", "--tokens-per-frame", "1", "--lora-dropout", "0", "--no-progress",
         "--threads", "1"]
@@ -71,7 +71,9 @@ def test_finetune_writes_fraction_checkpoints(reference):
     early = load_file(str(reference / "checkpoints" / "frac_0.125" / "trainable.safetensors"))
     final = load_file(str(reference / "checkpoints" / "frac_1" / "trainable.safetensors"))
     assert any(not torch.equal(early[k], final[k]) for k in final)
-    assert (reference / "backbone" / "backbone.json").exists()
+    backbone = json.loads((reference / "backbone" / "backbone.json").read_text())
+    assert backbone["captions"] > 0 and backbone["caption_check_loss_own_video"] > 0
+    assert (reference / "backbone" / "projector.safetensors").exists()  # stage-1 projector starts fine-tuning
     assert len(_losses(reference)) == 8
 
 

@@ -51,6 +51,8 @@ __all__ = [
     "pretrain_vision",
     "pretrain_lm",
     "lm_pretraining_text",
+    "caption_examples",
+    "pretrain_multimodal",
     "save_compact_backbone",
     "load_compact_critic",
 ]
@@ -241,12 +243,99 @@ def pretrain_lm(lm, tokenizer, texts: Sequence[str], *, steps: int = 1500, batch
     return losses
 
 
+# ------------------------------------------------- multimodal pretraining
+CAPTION_PROMPT = ("{video}\nThis video shows one robot trajectory. Describe how well the robot performs. "
+                  "Its goal is to {goal}.")
+
+
+def caption_examples(entries: Sequence[dict], seed: int = 0) -> list[tuple[int, int, str, str]]:
+    """Single-trajectory captions of dataset entries: ``(entry index, trajectory 0/1, prompt, caption)``.
+
+    The caption is the dataset's own description of that trajectory (the
+    sentence of its analysis, rendered from its god's-eye outcome), so stage 1
+    teaches the LM to read video tokens on a *different* task than the critic's
+    pairwise judgement, as LLaVA's captioning stage precedes its instruction tuning.
+    """
+    import random
+
+    from rlaif.data.outcome import SegmentOutcome
+    from rlaif.data.templates import _describe
+    from rlaif.envs.tasks import get_task
+
+    rng = random.Random(seed)
+    out = []
+    for i, e in enumerate(entries):
+        task = get_task(e["task"])
+        for k in (0, 1):
+            caption = _describe(1, SegmentOutcome(**e["outcomes"][k]), task, rng, {})
+            out.append((i, k, CAPTION_PROMPT.format(video=VIDEO_TOKEN, goal=task.goal), caption))
+    return out
+
+
+def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequence[dict], *, steps: int = 400,
+                        batch_size: int = 32, lr: float = 1e-3, seed: int = 0, progress: bool = True) -> dict:
+    """Stage 1, the compact analogue of LLaVA-1.5's pretraining: LM + projector trained on video captions.
+
+    ``critic`` has no adapters; its LM is unfrozen here and frozen again at the
+    end. ``features``: the frozen tower's pooled features of ``entries``
+    ``(N, 2, K, P, C)``. Returns the loss curve and the held-back check of
+    whether the LM reads the video: caption loss with each caption's own video
+    vs. another sample's video (a gap > 0 means the video is used).
+    """
+    examples = caption_examples(entries, seed)
+    g = torch.Generator().manual_seed(seed)
+    perm = torch.randperm(len(examples), generator=g).tolist()
+    n_check = min(64, len(examples) // 10)
+    check, train = [examples[i] for i in perm[:n_check]], [examples[i] for i in perm[n_check:]]
+    for p in critic.lm.parameters():
+        p.requires_grad_(True)
+    params = [p for p in critic.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
+    warmup = max(1, steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / steps))))
+
+    def batch_loss(items, shuffle_video: bool = False) -> torch.Tensor:
+        enc = critic.tokenize([x[2] for x in items], [x[3] for x in items])
+        idx = torch.tensor([x[0] for x in items])
+        traj = torch.tensor([x[1] for x in items])
+        if shuffle_video:
+            idx, traj = idx.roll(1), traj.roll(1)
+        feats = features[idx, traj].unsqueeze(1)  # (B, 1, K, P, C)
+        total, count = critic(enc["input_ids"], enc["attention_mask"], enc["labels"], feats)
+        return total / count
+
+    losses = []
+    critic.train()
+    for _ in tqdm(range(steps), desc="pretrain video-LM", disable=not progress):
+        items = [train[i] for i in torch.randint(len(train), (batch_size,), generator=g).tolist()]
+        loss = batch_loss(items)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    critic.eval()
+    with torch.no_grad():
+        own = float(batch_loss(check))
+        other = float(batch_loss(check, shuffle_video=True))
+    for p in critic.lm.parameters():
+        p.requires_grad_(False)
+    return {"losses": losses, "check_loss_own_video": own, "check_loss_other_video": other,
+            "video_gap": other - own, "captions": len(train)}
+
+
 # ---------------------------------------------------------------- save / load
 def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder, lm, tokenizer,
-                          extra: dict | None = None) -> Path:
-    """``path/vision.safetensors`` + ``vision.json``, ``path/lm/`` and ``path/tokenizer/`` (save_pretrained)."""
+                          extra: dict | None = None, projector: VideoProjector | None = None) -> Path:
+    """``path/vision.safetensors`` + ``vision.json``, ``path/lm/`` and ``path/tokenizer/`` (save_pretrained),
+    and the stage-1 projector ``path/projector.safetensors`` when given."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
+    if projector is not None:
+        save_file({k: v.detach().contiguous() for k, v in projector.state_dict().items()},
+                  str(path / "projector.safetensors"))
     save_file({k: v.contiguous() for k, v in encoder.state_dict().items()}, str(path / "vision.safetensors"))
     (path / "vision.json").write_text(json.dumps({**encoder.config, **(extra or {})}, indent=2))
     lm.save_pretrained(path / "lm")
@@ -256,7 +345,11 @@ def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder, lm, t
 
 def load_compact_critic(path: str | Path, *, tokens_per_frame: int = 4, max_frames: int = 16,
                         lora: LoRAConfig | None = LoRAConfig(), seed: int = 0) -> CriticGPT:
-    """A :class:`CriticGPT` on the compact backbones saved in ``path`` (projector and adapters fresh)."""
+    """A :class:`CriticGPT` on the compact backbones saved in ``path``.
+
+    The projector starts from the backbone's stage-1 projector when there is
+    one (as CriticGPT starts from LLaVA-1.5's), else fresh; adapters are fresh.
+    """
     from transformers import LlamaForCausalLM, PreTrainedTokenizerFast
 
     path = Path(path)
@@ -274,4 +367,6 @@ def load_compact_critic(path: str | Path, *, tokens_per_frame: int = 4, max_fram
         projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
                                    tokens_per_frame=tokens_per_frame, max_frames=max_frames,
                                    init_std=float(lm.get_input_embeddings().weight.detach().std()))
+        if (path / "projector.safetensors").exists():
+            projector.load_state_dict(load_file(str(path / "projector.safetensors")))
         return CriticGPT(encoder, projector, lm, tokenizer, lora=lora, name=f"criticgpt-compact:{path.name}")

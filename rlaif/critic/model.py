@@ -100,6 +100,28 @@ class VideoProjector(nn.Module):
         self.max_frames = max_frames
         self.frame_pos = nn.Parameter(torch.randn(max_frames, lm_dim) * init_std)
         self.markers = nn.Parameter(torch.randn(2, lm_dim) * init_std)
+        # Feature standardisation (identity unless set): saved with the projector.
+        self.register_buffer("feature_mean", torch.zeros(()))
+        self.register_buffer("feature_std", torch.ones(()))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("feature_mean", "feature_std"):  # their shape (C,) is known only once set
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name], device=self.frame_pos.device))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    @torch.no_grad()
+    def set_feature_stats(self, features: torch.Tensor) -> None:
+        """Standardise pooled features ``(..., C)`` per channel with these statistics before projecting.
+
+        Frames of one scene differ little (the arm and objects are a small part
+        of the image), so raw features are nearly constant across samples and
+        the LM's RMSNorm washes the difference out; centring on the training
+        set's mean and scaling by its spread makes what varies dominate.
+        """
+        flat = features.reshape(-1, features.shape[-1]).float()
+        self.feature_mean = flat.mean(0).to(self.frame_pos.device)
+        self.feature_std = flat.std(0).clamp(min=1e-4).to(self.frame_pos.device)
 
     def num_tokens(self, frames_per_trajectory: int) -> int:
         return 2 * (1 + frames_per_trajectory * self.tokens_per_frame)
@@ -111,18 +133,19 @@ class VideoProjector(nn.Module):
         return x.reshape(*lead, self.tokens_per_frame, c)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """``features`` pooled ``(B, 2, K, P, C)`` -> ``(B, 2 * (1 + K * P), D)``."""
-        b, two, k, p, _ = features.shape
-        if two != 2:
-            raise ValueError(f"expected 2 trajectories per sample, got {two}")
+        """``features`` pooled ``(B, n, K, P, C)``, n = 2 (a pair) or 1 (one trajectory) -> ``(B, n * (1 + K * P), D)``."""
+        b, n, k, p, _ = features.shape
+        if not 1 <= n <= self.markers.shape[0]:
+            raise ValueError(f"expected 1 or 2 trajectories per sample, got {n}")
         if k > self.max_frames:
             raise ValueError(f"{k} frames per trajectory but the projector covers max_frames={self.max_frames}")
         w = next(self.projector.parameters())
-        tokens = self.projector(features.to(w.dtype))  # (B, 2, K, P, D)
+        features = (features.float() - self.feature_mean) / self.feature_std
+        tokens = self.projector(features.to(w.dtype))  # (B, n, K, P, D)
         tokens = tokens + self.frame_pos[:k].to(tokens.dtype)[None, None, :, None, :]
-        tokens = tokens.reshape(b, 2, k * p, -1)
-        markers = self.markers.to(tokens.dtype)[None, :, None, :].expand(b, -1, -1, -1)  # (B, 2, 1, D)
-        return torch.cat([markers, tokens], 2).reshape(b, 2 * (1 + k * p), -1)
+        tokens = tokens.reshape(b, n, k * p, -1)
+        markers = self.markers[:n].to(tokens.dtype)[None, :, None, :].expand(b, -1, -1, -1)  # (B, n, 1, D)
+        return torch.cat([markers, tokens], 2).reshape(b, n * (1 + k * p), -1)
 
 
 class CriticGPT(nn.Module):
@@ -194,7 +217,7 @@ class CriticGPT(nn.Module):
     @torch.no_grad()
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """``(B, 2, K, 3, H, W)`` uint8 -> pooled frozen features ``(B, 2, K, P, C)`` (cacheable: no grad)."""
-        if frames.dtype != torch.uint8 or frames.dim() != 6 or frames.shape[1] != 2 or frames.shape[3] != 3:
+        if frames.dtype != torch.uint8 or frames.dim() != 6 or frames.shape[3] != 3:
             raise ValueError(f"frames must be uint8 (B, 2, K, 3, H, W), got {frames.dtype} {tuple(frames.shape)}")
         b, two, k = frames.shape[:3]
         device = next(self.projector.parameters()).device
