@@ -18,6 +18,8 @@ COMMANDS = {
     "finetune": ("recipes.finetune", "fine-tune the CriticGPT video critic (LoRA + projector; torchrun for DDP)"),
     "evaluate-critic": ("recipes.evaluate_critic", "Table 1: judgement accuracy of critic checkpoints per split"),
     "train-reward": ("recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
+    "train-policy": ("recipes.train_policy", "train DrQ-v2 (pixels) or SAC (state) with the env, sparse, reward-model or LIV reward"),
+    "compare-rewards": ("recipes.compare_rewards", "tasks x seeds x rewards with the CPU SAC variant: success table and plots"),
 }
 
 

@@ -1,0 +1,205 @@
+"""``rlaif compare-rewards``: tasks x seeds x reward types with the CPU policy variant (seed Figures 3-4).
+
+For each task: a reward model per ``--reward-models name=DIR`` entry (``DIR``
+may contain ``{task}``); with none given, an oracle-labelled one is trained
+here by ``recipes.train_reward.run`` (``OUT/reward/TASK_oracle``). The LIV
+row uses a compact LIV trained on the same task's episodes (``OUT/liv/TASK``)
+unless ``--liv DIR`` is given. Then ``rlaif train-policy`` runs for every
+(task, reward, seed) into ``OUT/runs/TASK/REWARD/seedS``; a run with a
+``metrics.json`` is skipped, a killed one resumes from its checkpoint, so
+rerunning the same command finishes the comparison.
+
+Writes ``OUT/results.{md,json,csv}`` (final success rate mean ± s.e. over
+seeds, and final dense env return), ``OUT/success_curves.png`` (Figure 3)
+and ``OUT/frames_strip_TASK.png`` (Figure 4: initial / intermediate / final
+frame of seed 0's last evaluation episode per reward).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
+import numpy as np
+
+from recipes._config import cfg, start_run
+from recipes.train_policy import REWARDS, TrainPolicyConfig
+from rlaif.envs import get_task
+
+
+@dataclass
+class CompareRewardsConfig:
+    """Compare sparse, env, reward-model and LIV rewards for policy learning on a CPU."""
+
+    out: str = cfg("runs/compare", "output directory")
+    tasks: tuple[str, ...] = cfg(("reach",), "Meta-World tasks")
+    seeds: tuple[int, ...] = cfg((0, 1, 2), "policy seeds")
+    rewards: tuple[str, ...] = cfg(("sparse", "env", "reward_model", "liv"), "reward types (reward_model: one row per --reward-models entry)")
+    reward_models: tuple[str, ...] = cfg((), "name=DIR reward-model directories ({task} is replaced); empty: train an oracle one")
+    liv: Optional[str] = cfg(None, "LIV reward directory ({task} replaced); default: train a compact LIV per task")
+    agent: str = cfg("sac", "sac (state, the CPU variant) | drqv2")
+    frames: int = cfg(10_000, "frames per policy run")
+    seed_frames: int = cfg(1000, "uniform-action frames per run")
+    eval_every: int = cfg(5000, "frames between evaluations")
+    eval_episodes: int = cfg(10, "episodes per evaluation")
+    image_size: int = cfg(64, "frame side of the reward models (and of drqv2's pixels)")
+    hidden_dim: int = cfg(256, "policy MLP width")
+    batch_size: int = cfg(128, "replay batch")
+    action_repeat: int = cfg(2, "Meta-World steps per env step")
+    reward_episodes: int = cfg(24, "episodes collected to train the oracle reward model / LIV")
+    reward_epochs: int = cfg(6, "epochs of the oracle reward model")
+    liv_steps: int = cfg(300, "training steps of the compact LIV")
+    threads: int = cfg(1, "torch CPU threads")
+    progress: bool = cfg(True, "progress bars")
+
+    def __post_init__(self) -> None:
+        for t in self.tasks:
+            get_task(t)
+        bad = [r for r in self.rewards if r not in REWARDS]
+        if bad:
+            raise ValueError(f"unknown rewards {bad}; valid: {', '.join(REWARDS)}")
+        for entry in self.reward_models:
+            if "=" not in entry:
+                raise ValueError(f"--reward-models entries are name=DIR, got {entry!r}")
+        if not self.seeds:
+            raise ValueError("--seeds must name at least one seed")
+
+
+def _reward_models(config: CompareRewardsConfig, out: Path, task: str) -> dict[str, str]:
+    if config.reward_models:
+        models = {}
+        for entry in config.reward_models:
+            name, path = entry.split("=", 1)
+            path = path.format(task=task)
+            if not (Path(path) / "model.json").exists():
+                raise SystemExit(f"--reward-models {name}={path}: no reward model there (model.json missing)")
+            models[name] = path
+        return models
+    from recipes.train_reward import TrainRewardConfig, run as train_reward
+
+    root = out / "reward" / f"{task}_oracle"
+    if not (root / "reward_model" / "model.json").exists() or not (root / "metrics.json").exists():
+        train_reward(TrainRewardConfig(out=str(root), task=task, image_size=config.image_size,
+                                       episodes=config.reward_episodes, epochs=config.reward_epochs,
+                                       workers=1, progress=config.progress))
+    return {"oracle": str(root / "reward_model")}
+
+
+def _liv(config: CompareRewardsConfig, out: Path, task: str) -> str:
+    if config.liv:
+        path = config.liv.format(task=task)
+        if not (Path(path) / "liv.json").exists():
+            raise SystemExit(f"--liv {path}: no LIV reward there (liv.json missing)")
+        return path
+    import random
+
+    from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
+    from rlaif.reward.liv import LIVReward, save_liv, train_liv
+    from rlaif.reward.pairs import frames_with_info
+
+    target = out / "liv" / task
+    if (target / "liv.json").exists():
+        return str(target)
+    store_root = out / "reward" / f"{task}_oracle" / "trajectories"  # the oracle reward model's episodes
+    if not store_root.exists():
+        store_root = out / "liv" / f"{task}_trajectories"
+        specs = plan_episodes([task], config.reward_episodes, (0.0, 0.25, 0.5, 0.75, 1.0), 0)
+        collect_episodes(str(store_root), specs, settings=RecordingSettings("corner2", config.image_size, 5, 1),
+                         workers=1, progress=config.progress)
+    store = TrajectoryStore(store_root)
+    ids = sorted(m.episode_id for m in store.metas() if m.task == get_task(task).name)
+    random.Random(0).shuffle(ids)
+    episodes = [frames_with_info(store.load(i)) for i in ids]
+    goal = get_task(task).goal
+    encoder, text = train_liv(episodes, [goal] * len(episodes), steps=config.liv_steps, seed=0)
+    save_liv(target, LIVReward.from_text(encoder, text, goal), extra={"task": task, "goal_text": goal,
+                                                                     "episodes": len(episodes)})
+    return str(target)
+
+
+def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str, dict]]:
+    """(label, train-policy overrides) of every reward row of a task."""
+    rows = []
+    for r in config.rewards:
+        if r == "reward_model":
+            for name, path in _reward_models(config, out, task).items():
+                rows.append((f"reward_model ({name})", {"reward": r, "reward_model": path}))
+        elif r == "liv":
+            rows.append(("liv (compact)", {"reward": r, "liv": _liv(config, out, task)}))
+        else:
+            rows.append((r, {"reward": r}))
+    return rows
+
+
+def _slug(label: str) -> str:
+    return label.replace(" ", "_").replace("(", "").replace(")", "")
+
+
+def run(config: CompareRewardsConfig) -> dict:
+    from recipes.train_policy import run as train_policy
+    from rlaif.eval import mean_and_stderr, plot_frames_strip, plot_success_curves
+
+    out = start_run(config)
+    curves: dict[str, dict[str, list]] = {}
+    table: list[dict] = []
+    for task in config.tasks:
+        curves[task] = {}
+        strips = {}
+        for label, overrides in _rows(config, out, task):
+            finals, returns, seed_curves = [], [], []
+            for seed in config.seeds:
+                run_dir = out / "runs" / task / _slug(label) / f"seed{seed}"
+                metrics_path = run_dir / "metrics.json"
+                if not metrics_path.exists():
+                    policy_config = TrainPolicyConfig(
+                        out=str(run_dir), task=task, agent=config.agent, preset="cpu", seed=seed,
+                        frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
+                        eval_episodes=config.eval_episodes, image_size=config.image_size,
+                        hidden_dim=config.hidden_dim, batch_size=config.batch_size,
+                        action_repeat=config.action_repeat, threads=config.threads, progress=config.progress,
+                        **overrides)
+                    train_policy(policy_config)
+                metrics = json.loads(metrics_path.read_text())
+                finals.append(metrics["final_success_rate"])
+                returns.append(metrics["evals"][-1]["env_return"])
+                seed_curves.append([(e["frame"], e["success_rate"]) for e in metrics["evals"]])
+                frames_file = run_dir / "final_frames.npz"
+                if label not in strips and frames_file.exists():
+                    strips[label] = np.load(frames_file)["frames"]
+            curves[task][label] = seed_curves
+            m, se = mean_and_stderr(finals)
+            rm, rse = mean_and_stderr(returns)
+            table.append({"task": task, "reward": label, "seeds": len(finals), "final_success_mean": m,
+                          "final_success_stderr": se, "final_env_return_mean": rm, "final_env_return_stderr": rse,
+                          "final_success_per_seed": finals})
+        if strips:
+            plot_frames_strip(strips, out / f"frames_strip_{task}.png",
+                              title=f"{task}: last evaluation episode (seed {config.seeds[0]})")
+    plot_success_curves(curves, out / "success_curves.png",
+                        title=f"{config.agent}, {config.frames} frames, mean ± s.e. over {len(config.seeds)} seeds")
+    payload = {"config": dataclasses.asdict(config), "results": table, "curves": curves}
+    (out / "results.json").write_text(json.dumps(payload, indent=2))
+    with open(out / "results.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[k for k in table[0] if k != "final_success_per_seed"])
+        writer.writeheader()
+        for row in table:
+            writer.writerow({k: v for k, v in row.items() if k != "final_success_per_seed"})
+    lines = [f"Final success rate (mean ± s.e. over {len(config.seeds)} seeds; {config.eval_episodes} deterministic "
+             f"episodes each) after {config.frames} frames, agent {config.agent}.", "",
+             "| task | reward | final success | final env return |", "|---|---|---|---|"]
+    for row in table:
+        lines.append(f"| {row['task']} | {row['reward']} | {row['final_success_mean']:.2f} ± "
+                     f"{row['final_success_stderr']:.2f} | {row['final_env_return_mean']:.1f} ± "
+                     f"{row['final_env_return_stderr']:.1f} |")
+    (out / "results.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return payload
+
+
+CONFIG = CompareRewardsConfig
+"""What ``rlaif`` parses the command line into before calling :func:`run` (see ``recipes/cli.py``)."""

@@ -1,0 +1,496 @@
+"""``rlaif train-policy``: DrQ-v2 on pixels (or SAC on state) with any reward (seed §3.4, Figures 3-4).
+
+Steps: build the env (``make_metaworld_env`` + ``StepCounter`` + the reward:
+``env`` dense, ``sparse`` success (TorchRL ``SuccessReward``),
+``reward_model`` (a ``rlaif train-reward`` model through
+``RewardModelTransform``) or ``liv`` (a compact LIV reward saved by
+``save_liv``); for DrQ-v2 also ``CatFrames`` for the policy's frame stack) ->
+collect with TorchRL's ``Collector`` (``MultiSyncCollector`` for several
+workers; the first ``seed_frames`` with uniform actions) -> store each frame
+once in :class:`~rlaif.agents.FrameReplay` -> update every ``update_every``
+steps -> evaluate every ``eval_every`` frames (``eval_episodes`` episodes with
+the deterministic policy: success rate, returns, a video) -> checkpoint.
+
+``--agent drqv2`` is the paper's agent; ``--agent sac`` is the CPU variant
+(RL-VLM-F's protocol): SAC on the 39-dim state, the reward still computed on
+rendered frames. ``--preset paper`` is DrQ-v2's Meta-World setting (300K
+frames, 84x84, frame stack 3, action repeat 2, batch 256, n-step 3, lr 1e-4,
+4000 seed frames): per run 150K env steps rendered at 84x84 and 73K updates
+at batch 256. On this project's 2-core CPU one such update takes ~3-7 s
+(``benchmarks/bench_drqv2.py``), i.e. days per run: a GPU job (CUDA, EGL
+rendering; its cost was not measured in this session, no GPU was lent).
+``--preset cpu`` shrinks everything to fit this machine. Flags override the
+preset. The paper preset's replay holds the whole run (160K frames, ~3.4 GB
+of memmap at 84x84) and each checkpoint copies it.
+
+"Frames" count env frames as DrQ-v2 does: env steps x ``action_repeat``.
+
+Writes ``OUT/logs`` (TorchRL CSV; TensorBoard / W&B with ``--logger``),
+``OUT/videos/eval_XXXXXXX.mp4``, ``OUT/metrics.json`` (eval history, final
+success), ``OUT/final_frames.npz`` (initial / middle / final frame of the last
+evaluation episode) and ``OUT/checkpoint/`` (networks, optimizers, schedule
+step, replay buffer, counters; a SIGKILLed run resumes from it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from recipes._config import cfg, start_run
+from rlaif.envs import get_task
+
+PRESETS: dict[str, dict] = {
+    # DrQ-v2's Meta-World configuration (facebookresearch/drqv2 cfgs, the seed paper's 300K).
+    "paper": dict(frames=300_000, image_size=84, frame_stack=3, action_repeat=2, batch_size=256, seed_frames=4000,
+                  update_every=2, n_step=3, lr=1e-4, feature_dim=50, hidden_dim=1024, std_steps=100_000,
+                  eval_every=10_000, eval_episodes=10, replay_capacity=160_000, frames_per_batch=2),
+    # Small enough for 2 CPU cores: a few thousand frames at 64x64.
+    "cpu": dict(frames=20_000, image_size=64, frame_stack=3, action_repeat=2, batch_size=128, seed_frames=2000,
+                update_every=2, n_step=3, lr=3e-4, feature_dim=50, hidden_dim=256, std_steps=10_000,
+                eval_every=5_000, eval_episodes=10, replay_capacity=200_000, frames_per_batch=50),
+}
+REWARDS = ("env", "sparse", "reward_model", "liv")
+AGENTS = ("drqv2", "sac")
+
+
+@dataclass
+class TrainPolicyConfig:
+    """Train a policy on one Meta-World task with the env, sparse, reward-model or LIV reward."""
+
+    out: str = cfg("runs/policy", "output directory")
+    task: str = cfg("reach", "Meta-World task")
+    reward: str = cfg("reward_model", "reward the learner gets: env | sparse | reward_model | liv")
+    reward_model: Optional[str] = cfg(None, "reward_model: directory written by `rlaif train-reward` (OUT/reward_model)")
+    liv: Optional[str] = cfg(None, "liv: directory written by rlaif.reward.liv.save_liv")
+    agent: str = cfg("drqv2", "drqv2 (pixels, the paper) | sac (39-dim state, pixel reward: the CPU variant)")
+    preset: str = cfg("cpu", "cpu | paper (DrQ-v2 Meta-World scale); flags below override it")
+    seed: int = cfg(0, "seed of the env, networks and replay sampling")
+    frames: Optional[int] = cfg(None, "training budget in env frames (steps x action_repeat); preset cpu 20000, paper 300000")
+    image_size: Optional[int] = cfg(None, "frame side (pixels for the policy and the reward model); preset cpu 64, paper 84")
+    frame_stack: Optional[int] = cfg(None, "drqv2: frames stacked in the observation; preset cpu 3, paper 3")
+    action_repeat: Optional[int] = cfg(None, "Meta-World steps per env step; preset cpu 2, paper 2")
+    batch_size: Optional[int] = cfg(None, "replay batch per update; preset cpu 128, paper 256")
+    seed_frames: Optional[int] = cfg(None, "frames of uniform random actions before learning; preset cpu 2000, paper 4000")
+    update_every: Optional[int] = cfg(None, "env steps per update; preset cpu 2, paper 2")
+    n_step: Optional[int] = cfg(None, "drqv2: n of the n-step return (sac: 1); preset cpu 3, paper 3")
+    lr: Optional[float] = cfg(None, "Adam learning rate; preset cpu 0.0003, paper 0.0001")
+    feature_dim: Optional[int] = cfg(None, "drqv2: trunk feature size; preset cpu 50, paper 50")
+    hidden_dim: Optional[int] = cfg(None, "hidden width (drqv2 actor/critic; sac MLPs); preset cpu 256, paper 1024")
+    std_steps: Optional[int] = cfg(None, "drqv2: env steps of the exploration std schedule linear(1.0 -> 0.1); preset cpu 10000, paper 100000")
+    eval_every: Optional[int] = cfg(None, "frames between evaluations (and checkpoints); preset cpu 5000, paper 10000")
+    eval_episodes: Optional[int] = cfg(None, "episodes per evaluation (deterministic policy); preset cpu 10, paper 10")
+    replay_capacity: Optional[int] = cfg(None, "frames kept in the replay buffer; preset cpu 200000, paper 160000")
+    frames_per_batch: Optional[int] = cfg(None, "env steps per collector batch (per worker); preset cpu 50, paper 2")
+    gamma: float = cfg(0.99, "discount")
+    tau: Optional[float] = cfg(None, "target soft-update rate (drqv2 0.01, sac 0.005)")
+    workers: int = cfg(1, "env processes (>1: TorchRL MultiSyncCollector)")
+    camera: str = cfg("corner2", "Meta-World camera")
+    eval_video: bool = cfg(True, "write a video of the first episode of each evaluation")
+    logger: str = cfg("csv", "csv | tensorboard | wandb")
+    device: str = cfg("auto", "auto | cpu | cuda")
+    threads: int = cfg(1, "torch CPU threads")
+    channels_last: bool = cfg(True, "drqv2: NHWC encoder convolutions (measured faster, benchmarks/bench_drqv2.py)")
+    compile: bool = cfg(False, "drqv2: torch.compile the encoder (see benchmarks/bench_drqv2.py)")
+    progress: bool = cfg(True, "show a progress bar")
+
+    def __post_init__(self) -> None:
+        get_task(self.task)
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        if self.agent not in AGENTS:
+            raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {self.agent!r}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
+        if self.reward == "reward_model":
+            if not self.reward_model:
+                raise ValueError("--reward reward_model needs --reward-model DIR (the OUT/reward_model directory "
+                                 "written by `rlaif train-reward`)")
+            if not (Path(self.reward_model) / "model.json").exists():
+                raise ValueError(f"--reward-model {self.reward_model}: no model.json there; pass the reward_model "
+                                 f"directory written by `rlaif train-reward`")
+        if self.reward == "liv":
+            if not self.liv:
+                raise ValueError("--reward liv needs --liv DIR (a compact LIV reward written by rlaif.reward.liv.save_liv; "
+                                 "`rlaif compare-rewards` trains and saves one)")
+            if not (Path(self.liv) / "liv.json").exists():
+                raise ValueError(f"--liv {self.liv}: no liv.json there")
+        if self.logger not in ("csv", "tensorboard", "wandb"):
+            raise ValueError(f"logger must be csv, tensorboard or wandb, got {self.logger!r}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        for k, v in PRESETS[self.preset].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
+        if self.agent == "sac" and self.n_step != 1:
+            self.n_step = 1  # TorchRL's SACLoss bootstraps one step
+        if self.tau is None:
+            self.tau = 0.01 if self.agent == "drqv2" else 0.005
+        for k in ("frames", "image_size", "action_repeat", "batch_size", "update_every", "eval_every",
+                  "eval_episodes", "frames_per_batch", "frame_stack", "n_step"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+
+    # env steps, the unit of the collector
+    @property
+    def total_steps(self) -> int:
+        return self.frames // self.action_repeat
+
+    @property
+    def pixels_needed(self) -> bool:
+        return self.agent == "drqv2" or self.reward in ("reward_model", "liv")
+
+
+# ------------------------------------------------------------------ builders
+def make_reward_transform(config: TrainPolicyConfig):
+    from torchrl.envs import SuccessReward
+
+    from rlaif.reward import RewardModelTransform, load_reward_model
+    from rlaif.reward.liv import load_liv
+
+    if config.reward == "env":
+        return None
+    if config.reward == "sparse":
+        return SuccessReward()
+    model = load_reward_model(config.reward_model) if config.reward == "reward_model" else load_liv(config.liv)
+    return RewardModelTransform(model.eval())
+
+
+def make_env(config: TrainPolicyConfig, *, seed: int, pixels: bool | None = None, reward: bool = True):
+    """The training (or evaluation) env: Meta-World + step counter + reward [+ frame stack for drqv2]."""
+    from torchrl.envs import CatFrames, Compose, StepCounter, TransformedEnv
+
+    from rlaif.envs import make_metaworld_env
+
+    pixels = config.pixels_needed if pixels is None else pixels
+    base = make_metaworld_env(config.task, from_pixels=pixels, image_size=config.image_size,
+                              action_repeat=config.action_repeat, camera=config.camera, seed=seed)
+    transforms = [StepCounter()]
+    rt = make_reward_transform(config) if reward else None
+    if rt is not None:
+        transforms.append(rt)
+    if config.agent == "drqv2":
+        transforms.append(CatFrames(N=config.frame_stack, dim=-3, in_keys=["pixels"], out_keys=["pixels_stack"]))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+class _EnvFactory:
+    """Picklable env constructor for the collector's worker processes."""
+
+    def __init__(self, config: TrainPolicyConfig, seed: int) -> None:
+        self.config, self.seed = config, seed
+
+    def __call__(self):
+        return make_env(self.config, seed=self.seed)
+
+
+def _device(config: TrainPolicyConfig) -> torch.device:
+    if config.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(config.device)
+
+
+class DrQV2Agent:
+    """The DrQ-v2 pieces of the recipe: policy, loss, optimizers, soft update, schedule."""
+
+    def __init__(self, config: TrainPolicyConfig, action_spec, device: torch.device) -> None:
+        from torchrl.objectives import SoftUpdate
+
+        from rlaif.agents import Actor, Critic, DrQV2Loss, DrQV2Policy, Encoder, LinearSchedule
+
+        c_in = 3 * config.frame_stack
+        self.encoder = Encoder(c_in, channels_last=config.channels_last).to(device)
+        repr_dim = Encoder.out_dim(config.image_size)
+        a = action_spec.shape[-1]
+        self.actor = Actor(repr_dim, a, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim).to(device)
+        critic = Critic(repr_dim, a, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim).to(device)
+        if config.compile:  # in place: same parameters and state-dict keys, compiled forward
+            self.encoder.compile()
+        self.policy = DrQV2Policy(self.encoder, self.actor, in_key="pixels_stack")
+        self.loss = DrQV2Loss(self.encoder, self.actor, critic)
+        self.schedule = LinearSchedule(1.0, 0.1, config.std_steps)
+        self.target_updater = SoftUpdate(self.loss, tau=config.tau)
+        fused = {"fused": True} if device.type == "cuda" else {"foreach": True}
+        self.critic_optim = torch.optim.Adam(list(self.encoder.parameters())
+                                             + list(self.loss.critic_params.values(True, True)), lr=config.lr, **fused)
+        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=config.lr, **fused)
+
+    def set_step(self, step: int) -> None:
+        std = self.schedule(step)
+        self.policy.stddev = std
+        self.loss.stddev = std
+
+    def update(self, batch) -> dict[str, float]:
+        out = self.loss.update(batch, self.critic_optim, self.actor_optim)
+        self.target_updater.step()
+        return {k: float(v) for k, v in out.items()}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"critic": self.critic_optim, "actor": self.actor_optim}
+
+
+def make_agent(config: TrainPolicyConfig, action_spec, device: torch.device):
+    if config.agent == "drqv2":
+        return DrQV2Agent(config, action_spec, device)
+    from rlaif.agents import make_sac_agent
+
+    agent = make_sac_agent(39, action_spec, hidden=config.hidden_dim, gamma=config.gamma, lr=config.lr, tau=config.tau)
+    agent.set_step = lambda step: None
+    return agent
+
+
+def make_replay(config: TrainPolicyConfig, scratch: Path):
+    from rlaif.agents import FrameReplay
+
+    shutil.rmtree(scratch, ignore_errors=True)  # memmap scratch of a previous (killed) process; the checkpoint has the data
+    if config.agent == "drqv2":
+        return FrameReplay(config.replay_capacity, streams=config.workers, frame_key="pixels", obs_keys=(),
+                           stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma, scratch_dir=scratch)
+    return FrameReplay(config.replay_capacity, streams=config.workers, frame_key=None, obs_keys=("observation",),
+                       stack=1, n_step=1, gamma=config.gamma, scratch_dir=scratch)
+
+
+def make_logger(config: TrainPolicyConfig, out: Path):
+    from torchrl.record.loggers import CSVLogger
+
+    if config.logger == "csv":
+        return CSVLogger(exp_name="train_policy", log_dir=str(out / "logs"))
+    try:
+        if config.logger == "tensorboard":
+            from torchrl.record.loggers import TensorboardLogger
+
+            return TensorboardLogger(exp_name="train_policy", log_dir=str(out / "logs"))
+        from torchrl.record.loggers import WandbLogger
+
+        return WandbLogger(exp_name=f"train_policy-{config.task}-{config.reward}-{config.seed}", offline=True,
+                           save_dir=str(out / "logs"))
+    except ImportError as exc:
+        raise SystemExit(f"--logger {config.logger} needs its package ({exc}); install it or use --logger csv")
+
+
+# ----------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate(config: TrainPolicyConfig, policy, env, *, record: bool) -> tuple[dict, np.ndarray | None]:
+    """Success rate and returns of ``eval_episodes`` deterministic episodes; frames of the first if ``record``.
+
+    ``return`` sums ``("next", "reward")`` (the training reward when ``env`` carries it), ``env_return``
+    Meta-World's dense reward; success means ``success`` at any step of the episode.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    successes, returns, env_returns, video = [], [], [], None
+    base = env.base_env
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for ep in range(config.eval_episodes):
+            td = env.rollout(base.max_episode_steps, policy, break_when_any_done=True)
+            successes.append(bool(td["next", "success"].any()))
+            returns.append(float(td["next", "reward"].sum()))
+            env_returns.append(float(td["next", "env_reward"].sum()))
+            if record and ep == 0:
+                if "pixels" in td.keys():
+                    video = torch.cat([td["pixels"][:1], td["next", "pixels"]]).numpy()  # (T+1, 3, H, W)
+    metrics = {"success_rate": float(np.mean(successes)), "return": float(np.mean(returns)),
+               "env_return": float(np.mean(env_returns))}
+    return metrics, video
+
+
+@torch.no_grad()
+def record_episode(config: TrainPolicyConfig, policy, seed: int) -> np.ndarray:
+    """Frames ``(T+1, 3, H, W)`` of one deterministic episode, rendered even when the agent is state-based."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env = make_env(config, seed=seed, pixels=True, reward=False)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(env.base_env.max_episode_steps, policy, break_when_any_done=True)
+    env.close()
+    return torch.cat([td["pixels"][:1], td["next", "pixels"]]).numpy()
+
+
+# ---------------------------------------------------------------- checkpoints
+def _agent_state(agent) -> dict:
+    state = {"loss": agent.loss.state_dict(), "optimizers": {k: o.state_dict() for k, o in agent.optimizers().items()}}
+    if hasattr(agent, "policy") and hasattr(agent.policy, "state_dict"):
+        state["policy"] = agent.policy.state_dict()
+    return state
+
+
+def save_checkpoint(root: Path, agent, replay, counters: dict) -> Path:
+    """Write ``root/latest`` whole (temporary directory, then renames), so a kill leaves a readable checkpoint."""
+    root.mkdir(parents=True, exist_ok=True)
+    tmp, final, old = root / ".latest.tmp", root / "latest", root / ".latest.old"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    torch.save(_agent_state(agent), tmp / "agent.pt")
+    replay.dumps(tmp / "replay")
+    rng = {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
+    torch.save(rng, tmp / "rng.pt")
+    (tmp / "state.json").write_text(json.dumps(counters))
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.rename(final, old)
+    os.rename(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def latest_checkpoint(root: Path) -> Path | None:
+    for p in (root / "latest", root / ".latest.old"):  # .old survives a kill between the two renames
+        if (p / "state.json").exists():
+            return p
+    return None
+
+
+def load_checkpoint(path: Path, agent, replay) -> dict:
+    state = torch.load(path / "agent.pt", weights_only=False)
+    agent.loss.load_state_dict(state["loss"])
+    for k, o in agent.optimizers().items():
+        o.load_state_dict(state["optimizers"][k])
+    if "policy" in state:
+        agent.policy.load_state_dict(state["policy"])
+    replay.loads(path / "replay")
+    rng = torch.load(path / "rng.pt", weights_only=False)
+    torch.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    return json.loads((path / "state.json").read_text())
+
+
+# ---------------------------------------------------------------------- run
+def make_collector(config: TrainPolicyConfig, policy, *, steps_left: int, random_steps: int, seed: int):
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    per_batch = config.frames_per_batch * config.workers
+    kwargs = dict(frames_per_batch=per_batch, total_frames=max(per_batch, steps_left),
+                  init_random_frames=random_steps if random_steps > 0 else None)
+    if config.workers == 1:
+        return Collector(make_env(config, seed=seed), policy, env_device="cpu", storing_device="cpu",
+                         policy_device=_device(config), auto_register_policy_transforms=False, **kwargs)
+    factories = [_EnvFactory(config, seed + 1000 * i) for i in range(config.workers)]
+    return MultiSyncCollector(factories, policy, cat_results="stack", **kwargs)
+
+
+def run(config: TrainPolicyConfig) -> dict:
+    torch.set_num_threads(config.threads)
+    out = start_run(config)
+    device = _device(config)
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    probe = make_env(config, seed=config.seed, pixels=False, reward=False)
+    action_spec = probe.action_spec
+    probe.close()
+    agent = make_agent(config, action_spec, device)
+    replay = make_replay(config, out / "replay_scratch")
+    ckpt_root = out / "checkpoint"
+    counters = {"steps": 0, "updates": 0, "episodes_started": 0, "resumes": 0, "evals": [], "next_eval": 0}
+    latest = latest_checkpoint(ckpt_root)
+    if latest is not None:
+        counters = load_checkpoint(latest, agent, replay)
+        counters["resumes"] += 1
+        agent.set_step(counters["steps"])
+        print(f"resumed from {latest} at frame {counters['steps'] * config.action_repeat}")
+    logger = make_logger(config, out)
+    # A state-based agent is evaluated without rendering: success and the env's dense return need no pixels,
+    # so the training reward's return is only reported when it is cheap (env / sparse) or drqv2 renders anyway.
+    eval_pixels = config.agent == "drqv2"
+    eval_reward = eval_pixels or not config.pixels_needed
+    eval_env = make_env(config, seed=config.seed + 10_000, pixels=eval_pixels, reward=eval_reward)
+    total = config.total_steps
+    seed_steps = config.seed_frames // config.action_repeat
+    eval_every_steps = max(1, config.eval_every // config.action_repeat)
+    steps_left = total - counters["steps"]
+    gen = torch.Generator().manual_seed(config.seed * 7919 + counters["steps"])
+
+    def do_eval(final: bool = False) -> None:
+        frame = counters["steps"] * config.action_repeat
+        record = config.eval_video and (config.agent == "drqv2" or final)
+        metrics, video = evaluate(config, agent.policy, eval_env, record=record)
+        if not eval_reward:
+            metrics["return"] = None
+        if record and video is None:  # state-based agent: render one episode for the video / frames strip
+            video = record_episode(config, agent.policy, config.seed + 20_000)
+        metrics["frame"] = frame
+        counters["evals"].append(metrics)
+        for k in ("success_rate", "return", "env_return"):
+            if metrics[k] is not None:
+                logger.log_scalar(f"eval/{k}", metrics[k], step=frame)
+        if video is not None:
+            from rlaif.utils.video import write_mp4
+
+            write_mp4(out / "videos" / f"eval_{frame:07d}.mp4", video, fps=15)
+            logger.log_video("eval/video", torch.from_numpy(video).unsqueeze(0), step=frame)
+            if final:
+                t = video.shape[0]
+                np.savez_compressed(out / "final_frames.npz", frames=video[[0, t // 2, t - 1]],
+                                    steps=np.array([0, t // 2, t - 1]), success=metrics["success_rate"])
+
+    if counters["steps"] == 0 and not counters["evals"]:
+        do_eval()
+        counters["next_eval"] = eval_every_steps
+    if steps_left > 0:
+        collector = make_collector(config, agent.policy, steps_left=steps_left,
+                                   random_steps=max(0, seed_steps - counters["steps"]),
+                                   seed=config.seed + 100_003 * counters["resumes"])
+        bar = tqdm(total=total * config.action_repeat, initial=counters["steps"] * config.action_repeat,
+                   desc=f"train-policy {config.agent}/{config.reward}", unit="frame", disable=not config.progress)
+        t0, f0 = time.perf_counter(), counters["steps"]
+        last = {}
+        for batch in collector:
+            batch = batch.to("cpu")
+            steps = batch.numel()
+            counters["steps"] += steps
+            counters["episodes_started"] += int((batch["step_count"] == 0).sum())
+            replay.extend_batch(batch)
+            agent.set_step(counters["steps"])
+            if counters["steps"] >= seed_steps:
+                for _ in range(max(1, steps // config.update_every)):
+                    sample = replay.sample(config.batch_size, generator=gen).to(device)
+                    last = agent.update(sample)
+                    counters["updates"] += 1
+                if config.workers > 1:
+                    collector.update_policy_weights_()
+            frame = counters["steps"] * config.action_repeat
+            bar.update(steps * config.action_repeat)
+            fps = (counters["steps"] - f0) * config.action_repeat / max(time.perf_counter() - t0, 1e-9)
+            bar.set_postfix(fps=f"{fps:.0f}", sr=counters["evals"][-1]["success_rate"] if counters["evals"] else 0)
+            logger.log_scalar("train/fps", fps, step=frame)
+            logger.log_scalar("train/reward", float(batch["next", "reward"].mean()), step=frame)
+            for k, v in last.items():
+                logger.log_scalar(f"train/{k}", v, step=frame)
+            if counters["steps"] >= counters["next_eval"] or counters["steps"] >= total:
+                if counters["steps"] < total:
+                    do_eval()
+                counters["next_eval"] += eval_every_steps
+                counters["fps"] = fps
+                save_checkpoint(ckpt_root, agent, replay, counters)
+            if counters["steps"] >= total:
+                break
+        collector.shutdown()
+        bar.close()
+    if not counters["evals"] or counters["evals"][-1]["frame"] != total * config.action_repeat:
+        do_eval(final=True)
+    eval_env.close()
+    result = {
+        "task": config.task, "agent": config.agent, "reward": config.reward, "seed": config.seed,
+        "frames": counters["steps"] * config.action_repeat, "updates": counters["updates"],
+        "replay_rows": len(replay), "episodes_started": counters["episodes_started"], "resumes": counters["resumes"],
+        "final_success_rate": counters["evals"][-1]["success_rate"], "evals": counters["evals"],
+        "config": dataclasses.asdict(config),
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    print(f"{config.task} {config.agent}/{config.reward} seed {config.seed}: final success rate "
+          f"{result['final_success_rate']:.2f} after {result['frames']} frames")
+    return result
+
+
+CONFIG = TrainPolicyConfig
+"""What ``rlaif`` parses the command line into before calling :func:`run` (see ``recipes/cli.py``)."""

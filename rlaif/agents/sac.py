@@ -1,0 +1,78 @@
+"""State-based SAC from TorchRL's ``SACLoss``: the CPU variant of the policy stage (RL-VLM-F's protocol).
+
+The agent sees Meta-World's 39-dim ``observation``; the reward still comes
+from pixels (the env renders frames for the reward model transform), so the
+reward comparison can run on a CPU. Defaults follow RL-VLM-F / BPref's
+Meta-World SAC: 3 x 256 MLPs, initial temperature 0.1, target tau 0.005.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+__all__ = ["SACAgent", "make_sac_agent"]
+
+
+@dataclass
+class SACAgent:
+    """What :func:`make_sac_agent` builds: the acting policy, the loss, its target updater and optimizers."""
+
+    policy: ProbabilisticActor
+    loss: SACLoss
+    target_updater: SoftUpdate
+    actor_optim: torch.optim.Optimizer
+    critic_optim: torch.optim.Optimizer
+    alpha_optim: torch.optim.Optimizer
+
+    def update(self, batch) -> dict[str, float]:
+        """One SAC step on ``batch`` (critic, actor and temperature), then the soft target update."""
+        out = self.loss(batch)
+        for optim in (self.actor_optim, self.critic_optim, self.alpha_optim):
+            optim.zero_grad(set_to_none=True)
+        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+        for optim in (self.actor_optim, self.critic_optim, self.alpha_optim):
+            optim.step()
+        self.target_updater.step()
+        return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_optim, "critic": self.critic_optim, "alpha": self.alpha_optim}
+
+
+def make_sac_agent(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, depth: int = 3, gamma: float = 0.99,
+                   lr: float = 3e-4, alpha_lr: float = 1e-4, init_alpha: float = 0.1, tau: float = 0.005,
+                   obs_key: str = "observation") -> SACAgent:
+    """Build a state-based SAC agent (TorchRL ``SACLoss``, two Q-nets, learned temperature).
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> agent = make_sac_agent(39, Bounded(-1.0, 1.0, (4,)))
+        >>> from tensordict import TensorDict
+        >>> agent.policy(TensorDict({"observation": torch.zeros(2, 39)}, [2]))["action"].shape
+        torch.Size([2, 4])
+    """
+    action_dim = action_spec.shape[-1]
+    net = nn.Sequential(MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=[hidden] * depth,
+                            activation_class=nn.ReLU), NormalParamExtractor())
+    actor_module = TensorDictModule(net, in_keys=[obs_key], out_keys=["loc", "scale"])
+    policy = ProbabilisticActor(actor_module, in_keys=["loc", "scale"], spec=action_spec,
+                                distribution_class=TanhNormal,
+                                distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+                                return_log_prob=False)
+    qnet = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=[hidden] * depth, activation_class=nn.ReLU)
+    qvalue = ValueOperator(qnet, in_keys=[obs_key, "action"])
+    loss = SACLoss(policy, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=init_alpha,
+                   action_spec=action_spec)
+    loss.make_value_estimator(gamma=gamma)
+    updater = SoftUpdate(loss, tau=tau)
+    actor_optim = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=lr)
+    critic_optim = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=lr)
+    alpha_optim = torch.optim.Adam([loss.log_alpha], lr=alpha_lr)
+    return SACAgent(policy, loss, updater, actor_optim, critic_optim, alpha_optim)

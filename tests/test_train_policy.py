@@ -1,0 +1,238 @@
+"""Smoke runs of `rlaif train-policy` (both agents) and `rlaif compare-rewards`, and resume after SIGKILL."""
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from rlaif.reward import RewardModel, RewardModelConfig, save_reward_model
+from rlaif.reward.liv import LIVEncoder, LIVReward, load_liv, save_liv
+
+TINY = ["--task", "reach", "--image-size", "32", "--hidden-dim", "32", "--batch-size", "16", "--eval-episodes", "1",
+        "--no-progress"]
+
+
+def _cmd(command, out, *args):
+    return [sys.executable, "-m", "recipes.cli", command, "--out", str(out), *args]
+
+
+def _run(command, out, *args, timeout=240):
+    proc = subprocess.run(_cmd(command, out, *args), capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _reward_model(path):
+    torch.manual_seed(0)
+    save_reward_model(path, RewardModel(RewardModelConfig(channels=4, hidden=8, ensemble_size=2)))
+    return str(path)
+
+
+def _liv(path):
+    torch.manual_seed(0)
+    save_liv(path, LIVReward(LIVEncoder(8, 4), torch.randn(8)))
+    return str(path)
+
+
+def test_save_load_liv_roundtrip(tmp_path):
+    reward = LIVReward(LIVEncoder(8, 4), torch.randn(8))
+    save_liv(tmp_path / "liv", reward)
+    loaded = load_liv(tmp_path / "liv")
+    pixels = torch.randint(0, 255, (3, 3, 32, 32), dtype=torch.uint8)
+    torch.testing.assert_close(loaded.rewards(pixels), reward.eval().rewards(pixels))
+
+
+def test_sac_with_reward_model_smoke(tmp_path):
+    rm = _reward_model(tmp_path / "rm")
+    out = tmp_path / "run"
+    # action repeat 4: 125-step episodes; 100 steps in batches of 50, the first 25 uniform
+    _run("train-policy", out, "--agent", "sac", "--reward", "reward_model", "--reward-model", rm, "--frames", "400",
+         "--seed-frames", "100", "--eval-every", "200", "--action-repeat", "4", *TINY)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 400 and m["agent"] == "sac" and m["reward"] == "reward_model"
+    assert [e["frame"] for e in m["evals"]] == [0, 200, 400]
+    assert all(0.0 <= e["success_rate"] <= 1.0 for e in m["evals"])
+    assert m["evals"][-1]["return"] is None  # the state agent's eval env does not render for the reward
+    assert m["updates"] == 2 * 25  # one update per 2 steps in each batch once the seed steps are in
+    assert m["replay_rows"] == 100 + m["episodes_started"]
+    frames = np.load(out / "final_frames.npz")["frames"]
+    assert frames.shape == (3, 3, 32, 32) and frames.dtype == np.uint8
+    assert (out / "videos" / "eval_0000400.mp4").stat().st_size > 0
+    scalars = out / "logs" / "train_policy" / "scalars"
+    for name in ("eval/success_rate", "eval/env_return", "train/fps", "train/loss_qvalue", "train/reward"):
+        assert (scalars / f"{name}.csv").stat().st_size > 0, name
+    # the learner's reward is the reward model's: the logged training reward lies in its tanh range
+    values = [float(r[-1]) for r in csv.reader(open(scalars / "train" / "reward.csv"))]
+    assert all(-1.0 <= v <= 1.0 for v in values)
+
+
+def test_drqv2_with_liv_reward_smoke(tmp_path):
+    liv = _liv(tmp_path / "liv")
+    out = tmp_path / "run"
+    # action repeat 8: 63-step episodes; 50 steps in batches of 10, the first 20 steps uniform
+    _run("train-policy", out, "--agent", "drqv2", "--reward", "liv", "--liv", liv, "--frames", "400",
+         "--action-repeat", "8", "--seed-frames", "160", "--eval-every", "400", "--feature-dim", "8",
+         "--frames-per-batch", "10", *TINY)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 400 and [e["frame"] for e in m["evals"]] == [0, 400]
+    assert m["updates"] == 4 * 5  # batches ending at steps 20, 30, 40, 50; one update per 2 steps
+    assert m["replay_rows"] == 50 + m["episodes_started"]
+    # drqv2 evaluates on rendered frames with the training reward: LIV's cosine similarity, |r| <= 1 per step
+    assert m["evals"][-1]["return"] is not None and abs(m["evals"][-1]["return"]) <= 63 + 1e-3
+    assert (out / "videos" / "eval_0000000.mp4").exists() and (out / "videos" / "eval_0000400.mp4").exists()
+    assert np.load(out / "final_frames.npz")["frames"].shape == (3, 3, 32, 32)
+
+
+def test_train_policy_resumes_after_sigkill(tmp_path):
+    # action repeat 4: 125-step episodes; 400 steps; checkpoints every 100 steps, i.e. inside an episode
+    out = tmp_path / "run"
+    args = ["--agent", "sac", "--reward", "sparse", "--frames", "1600", "--action-repeat", "4", "--seed-frames", "400",
+            "--eval-every", "400", *TINY]
+    proc = subprocess.Popen(_cmd("train-policy", out, *args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    state = out / "checkpoint" / "latest" / "state.json"
+    deadline = time.time() + 200
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text())["steps"] >= 100):
+        time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+    time.sleep(0.3)  # land inside the next collection / update stretch or checkpoint write
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "metrics.json").exists()
+    killed_at = json.loads(state.read_text())["steps"]
+    assert killed_at in (100, 200, 300)
+    resumed = _run("train-policy", out, *args)
+    assert f"resumed from {out / 'checkpoint' / 'latest'} at frame {killed_at * 4}" in resumed.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["resumes"] == 1 and m["frames"] == 1600
+    # every evaluation exactly once, none lost or repeated across the kill
+    assert [e["frame"] for e in m["evals"]] == list(range(0, 1601, 400))
+    # updates: 25 per 50-step batch once the 100 seed steps are in, exactly as an uninterrupted run
+    assert m["updates"] == 7 * 25
+    # replay: one row per step plus one per episode start; the kill cut an episode at killed_at and the
+    # resumed env started a new one there
+    starts = math.ceil(killed_at / 125) + math.ceil((400 - killed_at) / 125)
+    assert m["episodes_started"] == starts
+    assert m["replay_rows"] == 400 + starts
+    # the CSV log continues the killed run's (TorchRL's CSVLogger appends)
+    logged = {int(r[0]) for r in csv.reader(open(out / "logs" / "train_policy" / "scalars" / "eval" / "success_rate.csv"))}
+    assert logged == set(range(0, 1601, 400))
+
+
+def test_train_policy_rejects_bad_arguments(tmp_path):
+    from recipes.train_policy import TrainPolicyConfig
+
+    cases = [
+        ({"reward": "reward_model"}, "needs --reward-model DIR"),
+        ({"reward": "reward_model", "reward_model": str(tmp_path)}, "no model.json there"),
+        ({"reward": "liv"}, "needs --liv DIR"),
+        ({"reward": "dense"}, "reward must be one of"),
+        ({"agent": "ppo", "reward": "env"}, "agent must be one of"),
+        ({"preset": "gpu", "reward": "env"}, "preset must be one of"),
+        ({"reward": "env", "frames": 0}, "frames must be >= 1"),
+        ({"task": "no-such-task", "reward": "env"}, "no-such-task"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises((ValueError, KeyError), match=message):
+            TrainPolicyConfig(out=str(tmp_path / "x"), **kwargs)
+    # presets fill what the flags leave unset; flags win
+    paper = TrainPolicyConfig(reward="env", preset="paper", batch_size=64)
+    assert (paper.frames, paper.image_size, paper.frame_stack, paper.action_repeat, paper.seed_frames,
+            paper.n_step, paper.lr, paper.tau, paper.batch_size) == (300_000, 84, 3, 2, 4000, 3, 1e-4, 0.01, 64)
+    assert TrainPolicyConfig(reward="env", agent="sac").n_step == 1
+    # at the command line the error reaches the user as a message, not a traceback
+    proc = subprocess.run(_cmd("train-policy", tmp_path / "x", "--reward", "reward_model"), capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2 and "needs --reward-model DIR" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
+    rm = _reward_model(tmp_path / "rm")
+    liv = _liv(tmp_path / "liv")
+    out = tmp_path / "cmp"
+    args = ["--tasks", "reach", "--seeds", "0,1", "--rewards", "env,reward_model,liv", "--reward-models",
+            f"oracle={rm}", "--liv", liv, "--frames", "200", "--seed-frames", "100", "--eval-every", "200",
+            "--eval-episodes", "1", "--image-size", "32", "--hidden-dim", "16", "--batch-size", "8", "--no-progress"]
+    _run("compare-rewards", out, *args, timeout=300)
+    result = json.loads((out / "results.json").read_text())
+    rows = {r["reward"]: r for r in result["results"]}
+    assert set(rows) == {"env", "reward_model (oracle)", "liv (compact)"}
+    for r in rows.values():
+        assert r["seeds"] == 2 and len(r["final_success_per_seed"]) == 2
+        assert abs(r["final_success_mean"] - np.mean(r["final_success_per_seed"])) < 1e-9
+    table = (out / "results.md").read_text()
+    assert "| reach | reward_model (oracle) |" in table
+    assert len(list(csv.DictReader(open(out / "results.csv")))) == 3
+    assert (out / "success_curves.png").stat().st_size > 5000
+    assert (out / "frames_strip_reach.png").stat().st_size > 5000
+    run_metrics = out / "runs" / "reach" / "env" / "seed1" / "metrics.json"
+    stamp = run_metrics.stat().st_mtime_ns
+    start = time.time()
+    _run("compare-rewards", out, *args, timeout=120)
+    assert run_metrics.stat().st_mtime_ns == stamp  # finished runs are skipped on rerun
+    assert time.time() - start < 60
+    assert json.loads((out / "results.json").read_text())["results"] == result["results"]
+
+
+def test_drqv2_checkpoint_roundtrip_restores_everything(tmp_path):
+    """Networks, target critic, optimizers, the scheduled std and the replay come back from a checkpoint."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    from recipes.train_policy import (DrQV2Agent, TrainPolicyConfig, latest_checkpoint, load_checkpoint,
+                                      make_replay, save_checkpoint)
+
+    config = TrainPolicyConfig(out=str(tmp_path), reward="env", agent="drqv2", image_size=16, hidden_dim=16,
+                               feature_dim=8, replay_capacity=100, batch_size=4, std_steps=100)
+    spec = Bounded(-1.0, 1.0, (4,))
+    torch.manual_seed(0)
+    agent = DrQV2Agent(config, spec, torch.device("cpu"))
+    replay = make_replay(config, tmp_path / "scratch_a")
+    t = 30
+    replay.extend_batch(TensorDict({
+        "pixels": torch.randint(0, 255, (t, 3, 16, 16), dtype=torch.uint8), "action": torch.rand(t, 4) * 2 - 1,
+        "step_count": torch.arange(t).unsqueeze(-1),
+        "next": {"pixels": torch.randint(0, 255, (t, 3, 16, 16), dtype=torch.uint8), "reward": torch.randn(t, 1),
+                 "env_reward": torch.zeros(t, 1), "success": torch.zeros(t, 1, dtype=torch.bool),
+                 "terminated": torch.zeros(t, 1, dtype=torch.bool), "truncated": torch.zeros(t, 1, dtype=torch.bool)},
+    }, [t]))
+    agent.set_step(40)
+    for _ in range(2):
+        agent.update(replay.sample(4))
+    save_checkpoint(tmp_path / "ckpt", agent, replay, {"steps": 40, "evals": []})
+    torch.manual_seed(1)
+    fresh = DrQV2Agent(config, spec, torch.device("cpu"))
+    fresh_replay = make_replay(config, tmp_path / "scratch_b")
+    counters = load_checkpoint(latest_checkpoint(tmp_path / "ckpt"), fresh, fresh_replay)
+    assert counters["steps"] == 40
+    a, b = agent.loss.state_dict(), fresh.loss.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert any(k.startswith("target_critic_params") for k in a)
+    assert not torch.equal(a["target_critic_params.Q1.0.weight"], a["critic_params.Q1.0.weight"])
+    for name, opt in agent.optimizers().items():
+        sa, sb = opt.state_dict()["state"], fresh.optimizers()[name].state_dict()["state"]
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
+    assert math.isclose(fresh.policy.stddev, agent.schedule(40), rel_tol=1e-6) and fresh.policy.stddev < 1.0
+    assert fresh_replay.written == replay.written
+    g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    assert (fresh_replay.sample(8, generator=g()) == replay.sample(8, generator=g())).all()
+
+
+@pytest.mark.slow
+def test_two_env_workers_use_a_multisync_collector(tmp_path):
+    out = tmp_path / "run"
+    _run("train-policy", out, "--agent", "sac", "--reward", "sparse", "--frames", "800", "--action-repeat", "4",
+         "--seed-frames", "200", "--eval-every", "800", "--workers", "2", *TINY)
+    m = json.loads((out / "metrics.json").read_text())
+    # 200 steps in 2 batches of 2 workers x 50 steps; each worker is its own replay stream with its own episode
+    assert m["frames"] == 800 and m["updates"] == 2 * 50
+    assert m["episodes_started"] == 2 and m["replay_rows"] == 200 + 2
