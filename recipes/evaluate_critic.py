@@ -7,7 +7,7 @@ non-tie pair of each split, parse the verdict, and score accuracy against the
 ground truth (abstentions count as wrong and are reported). Further runs give
 the "CriticGPT (bs=N)" rows. ``--llava-dir`` adds the zero-shot LLaVA-1.5 row (no adapter).
 Writes ``OUT/table1.{md,csv,json}``, every reply in ``OUT/replies/ROW/SPLIT.jsonl``
-(a rerun reuses them: nothing is generated twice) and prints the table.
+(a rerun with the same checkpoint and protocol reuses them: nothing is generated twice) and prints the table.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ class EvaluateCriticConfig:
     dataset: str = cfg("runs/dataset", "the instruction dataset")
     splits: tuple[str, ...] = cfg((), "splits (columns), in order; default: every Table 1 split the dataset has")
     fractions: tuple[float, ...] = cfg(FRACTIONS, "checkpoints of the first run to score (fractions of training)")
-    max_pairs: Optional[int] = cfg(200, "non-tie pairs per split at most (None = all); the train split is large")
+    max_pairs: Optional[int] = cfg(200, "non-tie pairs per split at most, drawn evenly across tasks (None = all)")
     llava_dir: Optional[str] = cfg(None, "local llava-hf LLaVA-1.5 directory: adds the zero-shot row")
     batch_size: int = cfg(16, "pairs per generation batch")
     max_new_tokens: int = cfg(160, "tokens generated per reply")
@@ -74,6 +74,8 @@ def rows_of(config: EvaluateCriticConfig) -> list[tuple[str, CriticSpec, Optiona
                 name = f"CriticGPT (bs={batch_size})"
             rows.append((name, spec, ckpt))
     rows.sort(key=lambda r: (r[0] == "CriticGPT", r[0]))  # the final row last, as in the paper
+    names = [r[0] for r in rows]
+    rows = [(f"{n} [{Path(str(c)).parent.parent.name}]" if names.count(n) > 1 else n, sp, c) for n, sp, c in rows]
     if config.llava_dir:
         rows.insert(0, ("LLaVA-1.5", CriticSpec(backbone="llava", path=config.llava_dir), None))
     return rows
@@ -94,9 +96,14 @@ def run(config: EvaluateCriticConfig) -> dict:
         table[name] = {}
         for split, ds in datasets.items():
             path = out / "replies" / _slug(name) / f"{split}.jsonl"
-            if path.exists():
+            key = {"checkpoint": str(ckpt.resolve()) if ckpt else spec.path,
+                   "step": json.loads((ckpt / "meta.json").read_text())["step"] if ckpt else None,
+                   "dataset": str(Path(config.dataset).resolve()), "split": split, "max_pairs": config.max_pairs,
+                   "max_new_tokens": config.max_new_tokens}
+            meta_path = path.with_suffix(".key.json")
+            if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == key:
                 records = [json.loads(x) for x in path.read_text().splitlines()]
-            else:
+            else:  # nothing cached for exactly this checkpoint and protocol
                 if critic is None:
                     critic = build_critic(spec, lora=ckpt is not None, device=config.device)
                     if ckpt is not None:
@@ -108,6 +115,7 @@ def run(config: EvaluateCriticConfig) -> dict:
                 tmp = path.with_suffix(".tmp")
                 tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
                 tmp.rename(path)
+                meta_path.write_text(json.dumps(key, indent=2))
             table[name][split] = score(split, records)
     paths = write_table1(out, table)
     print(paths["md"].read_text())

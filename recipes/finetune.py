@@ -70,8 +70,9 @@ class FinetuneConfig:
     lora_alpha: float = cfg(32.0, "LoRA alpha (LLaVA-1.5 LoRA: 256)")
     lora_dropout: float = cfg(0.05, "LoRA dropout")
     tokens_per_frame: int = cfg(4, "pooled visual tokens per frame (a square)")
-    standardize_features: bool = cfg(True, "centre/scale the vision features by the training split's statistics "
-                                           "(saved with the projector; turn off for LLaVA's pretrained projector)")
+    standardize_features: Optional[bool] = cfg(None, "centre/scale vision features by the training split's "
+                                                     "statistics (saved with the projector); default: on for "
+                                                     "compact, off for LLaVA's pretrained projector")
     save_every: int = cfg(10, "optimizer steps between resume states")
     # compact backbone pretraining
     vision_steps: int = cfg(800, "compact: vision-encoder pretraining steps")
@@ -102,10 +103,10 @@ CONFIG = FinetuneConfig
 
 
 # ------------------------------------------------------------------ helpers
-def _dist() -> tuple[int, int]:
+def _dist(device: str) -> tuple[int, int]:
+    """(rank, world size); under torchrun, joins the group: nccl for CUDA, gloo for CPU."""
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() and os.environ.get("RLAIF_DDP_BACKEND") != "gloo"
-                                else "gloo")
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     if dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
@@ -191,7 +192,7 @@ def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None) -> CriticS
 
 # ---------------------------------------------------------------------- run
 def run(config: FinetuneConfig) -> dict:
-    rank, world = _dist()
+    rank, world = _dist(config.device)
     if world > 1 and config.device == "cuda":
         config.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
         torch.cuda.set_device(config.device)
@@ -216,7 +217,9 @@ def run(config: FinetuneConfig) -> dict:
         print(f"critic {critic.name}: {critic.parameter_report()}", file=sys.stderr)
 
     features = encode_split(critic, train, progress=config.progress and rank == 0)
-    if config.standardize_features:
+    standardize = config.standardize_features if config.standardize_features is not None else (
+        config.backbone == "compact")
+    if standardize:
         critic.projector.set_feature_stats(features)
     prompts, answers = split_text(train)
     steps_per_epoch = len(train) // config.batch_size
@@ -235,10 +238,15 @@ def run(config: FinetuneConfig) -> dict:
         meta = load_trainable(critic, state_dir)
         opt.load_state_dict(torch.load(state_dir / "optim.pt", weights_only=True))
         sched.load_state_dict(torch.load(state_dir / "sched.pt", weights_only=True))
-        torch.set_rng_state(torch.load(state_dir / "rng.pt", weights_only=True))
         step = int(meta["step"])
         if rank == 0 and (out / "loss.jsonl").exists():  # drop log lines of steps the kill undid
-            kept = [x for x in (out / "loss.jsonl").read_text().splitlines() if json.loads(x)["step"] <= step]
+            kept = []
+            for line in (out / "loss.jsonl").read_text().splitlines():
+                try:
+                    if json.loads(line)["step"] <= step:
+                        kept.append(line)
+                except (ValueError, KeyError):  # a line cut by the kill
+                    pass
             (out / "loss.jsonl").write_text("".join(k + "\n" for k in kept))
         if rank == 0:
             print(f"resuming from step {step}/{total_steps}", file=sys.stderr)
@@ -259,11 +267,13 @@ def run(config: FinetuneConfig) -> dict:
         assert len(batch) == per_rank
         # Answer tokens of the whole global batch, so every micro-batch's sum is scaled the same everywhere.
         enc = critic.tokenize(take(prompts, batch), take(answers, batch))
-        count = (enc["labels"] != -100).sum().float()
+        count = (enc["labels"] != -100).sum().float().to(config.device)
         if world > 1:
             dist.all_reduce(count)
         opt.zero_grad(set_to_none=True)
-        total = torch.zeros(())
+        total = torch.zeros((), device=config.device)
+        # Dropout noise from (seed, step, rank) alone: a resumed run draws exactly what an uninterrupted one did.
+        torch.manual_seed(config.seed * 1_000_003 + step * world + rank)
         micro = [list(range(s, min(s + config.micro_batch, per_rank))) for s in range(0, per_rank, config.micro_batch)]
         for i, m in enumerate(micro):
             ctx = model.no_sync() if (world > 1 and i < len(micro) - 1) else contextlib.nullcontext()
@@ -271,10 +281,10 @@ def run(config: FinetuneConfig) -> dict:
                 loss_sum, _ = model(enc["input_ids"][m].to(config.device), enc["attention_mask"][m].to(config.device),
                                     enc["labels"][m].to(config.device), features[[batch[j] for j in m]].to(config.device))
                 (loss_sum * world / count).backward()  # DDP averages over ranks: * world gives the global mean
-            total += loss_sum.detach().cpu()
+            total += loss_sum.detach()
         if world > 1:
             dist.all_reduce(total)
-        loss = float(total / count)
+        loss = float((total / count).cpu())
         torch.nn.utils.clip_grad_norm_([p for p in critic.parameters() if p.requires_grad], 1.0)
         opt.step()
         sched.step()
@@ -295,7 +305,6 @@ def run(config: FinetuneConfig) -> dict:
                 def extra(tmp: Path) -> None:
                     torch.save(opt.state_dict(), tmp / "optim.pt")
                     torch.save(sched.state_dict(), tmp / "sched.pt")
-                    torch.save(torch.get_rng_state(), tmp / "rng.pt")
 
                 save_trainable(state_dir, critic, meta, extra)
     bar.close()

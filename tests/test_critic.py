@@ -228,3 +228,20 @@ def test_caption_examples_describe_one_trajectory_each():
     ex = caption_examples(entries)
     assert [(i, k) for i, k, _, _ in ex] == [(0, 0), (0, 1)]
     assert "<video>" in ex[0][2] and "40 of 250" in ex[0][3] and "30%" in ex[1][3]
+
+
+def test_lora_adapters_stay_float32_on_a_half_precision_base():
+    layer = LoRALinear(nn.Linear(8, 4).to(torch.bfloat16), rank=2)
+    assert layer.lora_A.dtype == torch.float32 and layer.base.weight.dtype == torch.bfloat16
+    x = torch.randn(3, 8, dtype=torch.bfloat16)
+    assert layer(x).dtype == torch.bfloat16 and torch.equal(layer(x), layer.base(x))
+
+
+def test_pick_pairs_spreads_over_tasks_and_skips_ties():
+    from rlaif.critic.evaluate import pick_pairs
+
+    entries = [{"task": t, "verdict": v} for t in ("a", "b", "c") for v in (1, 2, 0, 1)]
+    picked = pick_pairs(entries, 6)
+    assert len(picked) == 6 and all(entries[i]["verdict"] != 0 for i in picked)
+    assert sorted(entries[i]["task"] for i in picked) == ["a", "a", "b", "b", "c", "c"]
+    assert pick_pairs(entries, 6) == picked and len(pick_pairs(entries, None)) == 9

@@ -42,7 +42,7 @@ def _finetune(out, dataset, *extra, torchrun=0, check=True):
     else:
         cmd = [sys.executable, "-m", "recipes.cli", "finetune"]
     proc = subprocess.run(cmd + ["--out", str(out), "--dataset", str(dataset), *TINY, *extra],
-                          capture_output=True, text=True, env={**os.environ, "RLAIF_DDP_BACKEND": "gloo"})
+                          capture_output=True, text=True)
     if check:
         assert proc.returncode == 0, proc.stderr[-3000:]
     return proc

@@ -278,15 +278,22 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
 
     ``critic`` has no adapters; its LM is unfrozen here and frozen again at the
     end. ``features``: the frozen tower's pooled features of ``entries``
-    ``(N, 2, K, P, C)``. Returns the loss curve and the held-back check of
-    whether the LM reads the video: caption loss with each caption's own video
-    vs. another sample's video (a gap > 0 means the video is used).
+    ``(N, 2, K, P, C)``. Returns the loss curve and the check of whether the LM
+    reads the video, on captions of episodes held out of this stage: caption
+    loss with each caption's own video vs. another caption's video (a gap > 0
+    means the video is used).
     """
     examples = caption_examples(entries, seed)
     g = torch.Generator().manual_seed(seed)
-    perm = torch.randperm(len(examples), generator=g).tolist()
-    n_check = min(64, len(examples) // 10)
-    check, train = [examples[i] for i in perm[:n_check]], [examples[i] for i in perm[n_check:]]
+    # Hold out whole episodes (a tenth, at least one) for the video check, so it measures reading, not recall.
+    episodes = sorted({e["episodes"][k] for e in entries for k in (0, 1)})
+    held = {episodes[i] for i in torch.randperm(len(episodes), generator=g)[:max(1, len(episodes) // 10)].tolist()}
+    on_held = [entries[i]["episodes"][k] in held for i, k, _, _ in examples]
+    check = [x for x, h in zip(examples, on_held) if h][:64]
+    train = [x for x, h in zip(examples, on_held) if not h]
+    if not check or not train:
+        raise ValueError(f"need captions on held-out and on training episodes; got {len(check)} and {len(train)} "
+                         f"from {len(episodes)} episodes (build a larger dataset)")
     for p in critic.lm.parameters():
         p.requires_grad_(True)
     params = [p for p in critic.parameters() if p.requires_grad]

@@ -23,7 +23,7 @@ from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.templates import parse_verdict
 
-__all__ = ["TABLE1_COLUMNS", "SplitScore", "judge_split", "score", "table1_markdown", "write_table1"]
+__all__ = ["TABLE1_COLUMNS", "SplitScore", "pick_pairs", "judge_split", "score", "table1_markdown", "write_table1"]
 
 TABLE1_COLUMNS = {
     "train": "Train.",
@@ -58,12 +58,33 @@ class SplitScore:
         return {**asdict(self), "accuracy": self.accuracy, "abstention_rate": self.abstention_rate}
 
 
+def pick_pairs(entries: Sequence[dict], max_pairs: int | None, seed: int = 0) -> list[int]:
+    """Indices of the non-tie pairs to judge: all, or ``max_pairs`` drawn evenly across tasks (seeded).
+
+    Splits are stored grouped by task, so a plain prefix would score only the first tasks.
+    """
+    import random
+
+    by_task: dict[str, list[int]] = {}
+    for i, e in enumerate(entries):
+        if e["verdict"] != 0:
+            by_task.setdefault(e["task"], []).append(i)
+    if max_pairs is None:
+        return [i for ids in by_task.values() for i in ids]
+    rng = random.Random(seed)
+    queues = [rng.sample(ids, len(ids)) for _, ids in sorted(by_task.items())]
+    picked: list[int] = []
+    while len(picked) < max_pairs and any(queues):
+        for q in queues:  # round-robin over tasks
+            if q and len(picked) < max_pairs:
+                picked.append(q.pop())
+    return sorted(picked)
+
+
 def judge_split(critic: CriticGPT, dataset: InstructionDataset, *, max_pairs: int | None = None,
-                batch_size: int = 16, max_new_tokens: int = 160, progress: bool = True) -> list[dict]:
-    """Generate the critic's reply for the split's non-tie pairs (the first ``max_pairs``, in file order)."""
-    idx = [i for i, e in enumerate(dataset.entries) if e["verdict"] != 0]
-    if max_pairs is not None:
-        idx = idx[:max_pairs]
+                batch_size: int = 16, max_new_tokens: int = 160, seed: int = 0, progress: bool = True) -> list[dict]:
+    """Generate the critic's reply for the split's non-tie pairs (see :func:`pick_pairs`)."""
+    idx = pick_pairs(dataset.entries, max_pairs, seed)
     records = []
     for s in tqdm(range(0, len(idx), batch_size), desc=f"judge {dataset.split}", disable=not progress):
         chunk = idx[s:s + batch_size]

@@ -52,6 +52,7 @@ def load_llava_critic(path: str | Path, *, lora: LoRAConfig | None = LoRAConfig(
 
     Each frame's 24x24 CLIP patch grid is average-pooled to ``tokens_per_frame``
     tokens before LLaVA's projector, so 2 x K frames fit Vicuna's 4K context.
+    Zero-shot, the trajectory markers and frame positions are zero (LLaVA as it is).
     """
     from transformers import AutoTokenizer, LlavaForConditionalGeneration
 
@@ -70,7 +71,9 @@ def load_llava_critic(path: str | Path, *, lora: LoRAConfig | None = LoRAConfig(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         emb_std = float(model.get_input_embeddings().weight.detach().float().std())
-        projector = VideoProjector(model.model.multi_modal_projector, lm_dim, tokens_per_frame=tokens_per_frame,
-                                   max_frames=max_frames, init_std=emb_std).to(device)
+        # The projector trains in float32 (its output is cast to the LM's dtype at the splice).
+        projector = VideoProjector(model.model.multi_modal_projector.float(), lm_dim,
+                                   tokens_per_frame=tokens_per_frame, max_frames=max_frames,
+                                   init_std=0.0 if lora is None else emb_std).to(device)
         return CriticGPT(vision, projector, model, tokenizer, lora_root=model.model.language_model, lora=lora,
                          name=f"criticgpt-llava:{path.name}" if lora is not None else f"llava:{path.name}")

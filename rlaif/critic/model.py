@@ -69,7 +69,7 @@ class CLIPVisionTower(nn.Module):
         x = pixels.float() / 255.0
         if x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bicubic", align_corners=False)
-        x = ((x - self.mean) / self.std).to(next(self.model.parameters()).dtype)
+        x = ((x - self.mean) / self.std).to(next(self.model.parameters()).dtype)  # the tower's own dtype
         hidden = self.model(pixel_values=x, output_hidden_states=True).hidden_states[self.feature_layer]
         n = hidden.shape[0]
         return hidden[:, 1:].reshape(n, self.grid, self.grid, self.hidden_size)
