@@ -6,7 +6,9 @@ checkpoint of every further run (e.g. batch 64), generate the critic's reply to 
 non-tie pair of each split, parse the verdict, and score accuracy against the
 ground truth (abstentions count as wrong and are reported). Further runs give
 the "CriticGPT (bs=N)" rows. ``--llava-dir`` adds the zero-shot LLaVA-1.5 row (no adapter).
-Writes ``OUT/table1.{md,csv,json}``, every reply in ``OUT/replies/ROW/SPLIT.jsonl``
+Writes ``OUT/table1.{md,csv,json}`` (verdicts parsed from the generated
+replies) and ``OUT/table1_binary.{md,csv,json}`` (the forced binary verdict,
+see :mod:`rlaif.critic.evaluate`), every reply in ``OUT/replies/ROW/SPLIT.jsonl``
 (a rerun with the same checkpoint and protocol reuses them: nothing is generated twice) and prints the table.
 """
 
@@ -91,15 +93,16 @@ def run(config: EvaluateCriticConfig) -> dict:
         splits = tuple(s for s in TABLE1_COLUMNS if s in have)
     datasets = {s: InstructionDataset(config.dataset, s) for s in splits}
     table: dict = {}
+    binary: dict = {}
     for name, spec, ckpt in rows_of(config):
         critic = None
-        table[name] = {}
+        table[name], binary[name] = {}, {}
         for split, ds in datasets.items():
             path = out / "replies" / _slug(name) / f"{split}.jsonl"
             key = {"checkpoint": str(ckpt.resolve()) if ckpt else spec.path,
                    "step": json.loads((ckpt / "meta.json").read_text())["step"] if ckpt else None,
                    "dataset": str(Path(config.dataset).resolve()), "split": split, "max_pairs": config.max_pairs,
-                   "max_new_tokens": config.max_new_tokens}
+                   "max_new_tokens": config.max_new_tokens, "records": 2}
             meta_path = path.with_suffix(".key.json")
             if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == key:
                 records = [json.loads(x) for x in path.read_text().splitlines()]
@@ -117,6 +120,10 @@ def run(config: EvaluateCriticConfig) -> dict:
                 tmp.rename(path)
                 meta_path.write_text(json.dumps(key, indent=2))
             table[name][split] = score(split, records)
+            binary[name][split] = score(split, records, binary=True)
     paths = write_table1(out, table)
-    print(paths["md"].read_text())
-    return {name: {s: v.to_dict() for s, v in r.items()} for name, r in table.items()}
+    bpaths = write_table1(out, binary, "table1_binary")
+    print("Free generation (verdict parsed from the reply):\n" + paths["md"].read_text())
+    print("Binary verdict (more likely of '1' / '2' after 'Answer:'):\n" + bpaths["md"].read_text())
+    return {"generation": {name: {s: v.to_dict() for s, v in r.items()} for name, r in table.items()},
+            "binary": {name: {s: v.to_dict() for s, v in r.items()} for name, r in binary.items()}}

@@ -245,3 +245,24 @@ def test_pick_pairs_spreads_over_tasks_and_skips_ties():
     assert len(picked) == 6 and all(entries[i]["verdict"] != 0 for i in picked)
     assert sorted(entries[i]["task"] for i in picked) == ["a", "a", "b", "b", "c", "c"]
     assert pick_pairs(entries, 6) == picked and len(pick_pairs(entries, None)) == 9
+
+
+def test_choice_logits_score_the_verdict_token(tokenizer, llava_dir):
+    from rlaif.critic.evaluate import binary_prefix
+
+    critic = load_llava_critic(llava_dir, lora=None, tokens_per_frame=4)
+    frames = torch.randint(0, 256, (2, 2, 3, 3, 32, 32), dtype=torch.uint8)
+    prompts = ["<video>\nWhich is better?", "Compare <video>"]
+    prefixes = [binary_prefix("Trajectory 1 is better. Answer: 0 then more"), binary_prefix("no verdict here")]
+    assert prefixes == ["Trajectory 1 is better. Answer:", "no verdict here\nAnswer:"]
+    lp = critic.choice_logits(prompts, prefixes, [" 1", " 2"], frames=frames)
+    assert lp.shape == (2, 2) and bool((lp <= 0).all())
+    # Same numbers as a direct forward pass on prompt + prefix + " 1".
+    enc = critic.tokenize([prompts[0]], [prefixes[0] + " 1"])
+    ids = enc["input_ids"][0].tolist()
+    emb, mask, _ = critic._embed(enc["input_ids"], enc["attention_mask"], critic.encode_frames(frames[:1]))
+    with torch.no_grad():
+        logits = critic.lm(inputs_embeds=emb, attention_mask=mask).logits[0].log_softmax(-1)
+    one = ids[-2]  # the " 1" token, before EOS
+    n_video = emb.shape[1] - len(ids)
+    assert torch.allclose(logits[len(ids) + n_video - 3, one], lp[0, 0], atol=1e-5)

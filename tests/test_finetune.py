@@ -128,8 +128,14 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
             assert s["accuracy"] == pytest.approx(s["correct"] / s["pairs"])
     md = (out / "table1.md").read_text()
     assert "| Model \\ Dataset | Train. | Test |" in md and "| CriticGPT |" in md
-    replies = (out / "replies" / "criticgpt" / "test.jsonl").read_text().splitlines()
-    assert all(json.loads(r)["truth"] in (1, 2) for r in replies)  # ties excluded
+    replies = [json.loads(r) for r in (out / "replies" / "criticgpt" / "test.jsonl").read_text().splitlines()]
+    assert all(r["truth"] in (1, 2) for r in replies)  # ties excluded
+    assert all(r["binary_verdict"] in (1, 2) and len(r["binary_logp"]) == 2 for r in replies)
+    binary = json.loads((out / "table1_binary.json").read_text())
+    assert list(binary) == list(table)
+    for name, row in binary.items():
+        for split, sc in row.items():
+            assert sc["abstained"] == 0 and sc["pairs"] == table[name][split]["pairs"]
     again = subprocess.run(cmd, capture_output=True, text=True)  # cached replies: same table, no generation
     assert again.returncode == 0 and json.loads((out / "table1.json").read_text()) == table
 

@@ -6,6 +6,13 @@ The verdict is parsed from the generated reply by
 :func:`rlaif.data.templates.parse_verdict`; a reply with no parsable verdict is
 an *abstention*: it counts as wrong in the accuracy and is reported as its own
 rate; a "0" (comparable) answer on a non-tie pair is wrong.
+
+The paper also *prompts for a binary judgement*. Our critics were fine-tuned
+with the dataset's instruction, which allows "0", so the binary verdict is
+read off the model instead (``binary_verdict``): its reply up to the last
+``Answer:`` (or the whole reply plus ``Answer:`` when it gave none) is fed back
+and the more likely of the next tokens " 1" and " 2" is the verdict. Both
+scores are reported.
 """
 
 from __future__ import annotations
@@ -21,9 +28,10 @@ from tqdm.auto import tqdm
 
 from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
-from rlaif.data.templates import parse_verdict
+from rlaif.data.templates import ANSWER_PREFIX, parse_verdict
 
-__all__ = ["TABLE1_COLUMNS", "SplitScore", "pick_pairs", "judge_split", "score", "table1_markdown", "write_table1"]
+__all__ = ["TABLE1_COLUMNS", "SplitScore", "pick_pairs", "judge_split", "binary_prefix", "score", "table1_markdown",
+           "write_table1"]
 
 TABLE1_COLUMNS = {
     "train": "Train.",
@@ -90,14 +98,29 @@ def judge_split(critic: CriticGPT, dataset: InstructionDataset, *, max_pairs: in
         chunk = idx[s:s + batch_size]
         items = [dataset[i] for i in chunk]
         frames = torch.stack([it["frames"] for it in items])
-        replies = critic.generate([it["prompt"] for it in items], frames=frames, max_new_tokens=max_new_tokens)
-        for i, it, reply in zip(chunk, items, replies):
+        prompts = [it["prompt"] for it in items]
+        features = critic.encode_frames(frames)
+        replies = critic.generate(prompts, features=features, max_new_tokens=max_new_tokens)
+        prefixes = [binary_prefix(r) for r in replies]
+        logp = critic.choice_logits(prompts, prefixes, [" 1", " 2"], features=features)
+        for i, it, reply, lp in zip(chunk, items, replies, logp.tolist()):
             records.append({"index": i, "id": it["id"], "truth": int(it["verdict"]), "reply": reply,
-                            "verdict": parse_verdict(reply)})
+                            "verdict": parse_verdict(reply), "binary_verdict": 1 if lp[0] >= lp[1] else 2,
+                            "binary_logp": lp})
     return records
 
 
-def score(split: str, records: Sequence[dict]) -> SplitScore:
+def binary_prefix(reply: str) -> str:
+    """The reply up to and including its last ``Answer:``; or the reply followed by ``Answer:``."""
+    at = reply.rfind(ANSWER_PREFIX)
+    return reply[:at + len(ANSWER_PREFIX)] if at >= 0 else reply.rstrip() + "\n" + ANSWER_PREFIX
+
+
+def score(split: str, records: Sequence[dict], *, binary: bool = False) -> SplitScore:
+    """Free-generation score, or (``binary``) the forced binary verdict's (no abstentions, no ties)."""
+    if binary:
+        return SplitScore(split=split, pairs=len(records),
+                          correct=sum(r["binary_verdict"] == r["truth"] for r in records), abstained=0, said_tie=0)
     return SplitScore(
         split=split, pairs=len(records),
         correct=sum(r["verdict"] == r["truth"] for r in records),
@@ -124,11 +147,11 @@ def table1_markdown(rows: dict[str, dict[str, SplitScore]], columns: dict[str, s
     return "\n".join(lines)
 
 
-def write_table1(out: str | Path, rows: dict[str, dict[str, SplitScore]]) -> dict[str, Path]:
-    """``table1.md``, ``table1.csv`` (one line per model x split) and ``table1.json``."""
+def write_table1(out: str | Path, rows: dict[str, dict[str, SplitScore]], name: str = "table1") -> dict[str, Path]:
+    """``NAME.md``, ``NAME.csv`` (one line per model x split) and ``NAME.json``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"md": out / "table1.md", "csv": out / "table1.csv", "json": out / "table1.json"}
+    paths = {"md": out / f"{name}.md", "csv": out / f"{name}.csv", "json": out / f"{name}.json"}
     paths["md"].write_text(table1_markdown(rows) + "\n")
     with paths["csv"].open("w", newline="") as f:
         w = csv.writer(f)

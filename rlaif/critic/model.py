@@ -263,6 +263,38 @@ class CriticGPT(nn.Module):
 
     # -------------------------------------------------------- inference
     @torch.no_grad()
+    def choice_logits(self, prompts: Sequence[str], continuations: Sequence[str], choices: Sequence[str], *,
+                      frames: torch.Tensor | None = None, features: torch.Tensor | None = None) -> torch.Tensor:
+        """Next-token log-probabilities ``(B, len(choices))`` of each choice after prompt + continuation.
+
+        A choice is scored by its first token after the continuation (``" 1"``
+        and ``" 2"`` are single tokens for the verdict); used to force a binary
+        verdict, as Table 1's protocol prompts for one.
+        """
+        if features is None:
+            features = self.encode_frames(frames)
+        device = next(self.projector.parameters()).device
+        rows, choice_ids = [], []
+        for p, c in zip(prompts, continuations):
+            prompt = tokenize_prompt(self.tokenizer, p, self.chat)
+            cont = self.tokenizer(" " + c.strip(), add_special_tokens=False)["input_ids"]
+            rows.append(prompt + cont)
+            ids = []
+            for choice in choices:
+                full = self.tokenizer(" " + c.strip() + choice, add_special_tokens=False)["input_ids"]
+                if full[:len(cont)] != cont or len(full) == len(cont):
+                    raise ValueError(f"choice {choice!r} does not tokenize as a continuation of {c[-30:]!r}")
+                ids.append(full[len(cont)])
+            choice_ids.append(ids)
+        ids = pad_right(rows, self.tokenizer.pad_token_id)
+        mask = pad_right([[1] * len(r) for r in rows], 0)
+        embeds, mask, _ = self._embed(ids.to(device), mask.to(device), features.to(device))
+        logits = self.lm(inputs_embeds=embeds, attention_mask=mask).logits  # (B, T', V)
+        last = logits[torch.arange(len(rows), device=device), mask.sum(1) - 1].float().log_softmax(-1)
+        return last.gather(1, torch.tensor(choice_ids, device=device))
+
+
+    @torch.no_grad()
     def generate(self, prompts: Sequence[str], *, frames: torch.Tensor | None = None,
                  features: torch.Tensor | None = None, max_new_tokens: int = 160, **generate_kwargs) -> list[str]:
         """Greedy replies for a batch (left-padded, KV-cached, through transformers' ``generate``).
