@@ -210,3 +210,13 @@ def test_auc():
     assert auc([0.9, 0.1], [False, True]) == 0.0
     assert auc([0.5, 0.5], [True, False]) == 0.5
     assert math.isnan(auc([0.3], [True]))
+
+
+def test_transform_on_an_env_without_pixels_says_what_to_do():
+    from torchrl.envs import TransformedEnv
+
+    from rlaif.envs import make_metaworld_env
+
+    env = TransformedEnv(make_metaworld_env("reach", from_pixels=False, seed=0), RewardModelTransform(RewardModel()))
+    with pytest.raises(KeyError, match="from_pixels=True"):
+        env.rollout(2)

@@ -58,7 +58,11 @@ class RewardModelTransform(Transform):
         self._copy_original: bool | None = None
 
     @torch.no_grad()
-    def _reward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def _reward(self, pixels: torch.Tensor | None) -> torch.Tensor:
+        if pixels is None:
+            raise KeyError(f"RewardModelTransform reads {self.in_keys[0]!r}, which the env does not emit; "
+                           "make the env with from_pixels=True (make_metaworld_env(..., from_pixels=True)) "
+                           "or pass in_key=<your frame key>")
         flat = pixels.reshape(-1, *pixels.shape[-3:])
         predict = getattr(self.reward_model, "predict", None)
         if callable(predict):  # the tensor fast path: no TensorDict built per step
@@ -75,7 +79,7 @@ class RewardModelTransform(Transform):
                                    and reward_key in keys)
         if self._copy_original:
             next_tensordict.set(self.original_reward_key, next_tensordict.get(reward_key).clone())
-        next_tensordict.set(reward_key, self._reward(next_tensordict.get(self.in_keys[0])))
+        next_tensordict.set(reward_key, self._reward(next_tensordict.get(self.in_keys[0], None)))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
