@@ -52,5 +52,7 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
 
 
 def test_train_reward_rejects_bad_arguments(tmp_path):
+    proc = _run(tmp_path, 1, extra=["--critic", "gpt4"])
+    assert proc.wait(timeout=60) != 0 and "critic must be 'oracle', 'criticgpt' or 'remote'" in proc.stderr.read()
     proc = _run(tmp_path, 1, extra=["--critic", "criticgpt"])
-    assert proc.wait(timeout=60) != 0 and "critic must be 'oracle' or 'remote'" in proc.stderr.read()
+    assert proc.wait(timeout=60) != 0 and "needs --critic-run DIR" in proc.stderr.read()
