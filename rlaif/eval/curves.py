@@ -68,14 +68,7 @@ def plot_success_curves(data: Mapping[str, Mapping[str, Sequence[Curve]]], path:
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate")
     axes[0][-1].legend(fontsize=7, loc="best")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title, dpi=120)
 
 
 def plot_frames_strip(strips: Mapping[str, np.ndarray], path: str | Path, *,
@@ -111,11 +104,17 @@ def plot_frames_strip(strips: Mapping[str, np.ndarray], path: str | Path, *,
                 ax.set_title(captions[c], fontsize=9)
             if c == 0:
                 ax.set_ylabel(label, fontsize=8)
+    return _save(fig, path, title, dpi=110)
+
+
+def _save(fig, path: str | Path, title: str | None, *, dpi: int) -> Path:
+    import matplotlib.pyplot as plt
+
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
