@@ -46,6 +46,7 @@ from rlaif.critic.data import encode_split, epoch_batches, split_text, take
 from rlaif.data.dataset import InstructionDataset
 
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)
+_FREE = ("progress", "threads", "device", "save_every")  # fields a resumed run may change
 
 
 @dataclass
@@ -200,7 +201,15 @@ def run(config: FinetuneConfig) -> dict:
     out = Path(config.out)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+        saved = out / "config.json"
+        if (out / "state" / "meta.json").exists() and saved.exists():  # resuming: the run must be the same run
+            before = {k: v for k, v in json.loads(saved.read_text()).items() if k not in _FREE}
+            now = {k: v for k, v in config_to_dict(config).items() if k not in _FREE}
+            changed = sorted(k for k in now if before.get(k) != now[k])
+            if changed:
+                raise ValueError(f"{out} holds a run with other settings ({', '.join(changed)}); resume it with "
+                                 "the same flags or choose another --out")
+        saved.write_text(json.dumps(config_to_dict(config), indent=2))
     train = InstructionDataset(config.dataset, "train")
     if config.backbone == "compact":
         if rank == 0:

@@ -109,6 +109,8 @@ def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path)
     a = load_file(str(reference / "checkpoints" / "frac_1" / "trainable.safetensors"))
     b = load_file(str(out / "checkpoints" / "frac_1" / "trainable.safetensors"))
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)  # nothing lost, nothing repeated
+    other = _finetune(out, dataset, "--epochs", "3", check=False)
+    assert other.returncode != 0 and "other settings (epochs)" in other.stderr
     assert _losses(out) == pytest.approx(_losses(reference), abs=1e-6)
 
 
