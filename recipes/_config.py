@@ -39,20 +39,19 @@ def _caster(tp: Any):
 
 
 def _build_parser(cls: type, prog: str | None, description: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=prog, description=description,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = argparse.ArgumentParser(prog=prog, description=description)  # each help text states its default
     parser.add_argument("--config", type=str, default=None, help="JSON file of field values (flags override it)")
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         tp = hints[f.name]
         default = f.default
-        if tp is bool:
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+        if tp is bool or (typing.get_origin(tp) is typing.Union and set(typing.get_args(tp)) == {bool, type(None)}):
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
                                 help=f"{f.metadata.get('help', '')} (default: {default})")
         else:
             shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-            parser.add_argument(flag, dest=f.name, type=_caster(tp), default=None,
+            parser.add_argument(flag, dest=f.name, type=_caster(tp), default=argparse.SUPPRESS,
                                 help=f"{f.metadata.get('help', '')} (default: {shown})")
     return parser
 
@@ -76,9 +75,8 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *, prog: str |
         for k, v in loaded.items():
             values[k] = tuple(v) if typing.get_origin(hints[k]) is tuple else v
     for f in dataclasses.fields(cls):
-        v = getattr(args, f.name)
-        if v is not None:
-            values[f.name] = v
+        if hasattr(args, f.name):  # given on the command line (``none`` included, for Optional fields)
+            values[f.name] = getattr(args, f.name)
     try:
         return cls(**values)
     except (TypeError, ValueError) as exc:

@@ -25,7 +25,8 @@ COMMANDS = {
 
 def _usage() -> str:
     lines = ["usage: rlaif COMMAND [options]   (rlaif COMMAND --help for its options)", "", "commands:"]
-    lines += [f"  {name:<12} {help_}" for name, (_, help_) in COMMANDS.items()]
+    width = max(map(len, COMMANDS))
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
     return "\n".join(lines)
 
 

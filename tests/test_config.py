@@ -1,0 +1,43 @@
+"""Recipe configs as command lines: types, optional booleans, config files, errors."""
+
+import json
+from dataclasses import dataclass
+from typing import Optional
+
+import pytest
+
+from recipes._config import cfg, parse_config
+
+
+@dataclass
+class _Config:
+    """A test config."""
+
+    name: str = cfg("x", "a string")
+    steps: int = cfg(3, "an int")
+    tasks: tuple[str, ...] = cfg(("a", "b"), "a tuple")
+    flag: bool = cfg(True, "a bool")
+    maybe: Optional[bool] = cfg(None, "unset means automatic")
+    limit: Optional[int] = cfg(5, "an optional int")
+
+
+def test_flags_override_file_and_defaults(tmp_path):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"steps": 7, "tasks": ["q"]}))
+    c = parse_config(_Config, ["--config", str(path), "--name", "y", "--no-flag", "--limit", "none"])
+    assert (c.name, c.steps, c.tasks, c.flag, c.maybe, c.limit) == ("y", 7, ("q",), False, None, None)
+    assert parse_config(_Config, ["--tasks", "r, s", "--steps", "2"]).tasks == ("r", "s")
+
+
+def test_optional_bool_is_a_switch_not_a_string():
+    assert parse_config(_Config, ["--no-maybe"]).maybe is False  # bool("false") would be True
+    assert parse_config(_Config, ["--maybe"]).maybe is True
+    assert parse_config(_Config, []).maybe is None
+
+
+def test_unknown_file_fields_are_refused(tmp_path, capsys):
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"stepz": 1}))
+    with pytest.raises(SystemExit):
+        parse_config(_Config, ["--config", str(path)])
+    assert "unknown fields" in capsys.readouterr().err
