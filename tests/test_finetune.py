@@ -98,7 +98,7 @@ def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path)
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and not (out / "state" / "meta.json").exists():
-        time.sleep(0.05)
+        time.sleep(0.01)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert (out / "state" / "meta.json").exists()

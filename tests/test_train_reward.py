@@ -36,9 +36,10 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
     out = tmp_path / "killed"
     proc = _run(out, 4)
     deadline = time.time() + 240
-    while time.time() < deadline and not (out / "checkpoint" / "epoch_0001").exists():
-        time.sleep(0.05)
-    time.sleep(0.3)  # land inside the next epoch or its checkpoint write
+    # Kill right after the first epoch checkpoint (older ones are pruned, so look for any); the run still
+    # has epochs, the LIV baseline and the quality figure ahead of it, seconds of work.
+    while time.time() < deadline and not any((out / "checkpoint").glob("epoch_*")):
+        time.sleep(0.01)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "metrics.json").exists()
