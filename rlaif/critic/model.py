@@ -165,8 +165,9 @@ class CriticGPT(nn.Module):
         name: recorded as the labeller's provenance.
 
     Examples:
-        >>> critic = build_compact_critic(...)                         # doctest: +SKIP
-        >>> critic.generate(frames, [prompt])[0]                      # doctest: +SKIP
+        >>> from rlaif.critic.checkpoint import load_run_critic
+        >>> critic = load_run_critic("runs/critic")                    # doctest: +SKIP
+        >>> critic.generate([prompt], frames=frames)[0]                # doctest: +SKIP
         'Trajectory 1 completes the task ... Answer: 1'
     """
 
