@@ -268,10 +268,13 @@ def run(config: FinetuneConfig) -> dict:
     history_path = out / "loss.jsonl"
     t0 = time.time()
     per_rank = config.batch_size // world
+    plan: tuple[int, list[list[int]]] = (-1, [])  # (epoch, this rank's batches of it)
     while step < total_steps:
         epoch, within = divmod(step, steps_per_epoch)
-        batch = epoch_batches(len(train), config.batch_size, seed=config.seed, epoch=epoch, rank=rank, world=world,
-                              drop_last=True)[within]
+        if plan[0] != epoch:
+            plan = (epoch, epoch_batches(len(train), config.batch_size, seed=config.seed, epoch=epoch, rank=rank,
+                                         world=world, drop_last=True))
+        batch = plan[1][within]
         assert len(batch) == per_rank
         # Answer tokens of the whole global batch, so every micro-batch's sum is scaled the same everywhere.
         enc = critic.tokenize(take(prompts, batch), take(answers, batch))
