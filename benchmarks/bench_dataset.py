@@ -31,7 +31,7 @@ from _common import print_table, write_json  # noqa: E402
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes  # noqa: E402
 from rlaif.data import DatasetConfig, build_dataset, plan_dataset  # noqa: E402
 from rlaif.data.builder import side_by_side  # noqa: E402
-from rlaif.utils.video import write_mp4  # noqa: E402
+from rlaif.utils.video import write_video  # noqa: E402
 
 TRAIN = ("plate-slide-side", "push", "door-open")
 TEST = ("reach", "button-press-topdown-wall")
@@ -47,7 +47,7 @@ def naive_build(store: TrajectoryStore, out: Path, config: DatasetConfig) -> int
             pair.append(store.load(eid)["frames", "pixels"].numpy()[idx])  # reload per sample
         np.save(out / f"{s.id}.npy", np.stack(pair))
         if config.write_videos:
-            write_mp4(out / f"{s.id}.mp4", side_by_side(*pair), fps=4, scale=config.video_scale)
+            write_video(out / f"{s.id}.mp4", side_by_side(*pair), fps=4, scale=config.video_scale)
         (out / f"{s.id}.json").write_text(json.dumps(s.record(f"{s.id}.mp4")))
     return len(samples)
 

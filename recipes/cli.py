@@ -19,7 +19,9 @@ COMMANDS = {
     "evaluate-critic": ("recipes.evaluate_critic", "Table 1: judgement accuracy of critic checkpoints per split"),
     "train-reward": ("recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
     "train-policy": ("recipes.train_policy", "train DrQ-v2 (pixels) or SAC (state) with the env, sparse, reward-model or LIV reward"),
-    "compare-rewards": ("recipes.compare_rewards", "tasks x seeds x rewards with the CPU SAC variant: success table and plots"),
+    "compare-rewards": ("recipes.compare_rewards", "tasks x seeds x rewards (CPU: SAC on state; paper: DrQ-v2): success table and plots"),
+    "pipeline": ("recipes.pipeline", "the whole paper in one resumable run directory (--preset cpu | paper | smoke)"),
+    "report": ("recipes.report", "RUN_DIR: the HTML + markdown report of a pipeline run"),
 }
 
 
@@ -40,6 +42,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rlaif: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[command][0])
+    positional = getattr(module, "POSITIONAL", None)  # e.g. `rlaif report RUN_DIR`
+    if positional and rest and not rest[0].startswith("-"):
+        rest = [f"--{positional}", *rest]
     module.run(parse_config(module.CONFIG, rest, prog=f"rlaif {command}"))
     return 0
 

@@ -17,7 +17,7 @@ import rlaif  # noqa: F401  (selects the headless GL backend before torchrl impo
 from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS
-from rlaif.utils import contact_sheet, write_mp4, write_png
+from rlaif.utils import contact_sheet, write_video, write_png
 
 TASK_SETS = {"train": TRAIN_TASKS, "test": TEST_TASKS, "all": ALL_TASKS}
 
@@ -69,7 +69,7 @@ def run(config: CollectConfig) -> dict:
     rows = []
     for meta in metas[: config.max_videos]:
         frames = store.load(meta.episode_id)["frames", "pixels"]
-        write_mp4(out / "videos" / f"{meta.episode_id}.mp4", frames, fps=10, scale=2)
+        write_video(out / "videos" / f"{meta.episode_id}.mp4", frames, fps=10, scale=2)
         status = f"success@{meta.first_success_step}" if meta.success else "fail"
         rows.append((f"{meta.task}  q={meta.quality:.2f}  {status}  return={meta.episode_return:.0f}", frames))
     if rows:

@@ -1,4 +1,8 @@
-"""``rlaif compare-rewards``: tasks x seeds x reward types with the CPU policy variant (seed Figures 3-4).
+"""``rlaif compare-rewards``: tasks x seeds x reward types (seed Figures 3-4).
+
+``--preset cpu`` (default) trains the CPU variant (SAC on the 39-dim state with
+the pixel reward); ``--preset paper`` trains DrQ-v2 on pixels at the paper's
+scale (300K frames; a GPU).
 
 For each task: a reward model per ``--reward-models name=DIR`` entry (``DIR``
 may contain ``{task}``); with none given, an oracle-labelled one is trained
@@ -31,6 +35,15 @@ from recipes._config import cfg, start_run
 from recipes.train_policy import REWARDS, TrainPolicyConfig
 from rlaif.envs import get_task
 
+PRESETS: dict[str, dict] = {
+    # measured on 2 CPU cores: about 2.5 min per 10K-frame SAC run with a pixel reward
+    "cpu": dict(agent="sac", frames=10_000, seed_frames=1000, eval_every=5000, image_size=64, hidden_dim=256,
+                batch_size=128, action_repeat=2),
+    # the seed paper: DrQ-v2, 300K frames (train-policy's paper preset)
+    "paper": dict(agent="drqv2", frames=300_000, seed_frames=4000, eval_every=10_000, image_size=84, hidden_dim=1024,
+                  batch_size=256, action_repeat=2),
+}
+
 
 @dataclass
 class CompareRewardsConfig:
@@ -42,22 +55,30 @@ class CompareRewardsConfig:
     rewards: tuple[str, ...] = cfg(("sparse", "env", "reward_model", "liv"), "reward types (reward_model: one row per --reward-models entry)")
     reward_models: tuple[str, ...] = cfg((), "name=DIR reward-model directories ({task} is replaced); empty: train an oracle one")
     liv: Optional[str] = cfg(None, "LIV reward directory ({task} replaced); default: train a compact LIV per task")
-    agent: str = cfg("sac", "sac (state, the CPU variant) | drqv2")
-    frames: int = cfg(10_000, "frames per policy run")
-    seed_frames: int = cfg(1000, "uniform-action frames per run")
-    eval_every: int = cfg(5000, "frames between evaluations")
+    preset: str = cfg("cpu", "cpu (SAC on state, minutes per run) | paper (DrQ-v2 on pixels, train-policy's paper "
+                             "preset: 300K frames, for GPUs); the fields below left unset come from it")
+    agent: Optional[str] = cfg(None, "sac (state, the CPU variant) | drqv2; preset cpu sac, paper drqv2")
+    frames: Optional[int] = cfg(None, "frames per policy run; preset cpu 10000, paper 300000")
+    seed_frames: Optional[int] = cfg(None, "uniform-action frames per run; preset cpu 1000, paper 4000")
+    eval_every: Optional[int] = cfg(None, "frames between evaluations; preset cpu 5000, paper 10000")
     eval_episodes: int = cfg(10, "episodes per evaluation")
-    image_size: int = cfg(64, "frame side of the reward models (and of drqv2's pixels)")
-    hidden_dim: int = cfg(256, "policy MLP width")
-    batch_size: int = cfg(128, "replay batch")
-    action_repeat: int = cfg(2, "Meta-World steps per env step")
+    image_size: Optional[int] = cfg(None, "frame side of the reward models (and of drqv2's pixels); preset cpu 64, paper 84")
+    hidden_dim: Optional[int] = cfg(None, "policy MLP width; preset cpu 256, paper 1024")
+    batch_size: Optional[int] = cfg(None, "replay batch; preset cpu 128, paper 256")
+    action_repeat: Optional[int] = cfg(None, "Meta-World steps per env step; preset cpu 2, paper 2")
     reward_episodes: int = cfg(24, "episodes collected to train the oracle reward model / LIV")
     reward_epochs: int = cfg(6, "epochs of the oracle reward model")
     liv_steps: int = cfg(300, "training steps of the compact LIV")
+    device: str = cfg("auto", "auto | cpu | cuda (policy networks)")
     threads: int = cfg(1, "torch CPU threads")
     progress: bool = cfg(True, "progress bars")
 
     def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
+        for k, v in PRESETS[self.preset].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
         for t in self.tasks:
             get_task(t)
         bad = [r for r in self.rewards if r not in REWARDS]
@@ -157,11 +178,12 @@ def run(config: CompareRewardsConfig) -> dict:
                 metrics_path = run_dir / "metrics.json"
                 if not metrics_path.exists():
                     policy_config = TrainPolicyConfig(
-                        out=str(run_dir), task=task, agent=config.agent, preset="cpu", seed=seed,
+                        out=str(run_dir), task=task, agent=config.agent, preset=config.preset, seed=seed,
                         frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
                         eval_episodes=config.eval_episodes, image_size=config.image_size,
                         hidden_dim=config.hidden_dim, batch_size=config.batch_size,
-                        action_repeat=config.action_repeat, threads=config.threads, progress=config.progress,
+                        action_repeat=config.action_repeat, device=config.device, threads=config.threads,
+                        progress=config.progress,
                         **overrides)
                     train_policy(policy_config)
                 metrics = json.loads(metrics_path.read_text())

@@ -424,9 +424,9 @@ def run(config: TrainPolicyConfig) -> dict:
             if metrics[k] is not None:
                 logger.log_scalar(f"eval/{k}", metrics[k], step=frame)
         if video is not None:
-            from rlaif.utils.video import write_mp4
+            from rlaif.utils.video import write_video
 
-            write_mp4(out / "videos" / f"eval_{frame:07d}.mp4", video, fps=15)
+            write_video(out / "videos" / f"eval_{frame:07d}.mp4", video, fps=15)
             logger.log_video("eval/video", torch.from_numpy(video).unsqueeze(0), step=frame)
             if final:
                 t = video.shape[0]

@@ -10,7 +10,8 @@ rule on held-out pairs. Writes ``OUT/reward_model/`` (safetensors + json),
 ``OUT/labels.jsonl``, ``OUT/metrics.json``, ``OUT/reward_quality.{json,png}``
 (Figure 5 on the validation episodes: dense, sparse, a compact LIV trained
 here on the same episodes, and the learned reward: normalised returns,
-success AUC, pairwise agreement) and TorchRL CSV logs; a killed run
+success AUC, pairwise agreement), ``OUT/liv/`` (that compact LIV with the
+task's text goal, for ``rlaif train-policy --reward liv``) and TorchRL CSV logs; a killed run
 resumes from its last complete epoch checkpoint (``OUT/checkpoint/epoch_XXXX/``).
 """
 
@@ -33,7 +34,7 @@ from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, 
 from rlaif.envs import get_task
 from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
 from rlaif.reward.labeller import CriticLabeller, OracleBackend, RemoteBackend
-from rlaif.reward.liv import LIVReward, train_liv
+from rlaif.reward.liv import LIVReward, save_liv, train_liv
 from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
 from rlaif.reward.quality import reward_quality, write_reward_quality
 
@@ -58,6 +59,9 @@ class TrainRewardConfig:
     critic: str = cfg("oracle", "'oracle', 'criticgpt' (--critic-run) or 'remote' (--endpoint)")
     critic_run: Optional[str] = cfg(None, "criticgpt: a `rlaif finetune` run directory")
     critic_checkpoint: str = cfg("frac_1", "criticgpt: which checkpoint of the run (frac_0.125 ... frac_1)")
+    critic_device: str = cfg("cpu", "criticgpt: device the critic labels on (cpu or cuda)")
+    critic_verdict: str = cfg("generate", "criticgpt: 'generate' (parsed from the reply; unparsable = abstain), "
+                                          "'scored' (likeliest Answer 0/1/2 after the reply) or 'binary' (1 vs 2)")
     mistake_rate: float = cfg(0.0, "oracle: B-Pref mistake probability")
     skip_threshold: float = cfg(0.0, "oracle: abstain when both segments fail below this progress")
     myopic_fraction: float = cfg(1.0, "oracle: judge only this last fraction of each segment")
@@ -78,6 +82,8 @@ class TrainRewardConfig:
             raise ValueError(f"critic must be 'oracle', 'criticgpt' or 'remote', got {self.critic!r}")
         if self.critic == "criticgpt" and not self.critic_run:
             raise ValueError("--critic criticgpt needs --critic-run DIR (a `rlaif finetune` output directory)")
+        if self.critic_verdict not in ("generate", "scored", "binary"):
+            raise ValueError(f"critic_verdict must be 'generate', 'scored' or 'binary', got {self.critic_verdict!r}")
         if self.critic == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--critic remote needs --endpoint and --remote-model")
         if not 0.0 < self.val_fraction < 1.0:
@@ -107,7 +113,8 @@ def _labeller(config: TrainRewardConfig, out: Path) -> CriticLabeller:
     elif config.critic == "criticgpt":
         from rlaif.critic.backend import CriticGPTBackend
 
-        backend = CriticGPTBackend.from_run(config.critic_run, checkpoint=config.critic_checkpoint, task=config.task)
+        backend = CriticGPTBackend.from_run(config.critic_run, checkpoint=config.critic_checkpoint, task=config.task,
+                                           device=config.critic_device, verdict=config.critic_verdict)
     else:
         backend = RemoteBackend(config.endpoint, config.remote_model, task=config.task)
     return CriticLabeller(backend, cache=out / "labels.jsonl")
@@ -158,6 +165,7 @@ def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, va
         goal = get_task(config.task).goal
         encoder, text = train_liv(train_eps, [goal] * len(train_eps), steps=config.liv_steps, seed=config.seed)
         liv_text = LIVReward.from_text(encoder, text, goal)
+        save_liv(out / "liv", liv_text, extra={"task": config.task, "goal_text": goal, "episodes": len(train_eps)})
         finals = torch.stack([ep["pixels"][-1] for ep in train_eps if bool(ep["next", "success"].any())])
         liv_image = LIVReward.from_goal_frames(encoder, finals)
         rewards["LIV compact (text goal)"] = lambda f: liv_text.rewards(f["pixels"])
@@ -184,6 +192,10 @@ def run(config: TrainRewardConfig) -> dict:
     kept = ~labelled["abstained"]
     decided = kept & (train_truth != 0.5)
     label_agreement = float((labelled["preference"][decided] == train_truth[decided]).float().mean())
+    if not bool(kept.any()):
+        raise SystemExit(f"the critic ({labelled['critic']}) abstained on all {len(kept)} training pairs: nothing to "
+                         "train on. Check it with `rlaif evaluate-critic`, or read its verdicts by likelihood with "
+                         "--critic-verdict scored")
     data = labelled.select(("segment_0", "pixels"), ("segment_1", "pixels"), "preference")[kept]
 
     torch.manual_seed(config.seed)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# One-time, idempotent set-up: headless GL, a virtual environment, the CPU torch
-# wheel, and rlaif (editable) with its test extras. Sourced by run.sh and test.sh.
+# One-time, idempotent set-up: headless GL, headless Chromium (report test), a virtual
+# environment, the CPU torch wheel, and rlaif (editable) with its test extras. Sourced by run.sh and test.sh.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${RLAIF_VENV:-$ROOT/.venv}"
@@ -14,6 +14,17 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libOSMesa\.so'; then
   else
     echo "[setup] OSMesa is missing; install it with:  sudo apt-get install -y libosmesa6" >&2
     exit 1
+  fi
+fi
+
+# 1b. Headless Chromium for the report test (tests/test_pipeline.py); optional for everything else.
+if ! command -v chromedriver >/dev/null || ! { command -v chromium >/dev/null || command -v chromium-browser >/dev/null; }; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+    echo "[setup] installing chromium and chromium-driver (the report test's headless browser)"
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver >/dev/null
+  else
+    echo "[setup] chromium/chromium-driver missing: the report test will fail; install them with:" \
+         " sudo apt-get install -y chromium chromium-driver" >&2
   fi
 fi
 

@@ -172,3 +172,11 @@ def test_criticgpt_backend_labels_pairs_through_the_labeller(reference, dataset,
     assert again["preference"].nan_to_num(7).tolist() == pref.nan_to_num(7).tolist()
     with pytest.raises(FileNotFoundError, match="no critic.json"):
         CriticGPTBackend.from_run(tmp_path)
+    # verdicts read by likelihood after the reply: never an abstention; binary never a tie
+    for mode, allowed in (("scored", {0.0, 0.5, 1.0}), ("binary", {0.0, 1.0})):
+        scored = CriticGPTBackend.from_run(reference, task="reach", max_new_tokens=12, batch_size=2, verdict=mode)
+        got = CriticLabeller(scored)(pairs.clone())
+        assert not got["abstained"].any() and set(got["preference"].tolist()) <= allowed, mode
+        assert f"verdict={mode}" in got["critic"]
+    with pytest.raises(ValueError, match="verdict must be one of"):
+        CriticGPTBackend.from_run(reference, verdict="loudest")

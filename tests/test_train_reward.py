@@ -5,6 +5,8 @@ import subprocess
 import sys
 import time
 
+import torch
+
 from rlaif.reward import load_reward_model
 
 ARGS = ["--task", "reach", "--episodes", "6", "--image-size", "32", "--segment-frames", "5", "--train-pairs", "48",
@@ -30,6 +32,10 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
                             "reward model (oracle)"}
     assert all(0.0 <= v["pairwise_agreement"] <= 1.0 for v in quality.values())
     assert (tmp_path / "ref" / "reward_quality.png").stat().st_size > 1000
+    from rlaif.reward.liv import load_liv
+
+    liv = load_liv(tmp_path / "ref" / "liv")  # the LIV baseline is kept for `train-policy --reward liv`
+    assert liv.rewards(torch.zeros(3, 3, 32, 32, dtype=torch.uint8)).shape == (3,)
     model = load_reward_model(tmp_path / "ref" / "reward_model")
     assert model.config.ensemble_size == 2
 

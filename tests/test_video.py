@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlaif.utils import contact_sheet, write_mp4, write_png
+from rlaif.utils import contact_sheet, write_video, write_png
 
 
 def test_contact_sheet_layout():
@@ -15,21 +15,27 @@ def test_contact_sheet_layout():
     np.testing.assert_array_equal(sheet[10:26:2, 0:16:2], a[0].permute(1, 2, 0).numpy())
 
 
-def test_mp4_and_png_roundtrip(tmp_path):
+@pytest.mark.parametrize("suffix", [".mp4", ".webm"])
+def test_video_and_png_roundtrip(tmp_path, suffix):
     frames = np.zeros((6, 16, 16, 3), dtype=np.uint8)
     frames[:, :, :8] = 200
-    path = write_mp4(tmp_path / "v.mp4", frames, fps=5)
+    path = write_video(tmp_path / f"v{suffix}", frames, fps=5)
     cap = cv2.VideoCapture(str(path))
-    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 6
+    count = 0
     ok, first = cap.read()
+    while ok:
+        count += 1
+        ok, _ = cap.read()
     cap.release()
-    assert ok and first[:, :8].mean() > 150 and first[:, 8:].mean() < 50
+    assert count == 6 and first[:, :8].mean() > 150 and first[:, 8:].mean() < 50
     write_png(tmp_path / "p.png", frames[0])
     assert cv2.imread(str(tmp_path / "p.png")).shape == (16, 16, 3)
 
 
 def test_bad_frames():
     with pytest.raises(ValueError, match="uint8"):
-        write_mp4("/tmp/x.mp4", np.zeros((2, 8, 8, 3), dtype=np.float32))
+        write_video("/tmp/x.mp4", np.zeros((2, 8, 8, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match="suffix"):
+        write_video("/tmp/x.avi", np.zeros((2, 8, 8, 3), dtype=np.uint8))
     with pytest.raises(ValueError, match="channels"):
         contact_sheet([("x", np.zeros((2, 5, 8, 8), dtype=np.uint8))])

@@ -293,7 +293,7 @@ def build_dataset(store_root: str | os.PathLike, out: str | os.PathLike, config:
                   progress: bool = True, overwrite: bool = False) -> dict[str, Any]:
     """Build (or resume building) the dataset at ``out`` from the store at ``store_root``; return the card."""
     from rlaif.data.card import make_card, write_card  # local: the card module imports matplotlib
-    from rlaif.utils.video import write_mp4
+    from rlaif.utils.video import write_video
 
     store = TrajectoryStore(store_root)
     out = Path(out)
@@ -344,7 +344,7 @@ def build_dataset(store_root: str | os.PathLike, out: str | os.PathLike, config:
             if not path.exists():
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(path.stem + ".tmp.mp4")
-                write_mp4(tmp, side_by_side(bank[s.segments[0]], bank[s.segments[1]]), fps=4, scale=config.video_scale)
+                write_video(tmp, side_by_side(bank[s.segments[0]], bank[s.segments[1]]), fps=4, scale=config.video_scale)
                 os.replace(tmp, path)
             bar.update(1)
         records[s.split].append(s.record(video))

@@ -1,4 +1,4 @@
-"""Writing frames people look at: mp4 videos and labelled contact sheets (OpenCV)."""
+"""Writing frames people look at: mp4/WebM videos and labelled contact sheets (OpenCV)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["to_hwc_uint8", "write_mp4", "write_png", "contact_sheet"]
+__all__ = ["to_hwc_uint8", "write_video", "write_png", "contact_sheet"]
 
 
 def to_hwc_uint8(frames) -> np.ndarray:
@@ -25,17 +25,23 @@ def to_hwc_uint8(frames) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def write_mp4(path: str | os.PathLike, frames, fps: float = 10.0, scale: int = 1) -> Path:
-    """Write ``[T, 3, H, W]`` (or ``[T, H, W, 3]``) RGB uint8 frames as an mp4 (``mp4v``)."""
+_CODECS = {".mp4": "mp4v", ".webm": "VP80"}  # VP8 WebM plays in every browser; OpenCV's mp4 is MPEG-4 part 2
+
+
+def write_video(path: str | os.PathLike, frames, fps: float = 10.0, scale: int = 1) -> Path:
+    """Write ``[T, 3, H, W]`` (or ``[T, H, W, 3]``) RGB uint8 frames as a video; the suffix picks the codec:
+    ``.mp4`` (``mp4v``, for players) or ``.webm`` (VP8, for web pages such as ``rlaif report``'s)."""
     video = to_hwc_uint8(frames)
     if video.ndim != 4 or len(video) == 0:
         raise ValueError(f"expected a non-empty [T, H, W, 3] video, got shape {video.shape}")
     path = Path(path)
+    if path.suffix.lower() not in _CODECS:
+        raise ValueError(f"cannot write {path}: the suffix must be one of {sorted(_CODECS)}")
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = video.shape[1] * scale, video.shape[2] * scale
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*_CODECS[path.suffix.lower()]), float(fps), (w, h))
     if not writer.isOpened():
-        raise RuntimeError(f"OpenCV could not open an mp4 writer for {path}")
+        raise RuntimeError(f"OpenCV could not open a {path.suffix} writer for {path}")
     try:
         for frame in video:
             if scale != 1:

@@ -1,0 +1,259 @@
+"""``rlaif report RUN_DIR``: one self-contained HTML report (and a markdown one) of a pipeline run.
+
+Reads what ``rlaif pipeline`` wrote into ``RUN_DIR`` and writes
+``RUN_DIR/report/``: ``report.html`` (figures and the sample video embedded
+as data URIs: one file to send or open anywhere), ``report.md`` with the same
+content linking ``figures/*.png`` and ``pair.webm`` beside it. Sections:
+
+1. the run (preset, stage timings, what the models are);
+2. Table 1 (the critic's accuracy per split; free generation and the forced
+   binary verdict) next to the seed paper's numbers;
+3. a sample test pair: the video the critic watched, its analysis and
+   verdict, and the ground truth's chain of thought;
+4. reward quality per task (Figure 5 style);
+5. policy success curves (Figure 3 style), the final success table and
+   frame strips (Figure 4 style);
+6. the manifest (config, versions, seeds, hashes).
+
+A missing piece (a stage not run yet) is reported as missing, not fatal.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import rlaif  # noqa: F401  (headless GL backend first)
+from recipes._config import cfg
+
+POSITIONAL = "run"  # `rlaif report RUN_DIR`
+
+# The seed paper's Table 1 (LLaVA-1.5-7B based CriticGPT, 24K training samples), for comparison.
+PAPER_TABLE1 = {
+    "LLaVA-1.5": (0.439, 0.412, 0.452, 0.478, 0.444, 0.550),
+    "CriticGPT (12.5%)": (0.916, 0.943, 0.545, 0.889, 0.942, 0.631),
+    "CriticGPT (25%)": (0.921, 0.970, 0.542, 0.882, 0.855, 0.590),
+    "CriticGPT (50%)": (0.925, 0.990, 0.499, 0.981, 1.000, 0.606),
+    "CriticGPT (bs=64)": (0.939, 0.972, 0.545, 0.967, 0.892, 0.565),
+    "CriticGPT": (0.944, 0.999, 0.706, 1.000, 1.000, 0.746),
+}
+PAPER_COLUMNS = ("Train.", "Test", "Hard Test", "plate-slide-side", "button-press-topdown-wall", "button-press (hard)")
+
+
+@dataclass
+class ReportConfig:
+    """Write the HTML + markdown report of a pipeline run directory."""
+
+    run: str = cfg("runs/pipeline", "the run directory (`rlaif pipeline --out`); also the first positional argument")
+    out: Optional[str] = cfg(None, "output directory; default RUN/report")
+    title: str = cfg("rlaif: robot learning from AI feedback (CriticGPT reproduction)", "report title")
+
+    def __post_init__(self) -> None:
+        if not Path(self.run).is_dir():
+            raise ValueError(f"run directory {self.run} does not exist; pass the --out of `rlaif pipeline`")
+
+
+CONFIG = ReportConfig
+
+
+class _Doc:
+    """Builds the HTML and the markdown side by side, so the two never disagree."""
+
+    def __init__(self, out: Path) -> None:
+        self.out, self.html, self.md = out, [], []
+
+    def heading(self, text: str, level: int = 2) -> None:
+        self.html.append(f"<h{level}>{html.escape(text)}</h{level}>")
+        self.md.append(f"{'#' * level} {text}\n")
+
+    def para(self, text: str) -> None:
+        self.html.append(f"<p>{html.escape(text)}</p>")
+        self.md.append(text + "\n")
+
+    def pre(self, text: str, cls: str = "") -> None:
+        self.html.append(f"<pre class='{cls}'>{html.escape(text)}</pre>")
+        self.md.append("```\n" + text + "\n```\n")
+
+    def table(self, header: list[str], rows: list[list[Any]], caption: str = "") -> None:
+        fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else ("–" if v is None else str(v))  # noqa: E731
+        cells = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+        body = "".join("<tr>" + "".join(f"<td>{html.escape(fmt(v))}</td>" for v in row) + "</tr>" for row in rows)
+        cap = f"<caption>{html.escape(caption)}</caption>" if caption else ""
+        self.html.append(f"<table>{cap}<thead><tr>{cells}</tr></thead><tbody>{body}</tbody></table>")
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
+        self.md.append((caption + "\n\n" if caption else "") + "\n".join(lines) + "\n")
+
+    def image(self, path: Path, alt: str) -> None:
+        name = f"figures/{len(list((self.out / 'figures').glob('*.png'))):02d}_{path.name}"
+        (self.out / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, self.out / name)
+        data = base64.b64encode(path.read_bytes()).decode()
+        self.html.append(f"<figure><img alt='{html.escape(alt)}' src='data:image/png;base64,{data}'>"
+                         f"<figcaption>{html.escape(alt)}</figcaption></figure>")
+        self.md.append(f"![{alt}]({name})\n")
+
+    def video(self, path: Path, caption: str) -> None:
+        data = base64.b64encode(path.read_bytes()).decode()
+        self.html.append(f"<figure><video controls loop muted autoplay playsinline "
+                         f"src='data:video/webm;base64,{data}'></video><figcaption>{html.escape(caption)}"
+                         f"</figcaption></figure>")
+        self.md.append(f"[{caption}]({path.relative_to(self.out).as_posix()})\n")
+
+    def missing(self, what: str) -> None:
+        self.html.append(f"<p class='missing'>Not available: {html.escape(what)}</p>")
+        self.md.append(f"*Not available: {what}*\n")
+
+
+_CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}
+td:first-child,th:first-child{text-align:left}caption{text-align:left;font-style:italic;margin-bottom:4px}
+img,video{max-width:100%;image-rendering:pixelated}figure{margin:1em 0}pre{background:#f6f6f6;padding:8px;
+white-space:pre-wrap;font-size:13px}.missing{color:#a00}.note{background:#fff8e0;padding:8px}"""
+
+
+def _load(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _table1(doc: _Doc, run_dir: Path) -> None:
+    doc.heading("Table 1: the critic's judgement accuracy")
+    free, binary = _load(run_dir / "table1" / "table1.json"), _load(run_dir / "table1" / "table1_binary.json")
+    if not free:
+        doc.missing("RUN/table1/table1.json (stage evaluate-critic)")
+        return
+    from rlaif.critic.evaluate import TABLE1_COLUMNS
+
+    doc.para("Accuracy against the ground-truth rule, ties excluded (as the paper). 'Free generation' parses the "
+             "verdict from the critic's generated analysis (an unparsable reply counts as wrong and is an "
+             "abstention); 'binary' forces the choice between 'Answer: 1' and 'Answer: 2' by their likelihood, "
+             "the paper's 'prompting the model to provide binary judgments'.")
+    for name, table in (("free generation", free), ("binary verdict", binary or {})):
+        splits = [s for s in TABLE1_COLUMNS if any(s in row for row in table.values())]
+        titles = [TABLE1_COLUMNS[s] for s in splits]
+        rows = [[row_name] + [row.get(s, {}).get("accuracy") for s in splits] for row_name, row in table.items()]
+        pairs = {s: next((row[s]["pairs"] for row in table.values() if s in row), None) for s in splits}
+        caption = f"This run, {name}; pairs per column: " + ", ".join(f"{t} {pairs[s]}" for s, t in
+                                                                      zip(splits, titles))
+        doc.table(["Model \\ Dataset"] + titles, rows, caption)
+        abst = {r: max((v.get("abstained", 0) / max(v.get("pairs", 1), 1)) for v in row.values())
+                for r, row in table.items()}
+        if name == "free generation" and any(abst.values()):
+            doc.para("Largest abstention rate per row: " + ", ".join(f"{r} {a:.2f}" for r, a in abst.items()))
+    doc.table(["Model \\ Dataset", *PAPER_COLUMNS], [[k, *v] for k, v in PAPER_TABLE1.items()],
+              "The seed paper (LLaVA-1.5-7B, 24K training samples, GPUs)")
+
+
+def _sample_pair(doc: _Doc, run_dir: Path) -> None:
+    doc.heading("A test pair, as the critic saw it")
+    replies_file = run_dir / "table1" / "replies" / "criticgpt" / "test.jsonl"
+    if not replies_file.exists():
+        doc.missing("the critic's replies on the test split (stage evaluate-critic)")
+        return
+    from rlaif.data.builder import side_by_side
+    from rlaif.data.dataset import InstructionDataset
+    from rlaif.utils.video import write_video
+
+    reply = json.loads(replies_file.read_text().splitlines()[0])
+    item = InstructionDataset(run_dir / "dataset", "test", check_videos=False)[reply["index"]]
+    frames = item["frames"].numpy()
+    video = write_video(doc.out / "pair.webm", side_by_side(frames[0], frames[1]), fps=2,
+                        scale=max(1, 256 // frames.shape[-1]))
+    doc.video(video, f"{item['id']} ({item['task']}, unseen in fine-tuning): trajectory 1 left, 2 right")
+    verdict = {1: "trajectory 1", 2: "trajectory 2", 0: "equally good", None: "no parsable verdict (abstention)"}
+    doc.para(f"Ground truth: {verdict[reply['truth']]}. The critic's generated verdict: "
+             f"{verdict.get(reply['verdict'], reply['verdict'])}; its forced binary verdict: "
+             f"{verdict[reply.get('binary_verdict')]}.")
+    doc.pre("Prompt (question + instruction):\n" + item["question"] + "\n" + item["instruction"])
+    doc.pre("The critic's analysis:\n" + reply["reply"].strip())
+    doc.pre("Ground-truth chain of thought (from the simulator's god's-eye information):\n" + item["answer"])
+
+
+def _reward(doc: _Doc, run_dir: Path, tasks: list[str]) -> None:
+    doc.heading("Reward quality (Figure 5 style)")
+    if not tasks:
+        doc.missing("RUN/reward/TASK (stage train-reward)")
+        return
+    doc.para("On held-out episodes of graded quality: each reward's normalised episode return for successful and "
+             "failed episodes, the AUC of separating them, and agreement with the ground-truth preference on "
+             "held-out segment pairs. The reward model learnt from the critic's labels; the compact LIV was "
+             "trained here on the same episodes (the official LIV weights were not used).")
+    for task in tasks:
+        metrics = _load(run_dir / "reward" / task / "metrics.json")
+        if not metrics:
+            doc.missing(f"RUN/reward/{task}/metrics.json")
+            continue
+        rows = [[name, v["auc_success"], v["pairwise_agreement"]] for name, v in metrics["reward_quality"].items()]
+        doc.table(["reward", "success AUC", "pairwise agreement"], rows,
+                  f"{task}: critic labels agree with the ground truth on "
+                  f"{metrics['label_agreement_with_ground_truth']:.3f} of decided training pairs "
+                  f"({metrics['abstained']} abstentions of {metrics['train_pairs']})")
+        png = run_dir / "reward" / task / "reward_quality.png"
+        if png.exists():
+            doc.image(png, f"{task}: normalised returns per reward, successful vs failed episodes")
+
+
+def _policy(doc: _Doc, run_dir: Path) -> None:
+    doc.heading("Policy learning (Figures 3 and 4 style)")
+    results = _load(run_dir / "policy" / "results.json")
+    if not results:
+        doc.missing("RUN/policy/results.json (stage compare-rewards)")
+        return
+    c = results["config"]
+    doc.para(f"Agent {c['agent']}, {c['frames']} frames per run, {len(c['seeds'])} seed(s), "
+             f"{c['eval_episodes']} deterministic evaluation episodes; mean ± standard error over seeds.")
+    rows = [[r["task"], r["reward"], f"{r['final_success_mean']:.2f} ± {r['final_success_stderr']:.2f}",
+             f"{r['final_env_return_mean']:.1f} ± {r['final_env_return_stderr']:.1f}"] for r in results["results"]]
+    doc.table(["task", "reward", "final success", "final env return"], rows, "Final evaluation")
+    if (run_dir / "policy" / "success_curves.png").exists():
+        doc.image(run_dir / "policy" / "success_curves.png", "Success rate during training, per reward")
+    for strip in sorted((run_dir / "policy").glob("frames_strip_*.png")):
+        doc.image(strip, f"Initial, intermediate and final frames of an evaluation episode: {strip.stem[13:]}")
+
+
+def run(config: ReportConfig) -> dict:
+    run_dir = Path(config.run)
+    out = Path(config.out) if config.out else run_dir / "report"
+    shutil.rmtree(out / "figures", ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = _load(run_dir / "manifest.json") or {}
+    doc = _Doc(out)
+    doc.heading(config.title, 1)
+    stages = manifest.get("stages", {})
+    preset = manifest.get("preset", "unknown")
+    doc.html.append("<p class='note'>" + html.escape(
+        f"Preset '{preset}'. " + ("The critic is the compact CPU model of this repository (a CNN vision encoder and "
+                                  "a small Llama LM pretrained here from the dataset, then LoRA + projector "
+                                  "fine-tuning), not LLaVA-1.5-7B; every number below comes from the models this "
+                                  "run trained, at the scale in the manifest."
+                                  if preset != "paper" else "LLaVA-1.5 backbone from the local weights directory "
+                                                            "named in the manifest.")) + "</p>")
+    doc.md.append(f"> Preset '{preset}'. Every number below comes from the models this run trained; see the "
+                  "manifest for the scale.\n")
+    if stages:
+        doc.table(["stage", "status", "minutes", "finished"],
+                  [[name, s.get("status"), round(s.get("seconds", 0.0) / 60, 1), s.get("finished")]
+                   for name, s in stages.items()], "Stages of this run")
+    _table1(doc, run_dir)
+    _sample_pair(doc, run_dir)
+    tasks = sorted(p.name for p in (run_dir / "reward").iterdir() if p.is_dir()) if (run_dir / "reward").is_dir() else []
+    _reward(doc, run_dir, tasks)
+    _policy(doc, run_dir)
+    doc.heading("Manifest")
+    if manifest:
+        doc.html.append("<details><summary>manifest.json (config, versions, seeds, content hashes)</summary>")
+        doc.pre(json.dumps(manifest, indent=2))
+        doc.html.append("</details>")
+    else:
+        doc.missing("RUN/manifest.json")
+    page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(config.title)}</title>"
+            f"<style>{_CSS}</style></head><body>" + "\n".join(doc.html) + "</body></html>\n")
+    (out / "report.html").write_text(page)
+    (out / "report.md").write_text("\n".join(doc.md))
+    print(f"report at {out / 'report.html'} (and report.md)")
+    return {"html": str(out / "report.html"), "markdown": str(out / "report.md")}
