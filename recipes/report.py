@@ -237,7 +237,8 @@ def run(config: ReportConfig) -> dict:
                   "manifest for the scale.\n")
     if stages:
         doc.table(["stage", "status", "minutes", "finished"],
-                  [[name, s.get("status"), round(s.get("seconds", 0.0) / 60, 1), s.get("finished")]
+                  [[name, "this report" if name == "report" and s.get("status") == "running" else s.get("status"),
+                    round(s.get("seconds", 0.0) / 60, 1), s.get("finished")]
                    for name, s in stages.items()], "Stages of this run")
     _table1(doc, run_dir)
     _sample_pair(doc, run_dir)
