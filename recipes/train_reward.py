@@ -62,6 +62,8 @@ class TrainRewardConfig:
     critic_device: str = cfg("cpu", "criticgpt: device the critic labels on (cpu or cuda)")
     critic_verdict: str = cfg("generate", "criticgpt: 'generate' (parsed from the reply; unparsable = abstain), "
                                           "'scored' (likeliest Answer 0/1/2 after the reply) or 'binary' (1 vs 2)")
+    critic_swap: bool = cfg(False, "criticgpt: judge each pair in both orders and combine (cancels position "
+                                   "bias; twice the labelling cost)")
     mistake_rate: float = cfg(0.0, "oracle: B-Pref mistake probability")
     skip_threshold: float = cfg(0.0, "oracle: abstain when both segments fail below this progress")
     myopic_fraction: float = cfg(1.0, "oracle: judge only this last fraction of each segment")
@@ -114,7 +116,8 @@ def _labeller(config: TrainRewardConfig, out: Path) -> CriticLabeller:
         from rlaif.critic.backend import CriticGPTBackend
 
         backend = CriticGPTBackend.from_run(config.critic_run, checkpoint=config.critic_checkpoint, task=config.task,
-                                           device=config.critic_device, verdict=config.critic_verdict)
+                                           device=config.critic_device, verdict=config.critic_verdict,
+                                           swap=config.critic_swap)
     else:
         backend = RemoteBackend(config.endpoint, config.remote_model, task=config.task)
     return CriticLabeller(backend, cache=out / "labels.jsonl")

@@ -180,3 +180,55 @@ def test_criticgpt_backend_labels_pairs_through_the_labeller(reference, dataset,
         assert f"verdict={mode}" in got["critic"]
     with pytest.raises(ValueError, match="verdict must be one of"):
         CriticGPTBackend.from_run(reference, verdict="loudest")
+    both = CriticGPTBackend.from_run(reference, task="reach", max_new_tokens=12, batch_size=2, verdict="scored",
+                                     swap=True)
+    got = CriticLabeller(both)(pairs.clone())
+    assert not got["abstained"].any() and "swap" in got["critic"]
+    assert all("[trajectory 1 = segment 1]" in t for t in got["critic_text"].tolist())
+
+
+class _PositionBiasedCritic:
+    """Always prefers whatever is shown second: what order swapping must cancel."""
+
+    name = "biased"
+
+    def eval(self):
+        return self
+
+    def generate(self, prompts, frames, max_new_tokens):
+        # says "2" unless trajectory 1's first pixel is 7 (an unparsable reply then)
+        return ["garbled" if int(f[0, 0, 0, 0, 0]) == 7 else "Answer: 2" for f in frames]
+
+    def choice_logits(self, prompts, prefixes, choices, frames):
+        base = {" 0": -3.0, " 1": -2.0, " 2": -0.2}
+        return torch.tensor([[base[c] for c in choices]] * len(prompts))
+
+
+@pytest.mark.parametrize("verdict", ["generate", "scored", "binary"])
+def test_order_swapping_cancels_position_bias(verdict):
+    from tensordict import TensorDict
+
+    from rlaif.critic.backend import CriticGPTBackend, _combine
+    from rlaif.reward.labeller import CriticLabeller
+
+    pix = torch.zeros(3, 2, 4, 3, 8, 8, dtype=torch.uint8)
+    pix[:, 1] = 1
+    pix[2, 0] = 7  # pair 2: unparsable when segment 0 is shown first
+    pairs = TensorDict({"segment_0": {"pixels": pix[:, 0]}, "segment_1": {"pixels": pix[:, 1]}}, batch_size=[3])
+    one = CriticLabeller(CriticGPTBackend(_PositionBiasedCritic(), task="reach", num_frames=4, verdict=verdict))
+    swapped = CriticLabeller(CriticGPTBackend(_PositionBiasedCritic(), task="reach", num_frames=4, verdict=verdict,
+                                              swap=True))
+    a, b = one(pairs.clone()), swapped(pairs.clone())
+    if verdict == "generate":
+        assert a["preference"][:2].tolist() == [1.0, 1.0] and bool(a["abstained"][2])
+        # both orders parsed and disagreeing -> tie; one order unparsable -> the other decides ("2" = segment 0)
+        assert b["preference"].tolist() == [0.5, 0.5, 0.0]
+    else:
+        assert a["preference"].tolist() == [1.0] * 3
+        # averaged over both orders the two positions weigh the same: a tie where ties exist, never abstention
+        assert not b["abstained"].any()
+        if verdict == "scored":
+            assert b["preference"].tolist() == [0.5] * 3
+    hard = _combine(torch.tensor([[1.0, 0, 0], [float("nan")] * 3]), torch.tensor([[1.0, 0, 0], [0, 0, 1.0]]),
+                    hard=True)
+    assert hard.tolist() == [[1.0, 0, 0], [0, 0, 1.0]]

@@ -211,3 +211,13 @@ def test_report_loads_in_headless_chromium_with_its_figures_and_video(run_dir):
     links = [part.split(")")[0] for part in md.split("](")[1:]]
     assert links and all((run_dir / "report" / link).exists() for link in links)
     assert "| CriticGPT |" in md and "0.999" in md  # ours and the paper's Table 1
+
+
+def test_finetune_stage_under_torchrun(run_dir):
+    """Last: it rewrites the run's critic. Two gloo processes through the pipeline's torchrun launch."""
+    proc = _pipeline(run_dir, "--overrides", "evaluate-critic.max_pairs=2", "--stages", "finetune", "--force",
+                     "finetune", "--finetune-procs", "2")
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    assert "torch.distributed.run" in proc.stdout and _ran(proc.stdout) == ["finetune"]
+    rec = json.loads((run_dir / "manifest.json").read_text())["stages"]["finetune"]
+    assert rec["status"] == "done" and (run_dir / "critic" / "checkpoints" / "frac_1").is_dir()

@@ -21,6 +21,30 @@ __all__ = ["CriticGPTBackend", "critic_prompt", "VERDICT_MODES"]
 
 VERDICT_MODES = {"generate": None, "scored": (0, 1, 2), "binary": (1, 2)}
 """How the verdict is read: parsed from the reply, or the choices scored after the reply's analysis."""
+_OUTCOMES = (0.0, 0.5, 1.0)  # preference values: segment 0 better, tie, segment 1 better
+
+
+def _outcome(row: torch.Tensor) -> float:
+    """The likeliest preference of a (segment 0, tie, segment 1) distribution; both segments equally likely
+    and ahead of a tie (a pure position bias, averaged over both orders) is a tie."""
+    if abs(float(row[0] - row[2])) < 1e-6 and float(row[0]) >= float(row[1]):
+        return 0.5
+    return _OUTCOMES[int(row.argmax())]
+
+
+def _combine(a: torch.Tensor, b: torch.Tensor, *, hard: bool) -> torch.Tensor:
+    """Merge the verdict distributions of both presentation orders (``b`` already mirrored).
+
+    Scored verdicts are averaged (order effects cancel). Parsed verdicts (``hard``) count when both orders
+    agree; when they disagree the pair is a tie (a verdict that flips with the order is no verdict); when
+    one order is unparsable the other decides; when both are, it is an abstention."""
+    if not hard:
+        return (a + b) / 2
+    out = torch.where(torch.isnan(a), b, a).clone()
+    both = ~torch.isnan(a).any(-1) & ~torch.isnan(b).any(-1)
+    disagree = both & (a.argmax(-1) != b.argmax(-1))
+    out[disagree] = torch.tensor([0.0, 1.0, 0.0])
+    return out
 
 
 def critic_prompt(task: str) -> str:
@@ -50,6 +74,8 @@ class CriticGPTBackend:
         batch_size: pairs per generation batch.
         max_new_tokens: tokens per reply.
         verdict: ``"generate"``, ``"scored"`` or ``"binary"`` (above).
+        swap: also show every pair the other way round (segment 1 as trajectory 1) and combine both
+            verdicts (see :func:`_combine`): cancels a preference for one screen position, at twice the cost.
 
     Examples:
         >>> backend = CriticGPTBackend.from_run("runs/critic", task="reach")    # doctest: +SKIP
@@ -58,17 +84,17 @@ class CriticGPTBackend:
 
     def __init__(self, critic: CriticGPT, *, task: str | None = None, num_frames: int = 8,
                  image_size: int | None = None, batch_size: int = 16, max_new_tokens: int = 160,
-                 verdict: str = "generate") -> None:
+                 verdict: str = "generate", swap: bool = False) -> None:
         if num_frames < 1 or batch_size < 1:
             raise ValueError("num_frames and batch_size must be >= 1")
         if verdict not in VERDICT_MODES:
             raise ValueError(f"verdict must be one of {', '.join(VERDICT_MODES)}, got {verdict!r}")
-        self.verdict = verdict
+        self.verdict, self.swap = verdict, swap
         self.critic = critic.eval()
         self.task, self.num_frames, self.image_size = task, num_frames, image_size
         self.batch_size, self.max_new_tokens = batch_size, max_new_tokens
-        self.name = f"{critic.name}(frames={num_frames},size={image_size}" + (
-            f",verdict={verdict})" if verdict != "generate" else ")")
+        self.name = (f"{critic.name}(frames={num_frames},size={image_size}"
+                     + (f",verdict={verdict}" if verdict != "generate" else "") + (",swap" if swap else "") + ")")
 
     @classmethod
     def from_run(cls, run_dir: str | Path, *, checkpoint: str = "frac_1", device: str = "cpu",
@@ -109,14 +135,33 @@ class CriticGPTBackend:
         for s in range(0, n, self.batch_size):
             sl = slice(s, s + self.batch_size)
             prompts = [critic_prompt(t) for t in tasks[sl]]
-            replies = self.critic.generate(prompts, frames=frames[sl], max_new_tokens=self.max_new_tokens)
-            if self.verdict == "generate":
-                verdicts = [parse_verdict(r) for r in replies]
-            else:
-                choices = VERDICT_MODES[self.verdict]
-                logp = self.critic.choice_logits(prompts, [binary_prefix(r) for r in replies],
-                                                 [f" {c}" for c in choices], frames=frames[sl])
-                verdicts = [choices[int(i)] for i in logp.argmax(-1)]
-            for reply, v in zip(replies, verdicts):
-                labels.append(Label(ABSTAIN if v is None else verdict_to_preference(v), reply))
+            replies, dist = self._judge(prompts, frames[sl])
+            if self.swap:  # the same pair shown the other way round; its distribution mirrored back
+                replies_swapped, dist_swapped = self._judge(prompts, frames[sl].flip(1))
+                dist = _combine(dist, dist_swapped.flip(-1), hard=self.verdict == "generate")
+                replies = [f"[trajectory 1 = segment 0]\n{a}\n[trajectory 1 = segment 1]\n{b}"
+                           for a, b in zip(replies, replies_swapped)]
+            for reply, row in zip(replies, dist):
+                pref = ABSTAIN if bool(torch.isnan(row).any()) else _outcome(row)
+                labels.append(Label(pref, reply))
         return labels
+
+    def _judge(self, prompts: list[str], frames: torch.Tensor) -> tuple[list[str], torch.Tensor]:
+        """Replies and, per pair, a distribution over (segment 0 better, tie, segment 1 better); a NaN row is
+        an abstention (an unparsable reply in ``generate`` mode)."""
+        replies = self.critic.generate(prompts, frames=frames, max_new_tokens=self.max_new_tokens)
+        dist = torch.zeros(len(replies), 3)
+        if self.verdict == "generate":
+            for i, reply in enumerate(replies):
+                v = parse_verdict(reply)
+                if v is None:
+                    dist[i] = float("nan")
+                else:
+                    dist[i, _OUTCOMES.index(verdict_to_preference(v))] = 1.0
+        else:
+            choices = VERDICT_MODES[self.verdict]
+            logp = self.critic.choice_logits(prompts, [binary_prefix(r) for r in replies],
+                                             [f" {c}" for c in choices], frames=frames).float().cpu()
+            cols = [_OUTCOMES.index(verdict_to_preference(c)) for c in choices]
+            dist[:, cols] = logp.softmax(-1)
+        return replies, dist
