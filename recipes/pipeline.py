@@ -105,7 +105,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "finetune": {"vision_steps": 600, "lm_steps": 300, "mm_steps": 400, "epochs": 6.0},
         "evaluate-critic": {"fractions": (0.5, 1.0), "max_pairs": 60},
         "train-reward": {"episodes": 30, "image_size": 64, "segment_frames": 50, "train_pairs": 200,
-                         "val_pairs": 100, "epochs": 4, "workers": 2, "critic_verdict": "scored"},
+                         "val_pairs": 100, "epochs": 4, "workers": 2, "critic_verdict": "scored",
+                         # the compact critic prefers the second trajectory shown: judge both orders (measured:
+                         # held-out pair agreement of the reward model 0.11 without, 0.77 with)
+                         "critic_swap": True},
         "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5},
         "report": {},
     },
