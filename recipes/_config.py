@@ -15,7 +15,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-__all__ = ["cfg", "parse_config", "config_to_dict", "start_run"]
+__all__ = ["cfg", "parse_config", "config_to_dict", "start_run", "apply_preset"]
 
 T = TypeVar("T")
 
@@ -82,6 +82,15 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *, prog: str |
     except (TypeError, ValueError) as exc:
         parser.error(str(exc))
         raise  # unreachable
+
+
+def apply_preset(config: Any, presets: dict[str, dict[str, Any]]) -> None:
+    """Fill every field of ``config`` left ``None`` from ``presets[config.preset]`` (unknown preset: ValueError)."""
+    if config.preset not in presets:
+        raise ValueError(f"unknown preset {config.preset!r}; choose one of {', '.join(presets)}")
+    for k, v in presets[config.preset].items():
+        if getattr(config, k) is None:
+            setattr(config, k, v)
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:

@@ -31,7 +31,7 @@ from typing import Optional
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 
-from recipes._config import cfg, start_run
+from recipes._config import apply_preset, cfg, start_run
 from recipes.train_policy import REWARDS, TrainPolicyConfig
 from rlaif.envs import get_task
 
@@ -74,11 +74,7 @@ class CompareRewardsConfig:
     progress: bool = cfg(True, "progress bars")
 
     def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
-        for k, v in PRESETS[self.preset].items():
-            if getattr(self, k) is None:
-                setattr(self, k, v)
+        apply_preset(self, PRESETS)
         for t in self.tasks:
             get_task(t)
         bad = [r for r in self.rewards if r not in REWARDS]

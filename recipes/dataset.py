@@ -19,12 +19,12 @@ Presets (every field can still be overridden):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, start_run
+from recipes._config import apply_preset, cfg, start_run
 from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
 from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 from rlaif.envs import TEST_TASKS, TRAIN_TASKS
@@ -69,11 +69,7 @@ class DatasetRecipeConfig:
     progress: bool = cfg(True, "show progress bars")
 
     def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose one of {sorted(PRESETS)}")
-        for f in fields(self):
-            if getattr(self, f.name) is None and f.name in PRESETS[self.preset]:
-                setattr(self, f.name, PRESETS[self.preset][f.name])
+        apply_preset(self, PRESETS)
 
 
 def run(config: DatasetRecipeConfig) -> dict:

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from recipes._config import cfg, start_run
+from recipes._config import apply_preset, cfg, start_run
 from rlaif.envs import get_task
 
 PRESETS: dict[str, dict] = {
@@ -130,9 +130,7 @@ class TrainPolicyConfig:
             raise ValueError(f"logger must be csv, tensorboard or wandb, got {self.logger!r}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
-        for k, v in PRESETS[self.preset].items():
-            if getattr(self, k) is None:
-                setattr(self, k, v)
+        apply_preset(self, PRESETS)
         if self.agent == "sac" and self.n_step != 1:
             self.n_step = 1  # TorchRL's SACLoss bootstraps one step
         if self.tau is None:
