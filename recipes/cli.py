@@ -17,6 +17,7 @@ COMMANDS = {
     "dataset": ("recipes.dataset", "build the critic's instruction dataset (collects trajectories if needed)"),
     "finetune": ("recipes.finetune", "fine-tune the CriticGPT video critic (LoRA + projector; torchrun for DDP)"),
     "evaluate-critic": ("recipes.evaluate_critic", "Table 1: judgement accuracy of critic checkpoints per split"),
+    "evaluate-tasks": ("recipes.evaluate_tasks", "Table 1 of a critic on Meta-World tasks of your choice it never saw"),
     "train-reward": ("recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
     "train-policy": ("recipes.train_policy", "train DrQ-v2 (pixels) or SAC (state) with the env, sparse, reward-model or LIV reward"),
     "compare-rewards": ("recipes.compare_rewards", "tasks x seeds x rewards (CPU: SAC on state; paper: DrQ-v2): success table and plots"),

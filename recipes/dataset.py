@@ -30,10 +30,12 @@ from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 from rlaif.envs import TEST_TASKS, TRAIN_TASKS
 
 PRESETS = {
-    "cpu": dict(episodes_per_task=12, image_size=64, store_frame_stride=5, workers=2, segment_length=250,
-                frame_stride=10, num_frames=8, pairs_per_task=40, hard_pairs_per_task=15),
+    "cpu": dict(episodes_per_task=30, image_size=64, store_frame_stride=5, workers=2, segment_length=250,
+                frame_stride=10, num_frames=8, pairs_per_task=300, test_pairs_per_task=100, hard_pairs_per_task=30,
+                analysis_style="grounded"),
     "paper": dict(episodes_per_task=100, image_size=224, store_frame_stride=5, workers=8, segment_length=250,
-                  frame_stride=10, num_frames=8, pairs_per_task=1500, hard_pairs_per_task=300),
+                  frame_stride=10, num_frames=8, pairs_per_task=1500, test_pairs_per_task=None,
+                  hard_pairs_per_task=300, analysis_style="simulator"),
 }
 
 
@@ -61,6 +63,10 @@ class DatasetRecipeConfig:
     num_frames: Optional[int] = cfg(None, "frames per segment shown to the critic")
     pairs_per_task: Optional[int] = cfg(None, "pairs per task in train/test and per-task sets (paper 1500)")
     hard_pairs_per_task: Optional[int] = cfg(None, "pairs per task in the hard sets")
+    test_pairs_per_task: Optional[int] = cfg(None, "pairs per task in the test split (None: pairs_per_task)")
+    analysis_style: Optional[str] = cfg(None, "'grounded' (what the shown frames show: completed or not, from "
+                                              "which frame, a coarse progress level) or 'simulator' (god's-eye "
+                                              "steps, centimetres, mean reward)")
     time_margin: float = cfg(0.1, "both succeed: first-success gaps up to this fraction of the segment tie")
     progress_margin: float = cfg(0.1, "both fail: progress gaps up to this tie")
     write_videos: bool = cfg(True, "write one side-by-side mp4 per sample")
@@ -85,6 +91,8 @@ def run(config: DatasetRecipeConfig) -> dict:
     dataset_config = DatasetConfig(
         pairs_per_task=config.pairs_per_task,
         hard_pairs_per_task=config.hard_pairs_per_task,
+        test_pairs_per_task=config.test_pairs_per_task,
+        analysis_style=config.analysis_style,
         segment_length=config.segment_length or None,
         frame_stride=config.frame_stride,
         num_frames=config.num_frames,

@@ -28,6 +28,7 @@ from recipes.finetune import FRACTIONS
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
 from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, score, write_table1
 from rlaif.data.dataset import InstructionDataset
+from rlaif.utils import atomic_write_text
 
 
 @dataclass
@@ -39,7 +40,12 @@ class EvaluateCriticConfig:
     dataset: str = cfg("runs/dataset", "the instruction dataset")
     splits: tuple[str, ...] = cfg((), "splits (columns), in order; default: every Table 1 split the dataset has")
     fractions: tuple[float, ...] = cfg(FRACTIONS, "checkpoints of the first run to score (fractions of training)")
-    max_pairs: Optional[int] = cfg(200, "non-tie pairs per split at most, drawn evenly across tasks (None = all)")
+    max_pairs: Optional[int] = cfg(None, "non-tie pairs per split at most, drawn evenly across tasks (None = all)")
+    train_max_pairs: Optional[int] = cfg(400, "non-tie pairs of the training split at most (None = all; it is "
+                                              "the largest split by far)")
+    diagnostics: bool = cfg(True, "write diagnostics.json for the final checkpoint (frame oracle, vision, "
+                                  "feature probe, binding, verdict source; needs the train split)")
+    diagnostic_pairs: int = cfg(128, "non-tie pairs per split for the binding and verdict-source diagnostics")
     llava_dir: Optional[str] = cfg(None, "local llava-hf LLaVA-1.5 directory: adds the zero-shot row")
     batch_size: int = cfg(16, "pairs per generation batch")
     max_new_tokens: int = cfg(160, "tokens generated per reply")
@@ -83,6 +89,33 @@ def rows_of(config: EvaluateCriticConfig) -> list[tuple[str, CriticSpec, Optiona
     return rows
 
 
+def write_diagnostics(config: EvaluateCriticConfig, out: Path, rows, datasets: dict, records: dict) -> None:
+    """``OUT/diagnostics.json`` and ``OUT/diagnostics.md`` for the final checkpoint (skipped when up to date)."""
+    from rlaif.critic.diagnostics import diagnostics_lines, run_diagnostics
+
+    final = [(spec, ckpt) for name, spec, ckpt in rows if name == "CriticGPT" and ckpt is not None]
+    if not final:
+        return
+    spec, ckpt = final[0]
+    if "train" not in datasets:
+        datasets = {"train": InstructionDataset(config.dataset, "train"), **datasets}
+    key = {"checkpoint": str(ckpt.resolve()), "step": json.loads((ckpt / "meta.json").read_text())["step"],
+           "dataset": str(Path(config.dataset).resolve()), "splits": sorted(datasets),
+           "pairs": config.diagnostic_pairs, "version": 1}
+    path = out / "diagnostics.json"
+    if path.exists() and json.loads(path.read_text()).get("key") == key:
+        return
+    critic = build_critic(spec, lora=True, device=config.device)
+    load_trainable(critic, ckpt)
+    critic.eval()
+    diag = run_diagnostics(critic, datasets, backbone_dir=spec.path if spec.backbone == "compact" else None,
+                           records=records, max_pairs=config.diagnostic_pairs, progress=config.progress)
+    diag["key"] = key
+    atomic_write_text(path, json.dumps(diag, indent=2))
+    atomic_write_text(out / "diagnostics.md", "\n".join(diagnostics_lines(diag)) + "\n")
+    print("Diagnostics:\n" + "\n".join(diagnostics_lines(diag)))
+
+
 def run(config: EvaluateCriticConfig) -> dict:
     out = start_run(config)
     if config.threads:
@@ -94,14 +127,17 @@ def run(config: EvaluateCriticConfig) -> dict:
     datasets = {s: InstructionDataset(config.dataset, s) for s in splits}
     table: dict = {}
     binary: dict = {}
-    for name, spec, ckpt in rows_of(config):
+    rows = rows_of(config)
+    final_records: dict = {}
+    for name, spec, ckpt in rows:
         critic = None
         table[name], binary[name] = {}, {}
         for split, ds in datasets.items():
+            limit = config.train_max_pairs if split == "train" else config.max_pairs
             path = out / "replies" / _slug(name) / f"{split}.jsonl"
             key = {"checkpoint": str(ckpt.resolve()) if ckpt else spec.path,
                    "step": json.loads((ckpt / "meta.json").read_text())["step"] if ckpt else None,
-                   "dataset": str(Path(config.dataset).resolve()), "split": split, "max_pairs": config.max_pairs,
+                   "dataset": str(Path(config.dataset).resolve()), "split": split, "max_pairs": limit,
                    "max_new_tokens": config.max_new_tokens, "records": 2}
             meta_path = path.with_suffix(".key.json")
             if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == key:
@@ -112,16 +148,17 @@ def run(config: EvaluateCriticConfig) -> dict:
                     if ckpt is not None:
                         load_trainable(critic, ckpt)
                     critic.eval()
-                records = judge_split(critic, ds, max_pairs=config.max_pairs, batch_size=config.batch_size,
+                records = judge_split(critic, ds, max_pairs=limit, batch_size=config.batch_size,
                                       max_new_tokens=config.max_new_tokens, progress=config.progress)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
-                tmp.rename(path)
-                meta_path.write_text(json.dumps(key, indent=2))
+                atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
+                atomic_write_text(meta_path, json.dumps(key, indent=2))
             table[name][split] = score(split, records)
             binary[name][split] = score(split, records, binary=True)
+            if name == "CriticGPT":
+                final_records[split] = records
     paths = write_table1(out, table)
+    if config.diagnostics:
+        write_diagnostics(config, out, rows, datasets, final_records)
     bpaths = write_table1(out, binary, "table1_binary")
     print("Free generation (verdict parsed from the reply):\n" + paths["md"].read_text())
     print("Binary verdict (more likely of '1' / '2' after 'Answer:'):\n" + bpaths["md"].read_text())

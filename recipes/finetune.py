@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import sys
 import time
@@ -33,17 +32,19 @@ import rlaif  # noqa: F401  (headless GL backend first)
 import torch
 import torch.distributed as dist
 from tqdm.auto import tqdm
+from transformers import get_cosine_schedule_with_warmup
 
 from recipes._config import cfg, config_to_dict
 from rlaif.critic import (
     CompactConfig, CompactVisionEncoder, CriticGPT, VideoProjector, build_compact_lm, mlp2x_gelu, pretrain_lm,
     pretrain_vision, save_compact_backbone, train_tokenizer, vision_targets,
 )
-from rlaif.critic.compact import pretrain_multimodal
-from rlaif.critic.checkpoint import CriticSpec, atomic_dir, build_critic, load_trainable, save_trainable
+from rlaif.critic.compact import evaluate_vision, pretrain_multimodal, vision_target_weights
+from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
 from rlaif.critic.compact import lm_pretraining_text
 from rlaif.critic.data import encode_split, epoch_batches, split_text, take
 from rlaif.data.dataset import InstructionDataset
+from rlaif.utils.io import atomic_dir
 
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)
 _FREE = ("progress", "threads", "device", "save_every")  # fields a resumed run may change
@@ -77,7 +78,12 @@ class FinetuneConfig:
     # compact backbone pretraining
     vision_steps: int = cfg(800, "compact: vision-encoder pretraining steps")
     lm_steps: int = cfg(400, "compact: LM pretraining steps (text of the training split)")
-    mm_steps: int = cfg(500, "compact: stage-1 steps, LM + projector on single-trajectory video captions")
+    mm_steps: int = cfg(500, "compact: stage-1 steps, the projector on pair-video captions (LLaVA's stage 1)")
+    mm_train_lm: bool = cfg(False, "compact: also unfreeze the LM in stage 1 (the earlier recipe; LLaVA: off)")
+    vision_weighting: str = cfg("rule", "compact: vision loss weights, 'rule' (success and progress dominate) or "
+                                        "'uniform' (every target alike, the earlier recipe)")
+    vision_holdout: float = cfg(0.1, "compact: share of the training episodes held out of vision pretraining "
+                                     "for its held-out check")
     vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
     lm_dim: int = cfg(128, "compact: LM width")
     lm_layers: int = cfg(4, "compact: LM layers")
@@ -95,6 +101,10 @@ class FinetuneConfig:
             raise ValueError(f"backbone must be 'compact' or 'llava', got {self.backbone!r}")
         if self.backbone == "llava" and not self.llava_dir:
             raise ValueError("backbone 'llava' needs --llava-dir DIR (a local llava-hf LLaVA-1.5 checkpoint)")
+        if self.vision_weighting not in ("rule", "uniform"):
+            raise ValueError(f"vision_weighting must be 'rule' or 'uniform', got {self.vision_weighting!r}")
+        if not 0.0 <= self.vision_holdout < 1.0:
+            raise ValueError(f"vision_holdout must be in [0, 1), got {self.vision_holdout}")
         if self.batch_size < 1 or self.micro_batch < 1 or self.epochs <= 0:
             raise ValueError("batch_size, micro_batch and epochs must be positive")
 
@@ -131,11 +141,18 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     lm_losses = pretrain_lm(lm, tokenizer, texts, steps=config.lm_steps, seed=config.seed, progress=config.progress)
     store = TrajectoryStore(train.manifest["store"]["root"])
     episode_ids = sorted({e for entry in train.entries for e in entry["episodes"]})  # training split only
-    frames, targets = vision_targets(store.load(e) for e in episode_ids)
+    frames, targets, owner = vision_targets((store.load(e) for e in episode_ids), with_episode=True)
+    g = torch.Generator().manual_seed(config.seed)
+    n_held = int(round(config.vision_holdout * len(episode_ids)))
+    held = torch.zeros(len(episode_ids), dtype=torch.bool)
+    held[torch.randperm(len(episode_ids), generator=g)[:n_held]] = True
+    fit = ~held[owner]
     encoder = CompactVisionEncoder(channels=config.vision_channels, dim=config.vision_dim)
-    vision_losses = pretrain_vision(encoder, frames, targets, steps=config.vision_steps, seed=config.seed,
-                                    progress=config.progress)
-    # Stage 1 (LLaVA's pretraining analogue): LM + projector learn to read video tokens on captions.
+    weights = vision_target_weights() if config.vision_weighting == "rule" else torch.ones(targets.shape[1])
+    vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=config.vision_steps,
+                                          seed=config.seed, weights=weights, progress=config.progress)
+    vision_check = evaluate_vision(encoder, head, frames[~fit], targets[~fit]) if n_held else {}
+    # Stage 1 (LLaVA's pretraining): the projector learns to read both trajectories' video tokens on captions.
     projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
                                tokens_per_frame=config.tokens_per_frame,
                                init_std=float(lm.get_input_embeddings().weight.detach().std()))
@@ -143,19 +160,22 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     features = encode_split(stage1, train, progress=config.progress)
     projector.set_feature_stats(features)
     mm = pretrain_multimodal(stage1, features, train.entries, steps=config.mm_steps, seed=config.seed,
-                             progress=config.progress)
+                             train_lm=config.mm_train_lm, progress=config.progress)
     tail = lambda xs: sum(xs[-50:]) / len(xs[-50:])  # noqa: E731
     summary = {"lm_loss_first": lm_losses[0], "lm_loss_last": tail(lm_losses),
                "vision_loss_first": vision_losses[0], "vision_loss_last": tail(vision_losses),
+               "vision_heldout": {"episodes": n_held, **vision_check},
                "caption_loss_first": mm["losses"][0] if mm["losses"] else None,
                "caption_loss_last": tail(mm["losses"]) if mm["losses"] else None,
                "caption_check_loss_own_video": mm["check_loss_own_video"],
+               "caption_check_loss_swapped_video": mm["check_loss_swapped_video"],
                "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
-               "vision_frames": int(len(frames)), "vision_episodes": len(episode_ids), "lm_texts": len(texts),
+               "stage1_train_lm": mm["train_lm"],
+               "vision_frames": int(fit.sum()), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
                "vocab": len(tokenizer), "sizes": sizes.__dict__}
 
     def write(tmp: Path) -> None:
-        save_compact_backbone(tmp, encoder, lm, tokenizer, projector=projector)
+        save_compact_backbone(tmp, encoder, lm, tokenizer, projector=projector, head=head)
         (tmp / "backbone.json").write_text(json.dumps(summary, indent=2))
 
     atomic_dir(path, write)
@@ -168,13 +188,7 @@ def _make_optimizer(critic: CriticGPT, config: FinetuneConfig, total_steps: int)
     opt = torch.optim.AdamW([{"params": lora, "lr": config.lr}, {"params": proj, "lr": config.projector_lr}],
                             weight_decay=config.weight_decay)
     warmup = max(1, int(round(config.warmup_ratio * total_steps)))
-
-    def schedule(step: int) -> float:
-        if step < warmup:
-            return (step + 1) / warmup
-        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total_steps - warmup)))
-
-    return opt, torch.optim.lr_scheduler.LambdaLR(opt, schedule)
+    return opt, get_cosine_schedule_with_warmup(opt, warmup, total_steps)
 
 
 def fraction_steps(total_steps: int) -> dict[float, int]:

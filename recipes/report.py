@@ -136,10 +136,16 @@ def _table1(doc: _Doc, run_dir: Path) -> None:
     for name, table in (("free generation", free), ("binary verdict", binary or {})):
         splits = [s for s in TABLE1_COLUMNS if any(s in row for row in table.values())]
         titles = [TABLE1_COLUMNS[s] for s in splits]
-        rows = [[row_name] + [row.get(s, {}).get("accuracy") for s in splits] for row_name, row in table.items()]
+        def cell(score: dict | None) -> str | None:
+            if not score:
+                return None
+            ci = score.get("ci95")
+            return f"{score['accuracy']:.3f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
+
+        rows = [[row_name] + [cell(row.get(s)) for s in splits] for row_name, row in table.items()]
         pairs = {s: next((row[s]["pairs"] for row in table.values() if s in row), None) for s in splits}
-        caption = f"This run, {name}; pairs per column: " + ", ".join(f"{t} {pairs[s]}" for s, t in
-                                                                      zip(splits, titles))
+        caption = f"This run, {name} (brackets: Wilson 95% intervals); pairs per column: " + ", ".join(
+            f"{t} {pairs[s]}" for s, t in zip(splits, titles))
         doc.table(["Model \\ Dataset"] + titles, rows, caption)
         abst = {r: max((v.get("abstained", 0) / max(v.get("pairs", 1), 1)) for v in row.values())
                 for r, row in table.items()}
@@ -147,6 +153,20 @@ def _table1(doc: _Doc, run_dir: Path) -> None:
             doc.para("Largest abstention rate per row: " + ", ".join(f"{r} {a:.2f}" for r, a in abst.items()))
     doc.table(["Model \\ Dataset", *PAPER_COLUMNS], [[k, *v] for k, v in PAPER_TABLE1.items()],
               "The seed paper (LLaVA-1.5-7B, 24K training samples, GPUs)")
+
+
+def _diagnostics(doc: _Doc, run_dir: Path) -> None:
+    doc.heading("Where the critic's judgement fails: diagnostics")
+    diag = _load(run_dir / "table1" / "diagnostics.json")
+    if not diag:
+        doc.missing("RUN/table1/diagnostics.json (stage evaluate-critic with --diagnostics)")
+        return
+    from rlaif.critic.diagnostics import diagnostics_lines
+
+    doc.para("Read in order; the first low ceiling is the stage that holds the critic back (accuracies on "
+             "non-tie pairs; see rlaif.critic.diagnostics).")
+    for line in diagnostics_lines(diag):
+        doc.para(line.lstrip("- ").replace("**", ""))
 
 
 def _sample_pair(doc: _Doc, run_dir: Path) -> None:
@@ -241,6 +261,7 @@ def run(config: ReportConfig) -> dict:
                     round(s.get("seconds", 0.0) / 60, 1), s.get("finished")]
                    for name, s in stages.items()], "Stages of this run")
     _table1(doc, run_dir)
+    _diagnostics(doc, run_dir)
     _sample_pair(doc, run_dir)
     tasks = sorted(p.name for p in (run_dir / "reward").iterdir() if p.is_dir()) if (run_dir / "reward").is_dir() else []
     _reward(doc, run_dir, tasks)

@@ -218,16 +218,19 @@ def test_projector_single_trajectory_and_feature_stats_are_saved(tokenizer, tmp_
         proj(torch.randn(1, 3, 4, 1, 6))
 
 
-def test_caption_examples_describe_one_trajectory_each():
+def test_caption_examples_caption_both_trajectories_of_a_pair():
     from rlaif.critic.compact import caption_examples
 
-    outcome = {"length": 250, "success": True, "first_success": 40, "progress": 1.0, "improvement": 0.5,
-               "final_distance": 0.0, "grasp_fraction": 0.0, "near_fraction": 1.0, "mean_reward": 8.0}
-    fail = {**outcome, "success": False, "first_success": -1, "progress": 0.3}
-    entries = [{"task": "reach", "outcomes": [outcome, fail]}]
+    entries = [{"id": "a", "task": "reach", "descriptions": ["Trajectory 1 completes the task; it is done from "
+                                                             "frame 3 of 8.", "Trajectory 2 does not complete the "
+                                                             "task; it ends with some progress."]}]
     ex = caption_examples(entries)
-    assert [(i, k) for i, k, _, _ in ex] == [(0, 0), (0, 1)]
-    assert "<video>" in ex[0][2] and "40 of 250" in ex[0][3] and "30%" in ex[1][3]
+    assert len(ex) == 1 and ex[0][0] == 0
+    assert "<video>" in ex[0][1] and "two robot trajectories" in ex[0][1]
+    assert ex[0][2].startswith("Trajectory 1 completes") and "Trajectory 2 does not" in ex[0][2]
+    assert "Answer" not in ex[0][2] and "better" not in ex[0][2]  # no comparison, no verdict
+    with pytest.raises(ValueError, match="no 'descriptions'"):
+        caption_examples([{"id": "old", "task": "reach"}])
 
 
 def test_lora_adapters_stay_float32_on_a_half_precision_base():
@@ -266,3 +269,27 @@ def test_choice_logits_score_the_verdict_token(tokenizer, llava_dir):
     one = ids[-2]  # the " 1" token, before EOS
     n_video = emb.shape[1] - len(ids)
     assert torch.allclose(logits[len(ids) + n_video - 3, one], lp[0, 0], atol=1e-5)
+
+
+def test_wilson_interval_matches_the_formula():
+    from rlaif.critic.evaluate import wilson_interval
+
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(0.4038, abs=1e-4) and hi == pytest.approx(0.5962, abs=1e-4)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    assert all(x != x for x in wilson_interval(0, 0))  # nan for no pairs
+
+
+def test_feature_probe_reads_a_linear_signal_and_is_blind_to_noise():
+    from rlaif.critic.diagnostics import feature_probe
+
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(200, 2, 3, 1, 8, generator=g)
+    verdicts = [2 if float(feats[i, 1, :, 0, 0].sum() - feats[i, 0, :, 0, 0].sum()) > 0 else 1 for i in range(200)]
+    entries = [{"verdict": v} for v in verdicts]
+    probe = feature_probe(feats[:150], entries[:150], {"test": (feats[150:], entries[150:])}, steps=400)
+    assert probe["train"]["accuracy"] > 0.9 and probe["test"]["accuracy"] > 0.85
+    noise = [{"verdict": int(v)} for v in torch.randint(1, 3, (200,), generator=g)]
+    blind = feature_probe(feats[:150], noise[:150], {"test": (feats[150:], noise[150:])}, steps=400)
+    assert blind["test"]["accuracy"] < 0.75

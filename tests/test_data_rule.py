@@ -99,3 +99,53 @@ def test_analysis_templates_vary_and_follow_the_task():
     # button tasks report no grasping: Meta-World's grasp_success there only means "gripper open"
     button = render_analysis(_o(True, 10), _o(False), cmp, random.Random(0), {}, task=get_task("button-press"))
     assert "grasp" not in button and "holds" not in button
+
+
+# ------------------------------------------------ shown frames, frame oracle, grounded text
+from rlaif.data.outcome import ShownFrames, frame_oracle, shown_frames  # noqa: E402
+from rlaif.data.templates import progress_level, render_grounded_analysis  # noqa: E402
+
+
+def _shown(success, progress):
+    return ShownFrames(tuple(range(0, 10 * len(success), 10)), tuple(success), tuple(progress))
+
+
+def test_shown_frames_read_the_steps_behind_each_frame():
+    steps = _steps(success_at=35, reward=4.0)
+    shown = shown_frames(steps, 20, [20, 30, 40, 50])
+    assert shown.steps == (0, 10, 20, 30)
+    # frame at absolute step 40 covers steps (30, 40]: success at 35 shows there first
+    assert shown.success == (False, False, True, True) and shown.first_success_frame == 3
+    assert shown.progress == pytest.approx((0.4,) * 4)
+    reset = shown_frames(steps, 0, [0, 10])
+    assert reset.success == (False, False) and reset.steps == (0, 10)
+
+
+def test_frame_oracle_follows_the_rule_on_the_shown_frames_only():
+    win, lose = _shown([False, True, True], [0.2, 1, 1]), _shown([False, False, False], [0.1, 0.2, 0.3])
+    assert frame_oracle(win, lose) == 0.0 and frame_oracle(lose, win) == 1.0  # success beats failure
+    late = _shown([False, False, True], [0.1, 0.2, 1])
+    assert frame_oracle(late, win) == 1.0 and frame_oracle(win, win) == 0.5  # earlier frame wins; same frame ties
+    near = _shown([False] * 3, [0.1, 0.2, 0.35])
+    assert frame_oracle(lose, near) == 0.5  # last-frame progress gap 0.05 <= margin 0.1
+    assert frame_oracle(lose, _shown([False] * 3, [0.1, 0.2, 0.6])) == 1.0
+    assert ShownFrames.from_dict(win.to_dict()) == win
+
+
+def test_grounded_analysis_states_only_what_frames_show():
+    s1, s2 = _shown([False, True, True], [0.2, 1, 1]), _shown([False] * 3, [0.1, 0.3, 0.6])
+    o1, o2 = _o(True, 15, 1.0), _o(False, progress=0.6)
+    cmp = compare_outcomes(o1, o2)
+    texts = {render_grounded_analysis(s1, s2, o1, o2, cmp, random.Random(seed), {}) for seed in range(20)}
+    assert len(texts) > 1  # phrasings vary
+    for t in texts:
+        assert "frame 2 of 3" in t and "good progress" in t and "trajectory 1 is better" in t
+        assert "step" not in t and "cm" not in t and "%" not in t  # no figures the frames cannot show
+    assert [progress_level(p) for p in (0.0, 0.3, 0.6, 0.9)] == ["little", "some", "good", "high"]
+
+
+def test_unknown_analysis_style_is_refused():
+    from rlaif.data import DatasetConfig
+
+    with pytest.raises(ValueError, match="analysis_style"):
+        DatasetConfig(analysis_style="verbose")

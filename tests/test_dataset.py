@@ -115,7 +115,7 @@ def test_sigkill_then_resume_builds_the_same_dataset(built, store, tmp_path):
     ref_out, _ = built
     out = tmp_path / "killed"
     args = [sys.executable, "-m", "recipes.cli", "dataset", "--store", str(store), "--out", str(out),
-            "--pairs-per-task", "12", "--hard-pairs-per-task", "4", "--segment-length", "250", "--frame-stride", "10",
+            "--pairs-per-task", "12", "--test-pairs-per-task", "12", "--hard-pairs-per-task", "4", "--segment-length", "250", "--frame-stride", "10",
             "--num-frames", "6", "--no-progress", "--train-tasks", ",".join(TRAIN), "--test-tasks", ",".join(TEST),
             "--per-task-sets", "plate-slide-side,button-press-topdown-wall", "--video-scale", "1"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

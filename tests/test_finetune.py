@@ -117,7 +117,7 @@ def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path)
 def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
     out = tmp_path / "eval"
     cmd = [sys.executable, "-m", "recipes.cli", "evaluate-critic", "--out", str(out), "--runs", str(reference),
-           "--dataset", str(dataset), "--max-pairs", "3",
+           "--dataset", str(dataset), "--max-pairs", "3", "--train-max-pairs", "3", "--diagnostic-pairs", "3",
            "--max-new-tokens", "8", "--fractions", "0.5,1", "--no-progress"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -138,8 +138,56 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
     for name, row in binary.items():
         for split, sc in row.items():
             assert sc["abstained"] == 0 and sc["pairs"] == table[name][split]["pairs"]
+    for s in table["CriticGPT"].values():
+        lo, hi = s["ci95"]
+        assert lo <= s["accuracy"] <= hi and hi - lo > 0.2  # 3 pairs: a wide Wilson interval
+    # the diagnostics of the final checkpoint
+    diag = json.loads((out / "diagnostics.json").read_text())
+    assert set(diag) >= {"frame_oracle", "vision", "feature_probe", "binding", "verdict_source", "key"}
+    test_entries = [e for e in json.loads((dataset / "test.json").read_text()) if e["verdict"] != 0]
+    from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
+
+    oracle = [preference_to_verdict(frame_oracle(*(ShownFrames.from_dict(x) for x in e["shown"]))) for e in test_entries]
+    assert diag["frame_oracle"]["test"]["pairs"] == len(test_entries)
+    assert diag["frame_oracle"]["test"]["correct"] == sum(o == e["verdict"] for o, e in zip(oracle, test_entries))
+    assert "test/reach" in diag["vision"] and 0.0 <= diag["vision"]["test/reach"]["success_accuracy"] <= 1.0
+    for split in ("train", "test"):
+        b = diag["binding"][split]
+        assert b["pairs"] == 3 and b["swap_gap"] == pytest.approx(b["swapped_answer"] - b["true_answer"])
+        assert b["true_answer"] > 0 and b["other_answer"] > 0
+        own = diag["verdict_source"][split]["after_own_analysis"]
+        assert own["correct"] == binary["CriticGPT"][split]["correct"]
+    assert "Frame oracle" in (out / "diagnostics.md").read_text()
     again = subprocess.run(cmd, capture_output=True, text=True)  # cached replies: same table, no generation
     assert again.returncode == 0 and json.loads((out / "table1.json").read_text()) == table
+    assert json.loads((out / "diagnostics.json").read_text()) == diag
+
+
+def test_evaluate_tasks_scores_unseen_tasks_and_refuses_training_ones(reference, tmp_path):
+    base = [sys.executable, "-m", "recipes.cli", "evaluate-tasks", "--critic-run", str(reference),
+            "--episodes-per-task", "4", "--pairs-per-task", "6", "--hard-pairs-per-task", "2", "--workers", "1",
+            "--no-progress"]
+    refused = subprocess.run(base + ["--tasks", "plate-slide-side", "--out", str(tmp_path / "no")],
+                             capture_output=True, text=True)
+    assert refused.returncode != 0 and "were used to train this critic" in refused.stderr
+    assert not (tmp_path / "no" / "trajectories").exists()  # refused before any collection
+    typo = subprocess.run(base + ["--tasks", "buton-press", "--out", str(tmp_path / "typo")], capture_output=True,
+                          text=True)
+    assert typo.returncode != 0 and "button-press" in typo.stderr
+    out = tmp_path / "transfer"
+    proc = subprocess.run(base + ["--tasks", "button-press", "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads((out / "table1" / "table1_binary.json").read_text())
+    assert "test" in table["CriticGPT"] and set(table["CriticGPT"]) <= {"test", "hard_test"}
+    entries = json.loads((out / "dataset" / "test.json").read_text())
+    assert {e["task"] for e in entries} == {"button-press"}
+    assert table["CriticGPT"]["test"]["pairs"] == sum(e["verdict"] != 0 for e in entries)  # every non-tie pair
+    per_task = json.loads((out / "per_task.json").read_text())
+    assert per_task["button-press"]["test_binary"]["correct"] == table["CriticGPT"]["test"]["correct"]
+    # same recording settings as the critic's own dataset
+    ours = json.loads((out / "dataset" / "dataset.json").read_text())["store"]["settings"]
+    theirs = json.loads((reference / "config.json").read_text())["dataset"]
+    assert ours == json.loads((Path(theirs) / "dataset.json").read_text())["store"]["settings"]
 
 
 def test_bad_input_fails_early(dataset, tmp_path):

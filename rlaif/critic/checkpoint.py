@@ -9,7 +9,6 @@ backbone and the adapter/projector shapes) and ``checkpoints/frac_F/`` with
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -19,8 +18,9 @@ from safetensors.torch import load_file, save_file
 
 from rlaif.critic.lora import LoRAConfig
 from rlaif.critic.model import CriticGPT
+from rlaif.utils.io import atomic_dir
 
-__all__ = ["CriticSpec", "build_critic", "save_trainable", "load_trainable", "load_run_critic", "atomic_dir"]
+__all__ = ["CriticSpec", "build_critic", "save_trainable", "load_trainable", "load_run_critic"]
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -63,21 +63,6 @@ def build_critic(spec: CriticSpec, *, lora: bool = True, device: str | torch.dev
                                  dtype=DTYPES[spec.dtype], device=device, seed=spec.seed)
     return load_compact_critic(spec.path, tokens_per_frame=spec.tokens_per_frame, lora=adapters,
                                seed=spec.seed).to(device)
-
-
-def atomic_dir(target: Path, write: Callable[[Path], None]) -> None:
-    """Write a directory through ``write(tmp)`` and swap it in, so a kill leaves the old one or the new one."""
-    target = Path(target)
-    tmp = target.with_name(target.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    write(tmp)
-    old = target.with_name(target.name + ".old")
-    if target.exists():
-        shutil.rmtree(old, ignore_errors=True)
-        target.rename(old)
-    tmp.rename(target)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def save_trainable(path: str | Path, critic: CriticGPT, meta: dict, extra: Callable[[Path], None] | None = None) -> None:

@@ -26,7 +26,6 @@ LM's projections plus the trained projector (:mod:`recipes.finetune`).
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -36,6 +35,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm.auto import tqdm
+from transformers import get_cosine_schedule_with_warmup
 
 from rlaif.critic.lora import LoRAConfig
 from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
@@ -47,13 +47,19 @@ __all__ = [
     "CompactVisionEncoder",
     "train_tokenizer",
     "build_compact_lm",
+    "VISION_TARGETS",
+    "VisionHead",
+    "vision_target_weights",
     "vision_targets",
+    "random_shift",
+    "evaluate_vision",
     "pretrain_vision",
     "pretrain_lm",
     "lm_pretraining_text",
     "caption_examples",
     "pretrain_multimodal",
     "save_compact_backbone",
+    "load_vision_head",
     "load_compact_critic",
 ]
 
@@ -136,17 +142,31 @@ def build_compact_lm(tokenizer, config: CompactConfig = CompactConfig()):
 
 
 # -------------------------------------------------------- vision pretraining
-def vision_targets(episodes: Iterable) -> tuple[torch.Tensor, torch.Tensor]:
+VISION_TARGETS = ("success", "progress", "near_object", "grasp_success", "grasp_reward", "in_place_reward",
+                  "obj_to_target", "unscaled_reward", "hand_x", "hand_y", "hand_z", "gripper", "obj_x", "obj_y",
+                  "obj_z")
+"""Per-frame targets of :func:`vision_targets`, in column order (then Meta-World's six info signals, hand xyz,
+gripper opening, object xyz)."""
+
+
+def vision_target_weights(success: float = 4.0, progress: float = 4.0, info: float = 0.5,
+                          positions: float = 0.25) -> torch.Tensor:
+    """Loss weights over :data:`VISION_TARGETS` (success, progress, the six info signals, seven positions)."""
+    return torch.tensor([success, progress] + [info] * 6 + [positions] * 7)
+
+
+def vision_targets(episodes: Iterable, with_episode: bool = False):
     """Frames and their god's-eye targets from stored episodes (``TrajectoryStore.load`` TensorDicts).
 
-    Targets per frame (14): success, dense reward / 10, the six info signals
-    (``obj_to_target`` clipped at 1), hand xyz, gripper opening, object xyz.
+    Targets per frame (:data:`VISION_TARGETS`): success, dense reward / 10, the
+    six info signals (``obj_to_target`` clipped at 1), hand xyz, gripper
+    opening, object xyz. ``with_episode``: also the episode number of each frame.
     """
     from rlaif.envs.metaworld import INFO_KEYS
     from rlaif.reward.pairs import frames_with_info
 
-    frames, targets = [], []
-    for ep in episodes:
+    frames, targets, owner = [], [], []
+    for n, ep in enumerate(episodes):
         fw = frames_with_info(ep)
         steps = ep["frames"]["step"]
         t = steps[steps > 0].long()
@@ -156,43 +176,95 @@ def vision_targets(episodes: Iterable) -> tuple[torch.Tensor, torch.Tensor]:
         info = [x.clamp(max=1.0) if k == "obj_to_target" else x for k, x in zip(INFO_KEYS, info)]
         targets.append(torch.cat([nxt["success"].float(), nxt["env_reward"].float() / 10.0, *info, obs], -1))
         frames.append(fw["pixels"])
+        owner.append(torch.full((len(t),), n))
     if not frames:
         raise ValueError("no episodes to pretrain the vision encoder on")
+    if with_episode:
+        return torch.cat(frames), torch.cat(targets), torch.cat(owner)
     return torch.cat(frames), torch.cat(targets)
+
+
+class VisionHead(nn.Module):
+    """The pretraining head: pooled encoder features -> the targets, in their own units (kept for diagnostics)."""
+
+    def __init__(self, dim: int, n_targets: int = len(VISION_TARGETS)) -> None:
+        super().__init__()
+        self.linear = nn.Linear(dim, n_targets)
+        self.register_buffer("mean", torch.zeros(n_targets))
+        self.register_buffer("std", torch.ones(n_targets))
+
+    def forward(self, pooled: torch.Tensor) -> torch.Tensor:  # standardised prediction
+        return self.linear(pooled)
+
+    def predict(self, pooled: torch.Tensor) -> torch.Tensor:
+        return self.linear(pooled) * self.std + self.mean
+
+
+def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Shift a batch of images ``(N, C, H, W)`` by one random integer offset of up to ``pad`` pixels
+    (replicate padding, then an exact crop: DrQ's augmentation)."""
+    h, w = x.shape[-2:]
+    dtype = x.dtype
+    xp = F.pad(x.float(), (pad,) * 4, mode="replicate")
+    dx, dy = torch.randint(0, 2 * pad + 1, (2,), generator=generator).tolist()
+    out = xp[..., dy: dy + h, dx: dx + w]
+    return out.round().to(dtype) if not dtype.is_floating_point else out.to(dtype)
+
+
+@torch.no_grad()
+def evaluate_vision(encoder: CompactVisionEncoder, head: VisionHead, frames: torch.Tensor, targets: torch.Tensor,
+                    batch_size: int = 256) -> dict[str, float]:
+    """Held-out quality per target: success accuracy and balanced accuracy (at 0.5), R^2 for the others."""
+    encoder.eval()
+    pred = torch.cat([head.predict(encoder(frames[i:i + batch_size]).mean((1, 2)))
+                      for i in range(0, len(frames), batch_size)])
+    out: dict[str, float] = {"frames": int(len(frames))}
+    truth = targets[:, 0] > 0.5
+    said = pred[:, 0] > 0.5
+    out["success_accuracy"] = float((said == truth).float().mean())
+    rates = [float((said[truth == v] == v).float().mean()) for v in (True, False) if bool((truth == v).any())]
+    out["success_balanced_accuracy"] = sum(rates) / len(rates)
+    out["success_rate"] = float(truth.float().mean())
+    for j, name in enumerate(VISION_TARGETS[1:], start=1):
+        var = float(targets[:, j].var())
+        out[f"{name}_r2"] = 1.0 - float(((pred[:, j] - targets[:, j]) ** 2).mean()) / var if var > 1e-8 else float("nan")
+    return out
 
 
 def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets: torch.Tensor, *,
                     steps: int = 1500, batch_size: int = 64, lr: float = 2e-3, seed: int = 0,
-                    progress: bool = True) -> list[float]:
-    """Fit ``encoder`` + a throw-away linear head to standardised ``targets`` (MSE); returns the loss curve.
+                    weights: torch.Tensor | None = None, progress: bool = True) -> tuple[list[float], VisionHead]:
+    """Fit ``encoder`` + a linear head to standardised ``targets`` (weighted MSE); returns the loss curve and head.
 
-    Light augmentation (random shifts of up to 4 pixels) keeps the features from
+    ``weights`` over the targets (default :func:`vision_target_weights`). Light
+    augmentation (random shifts of up to 4 pixels) keeps the features from
     memorising exact frames.
     """
     g = torch.Generator().manual_seed(seed)
-    mean, std = targets.mean(0), targets.std(0).clamp(min=1e-3)
-    z = (targets - mean) / std
-    head = nn.Linear(encoder.hidden_size, targets.shape[1])
+    weights = vision_target_weights() if weights is None else weights
+    if weights.shape != (targets.shape[1],):
+        raise ValueError(f"weights of shape {tuple(weights.shape)} for {targets.shape[1]} targets")
+    weights = weights / weights.sum()
+    head = VisionHead(encoder.hidden_size, targets.shape[1])
+    head.mean.copy_(targets.mean(0))
+    head.std.copy_(targets.std(0).clamp(min=1e-3))
+    z = (targets - head.mean) / head.std
     opt = torch.optim.AdamW(list(encoder.parameters()) + list(head.parameters()), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     losses = []
     encoder.train()
     for _ in tqdm(range(steps), desc="pretrain vision", disable=not progress):
         idx = torch.randint(len(frames), (batch_size,), generator=g)
-        x = frames[idx]
-        pad = 4
-        x = F.pad(x.float(), (pad,) * 4, mode="replicate")
-        dx, dy = torch.randint(0, 2 * pad + 1, (2,), generator=g).tolist()
-        x = x[..., dy: dy + frames.shape[-2], dx: dx + frames.shape[-1]].round().to(torch.uint8)
+        x = random_shift(frames[idx], 4, g)
         pred = head(encoder(x).mean((1, 2)))
-        loss = F.mse_loss(pred, z[idx])
+        loss = (((pred - z[idx]) ** 2).mean(0) * weights).sum()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))
     encoder.eval()
-    return losses
+    return losses, head
 
 
 # ------------------------------------------------------------ LM pretraining
@@ -216,9 +288,7 @@ def pretrain_lm(lm, tokenizer, texts: Sequence[str], *, steps: int = 1500, batch
     if max(len(r) for r in rows) > limit:
         raise ValueError(f"a pretraining text has {max(len(r) for r in rows)} tokens > the LM's context {limit}")
     opt = torch.optim.AdamW([p for p in lm.parameters() if p.requires_grad], lr=lr, weight_decay=0.01)
-    warmup = max(1, steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / steps))))
+    sched = get_cosine_schedule_with_warmup(opt, max(1, steps // 20), steps)
     losses = []
     lm.train()
     for _ in tqdm(range(steps), desc="pretrain LM", disable=not progress):
@@ -244,71 +314,74 @@ def pretrain_lm(lm, tokenizer, texts: Sequence[str], *, steps: int = 1500, batch
 
 
 # ------------------------------------------------- multimodal pretraining
-CAPTION_PROMPT = ("{video}\nThis video shows one robot trajectory. Describe how well the robot performs. "
-                  "Its goal is to {goal}.")
+CAPTION_PROMPT = ("{video}\nThis video shows two robot trajectories, one after the other. Describe how well the "
+                  "robot performs in each. Its goal is to {goal}.")
 
 
-def caption_examples(entries: Sequence[dict], seed: int = 0) -> list[tuple[int, int, str, str]]:
-    """Single-trajectory captions of dataset entries: ``(entry index, trajectory 0/1, prompt, caption)``.
+def caption_examples(entries: Sequence[dict]) -> list[tuple[int, str, str]]:
+    """Pair-format captions of dataset entries: ``(entry index, prompt, caption)``.
 
-    The caption is the dataset's own description of that trajectory (the
-    sentence of its analysis, rendered from its god's-eye outcome), so stage 1
-    teaches the LM to read video tokens on a *different* task than the critic's
-    pairwise judgement, as LLaVA's captioning stage precedes its instruction tuning.
+    The caption is the entry's two per-trajectory sentences (``descriptions``,
+    the first two parts of its analysis) without the comparison and verdict, so
+    stage 1 teaches reading *both* trajectories' video tokens, with both
+    markers, on a different task than the critic's pairwise judgement, as
+    LLaVA's captioning stage precedes its instruction tuning.
     """
-    import random
-
-    from rlaif.data.outcome import SegmentOutcome
-    from rlaif.data.templates import _describe
     from rlaif.envs.tasks import get_task
 
-    rng = random.Random(seed)
     out = []
     for i, e in enumerate(entries):
-        task = get_task(e["task"])
-        for k in (0, 1):
-            caption = _describe(1, SegmentOutcome(**e["outcomes"][k]), task, rng, {})
-            out.append((i, k, CAPTION_PROMPT.format(video=VIDEO_TOKEN, goal=task.goal), caption))
+        if "descriptions" not in e:
+            raise ValueError(f"dataset entry {e.get('id')!r} has no 'descriptions' (a schema-1 dataset); "
+                             "rebuild it with `rlaif dataset`")
+        out.append((i, CAPTION_PROMPT.format(video=VIDEO_TOKEN, goal=get_task(e["task"]).goal),
+                    " ".join(e["descriptions"])))
     return out
 
 
 def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequence[dict], *, steps: int = 400,
-                        batch_size: int = 32, lr: float = 1e-3, seed: int = 0, progress: bool = True) -> dict:
-    """Stage 1, the compact analogue of LLaVA-1.5's pretraining: LM + projector trained on video captions.
+                        batch_size: int = 32, lr: float = 1e-3, seed: int = 0, train_lm: bool = False,
+                        progress: bool = True) -> dict:
+    """Stage 1, the compact analogue of LLaVA-1.5's pretraining: the projector learns to caption pair videos.
 
-    ``critic`` has no adapters; its LM is unfrozen here and frozen again at the
-    end. ``features``: the frozen tower's pooled features of ``entries``
-    ``(N, 2, K, P, C)``. Returns the loss curve and the check of whether the LM
-    reads the video, on captions of episodes held out of this stage: caption
-    loss with each caption's own video vs. another caption's video (a gap > 0
-    means the video is used).
+    As LLaVA's stage 1, only the projector (with its markers and frame
+    positions) is trained and the LM stays frozen; ``train_lm=True`` also
+    unfreezes the LM (the earlier compact recipe, kept for the ablation).
+    ``critic`` has no adapters. ``features``: the frozen tower's pooled
+    features of ``entries`` ``(N, 2, K, P, C)``. Returns the loss curve and the
+    check of whether the LM reads the video, on captions of episodes held out
+    of this stage: caption loss with each caption's own video, with its two
+    trajectories swapped, and with another caption's video (gaps > 0 mean the
+    video, and which trajectory is which, are used).
     """
-    examples = caption_examples(entries, seed)
+    examples = caption_examples(entries)
     g = torch.Generator().manual_seed(seed)
     # Hold out whole episodes (a tenth, at least one) for the video check, so it measures reading, not recall.
     episodes = sorted({e["episodes"][k] for e in entries for k in (0, 1)})
     held = {episodes[i] for i in torch.randperm(len(episodes), generator=g)[:max(1, len(episodes) // 10)].tolist()}
-    on_held = [entries[i]["episodes"][k] in held for i, k, _, _ in examples]
+    on_held = [all(ep in held for ep in entries[i]["episodes"]) for i, _, _ in examples]
+    any_held = [any(ep in held for ep in entries[i]["episodes"]) for i, _, _ in examples]
     check = [x for x, h in zip(examples, on_held) if h][:64]
-    train = [x for x, h in zip(examples, on_held) if not h]
+    if not check:  # too few pairs with both episodes held out: pairs with one of them
+        check = [x for x, h in zip(examples, any_held) if h][:64]
+    train = [x for x, h in zip(examples, any_held) if not h]
     if not check or not train:
         raise ValueError(f"need captions on held-out and on training episodes; got {len(check)} and {len(train)} "
                          f"from {len(episodes)} episodes (build a larger dataset)")
     for p in critic.lm.parameters():
-        p.requires_grad_(True)
+        p.requires_grad_(train_lm)
     params = [p for p in critic.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
-    warmup = max(1, steps // 20)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(1.0, s / steps))))
+    sched = get_cosine_schedule_with_warmup(opt, max(1, steps // 20), steps)
 
-    def batch_loss(items, shuffle_video: bool = False) -> torch.Tensor:
-        enc = critic.tokenize([x[2] for x in items], [x[3] for x in items])
+    def batch_loss(items, video: str = "own") -> torch.Tensor:
+        enc = critic.tokenize([x[1] for x in items], [x[2] for x in items])
         idx = torch.tensor([x[0] for x in items])
-        traj = torch.tensor([x[1] for x in items])
-        if shuffle_video:
-            idx, traj = idx.roll(1), traj.roll(1)
-        feats = features[idx, traj].unsqueeze(1)  # (B, 1, K, P, C)
+        feats = features[idx]
+        if video == "swapped":
+            feats = feats.flip(1)
+        elif video == "other":
+            feats = feats.roll(1, 0)
         total, count = critic(enc["input_ids"], enc["attention_mask"], enc["labels"], feats)
         return total / count
 
@@ -326,20 +399,27 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
     critic.eval()
     with torch.no_grad():
         own = float(batch_loss(check))
-        other = float(batch_loss(check, shuffle_video=True))
+        swapped = float(batch_loss(check, "swapped"))
+        other = float(batch_loss(check, "other"))
     for p in critic.lm.parameters():
         p.requires_grad_(False)
-    return {"losses": losses, "check_loss_own_video": own, "check_loss_other_video": other,
-            "video_gap": other - own, "captions": len(train)}
+    return {"losses": losses, "check_loss_own_video": own, "check_loss_swapped_video": swapped,
+            "check_loss_other_video": other, "video_gap": other - own, "swap_gap": swapped - own,
+            "captions": len(train), "train_lm": train_lm}
 
 
 # ---------------------------------------------------------------- save / load
 def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder, lm, tokenizer,
-                          extra: dict | None = None, projector: VideoProjector | None = None) -> Path:
+                          extra: dict | None = None, projector: VideoProjector | None = None,
+                          head: VisionHead | None = None) -> Path:
     """``path/vision.safetensors`` + ``vision.json``, ``path/lm/`` and ``path/tokenizer/`` (save_pretrained),
-    and the stage-1 projector ``path/projector.safetensors`` when given."""
+    the stage-1 projector ``path/projector.safetensors`` and the vision pretraining head
+    ``path/vision_head.safetensors`` (for the diagnostics) when given."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
+    if head is not None:
+        save_file({k: v.detach().contiguous() for k, v in head.state_dict().items()},
+                  str(path / "vision_head.safetensors"))
     if projector is not None:
         save_file({k: v.detach().contiguous() for k, v in projector.state_dict().items()},
                   str(path / "projector.safetensors"))
@@ -348,6 +428,21 @@ def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder, lm, t
     lm.save_pretrained(path / "lm")
     tokenizer.save_pretrained(path / "tokenizer")
     return path
+
+
+def load_vision_head(path: str | Path) -> tuple[CompactVisionEncoder, VisionHead]:
+    """The backbone's frozen vision encoder and its pretraining head (for the vision diagnostics)."""
+    path = Path(path)
+    if not (path / "vision_head.safetensors").exists():
+        raise FileNotFoundError(f"{path} has no vision_head.safetensors (a backbone built before the head was "
+                                "kept); rebuild it with `rlaif finetune --backbone compact`")
+    meta = json.loads((path / "vision.json").read_text())
+    encoder = CompactVisionEncoder(channels=meta["channels"], dim=meta["dim"])
+    encoder.load_state_dict(load_file(str(path / "vision.safetensors")))
+    state = load_file(str(path / "vision_head.safetensors"))
+    head = VisionHead(encoder.hidden_size, state["mean"].shape[0])
+    head.load_state_dict(state)
+    return encoder.eval(), head.eval()
 
 
 def load_compact_critic(path: str | Path, *, tokens_per_frame: int = 4, max_frames: int = 16,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
@@ -30,7 +31,7 @@ from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.templates import ANSWER_PREFIX, parse_verdict
 
-__all__ = ["TABLE1_COLUMNS", "SplitScore", "pick_pairs", "judge_split", "binary_prefix", "score", "table1_markdown",
+__all__ = ["TABLE1_COLUMNS", "SplitScore", "wilson_interval", "pick_pairs", "judge_split", "binary_prefix", "score", "table1_markdown",
            "write_table1"]
 
 TABLE1_COLUMNS = {
@@ -59,11 +60,27 @@ class SplitScore:
         return self.correct / self.pairs if self.pairs else float("nan")
 
     @property
+    def ci95(self) -> tuple[float, float]:
+        """Wilson 95% interval of the accuracy."""
+        return wilson_interval(self.correct, self.pairs)
+
+    @property
     def abstention_rate(self) -> float:
         return self.abstained / self.pairs if self.pairs else float("nan")
 
     def to_dict(self) -> dict:
-        return {**asdict(self), "accuracy": self.accuracy, "abstention_rate": self.abstention_rate}
+        return {**asdict(self), "accuracy": self.accuracy, "ci95": list(self.ci95),
+                "abstention_rate": self.abstention_rate}
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a proportion ``k / n`` (``(nan, nan)`` for ``n = 0``)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def pick_pairs(entries: Sequence[dict], max_pairs: int | None, seed: int = 0) -> list[int]:
@@ -138,12 +155,17 @@ def table1_markdown(rows: dict[str, dict[str, SplitScore]], columns: dict[str, s
         cells = []
         for c in cols:
             s = scores.get(c)
-            cells.append("" if s is None else f"{s.accuracy:.3f}" + (f" ({s.abstention_rate:.0%} abst.)"
-                                                                     if s.abstained else ""))
+            if s is None:
+                cells.append("")
+                continue
+            lo, hi = s.ci95
+            cells.append(f"{s.accuracy:.3f} [{lo:.2f}, {hi:.2f}]"
+                         + (f" ({s.abstention_rate:.0%} abst.)" if s.abstained else ""))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     n = {c: max((r[c].pairs for r in rows.values() if c in r), default=0) for c in cols}
     lines.append("")
-    lines.append("Pairs per column (ties excluded): " + ", ".join(f"{columns[c]} {n[c]}" for c in cols) + ".")
+    lines.append("Pairs per column (ties excluded): " + ", ".join(f"{columns[c]} {n[c]}" for c in cols)
+                 + ". Brackets: Wilson 95% intervals.")
     return "\n".join(lines)
 
 

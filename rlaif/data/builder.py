@@ -21,6 +21,7 @@ phase 4 from the deterministic plan.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import random
@@ -33,14 +34,21 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from rlaif.collect.store import TrajectoryStore
-from rlaif.data.outcome import PreferenceRule, SegmentOutcome, compare_outcomes, preference_to_verdict, segment_outcome
-from rlaif.data.templates import build_turns, render_analysis, render_evaluation, render_instruction, render_question
+from rlaif.data.outcome import (
+    PreferenceRule, SegmentOutcome, ShownFrames, compare_outcomes, frame_oracle, preference_to_verdict,
+    segment_outcome, shown_frames,
+)
+from rlaif.data.templates import (
+    ANALYSIS_STYLES, analysis_parts, build_turns, render_evaluation, render_instruction, render_question,
+)
 from rlaif.envs.tasks import TEST_TASKS, TRAIN_TASKS, get_task
+from rlaif.utils.io import atomic_write_bytes, atomic_write_text
 
 __all__ = ["DATASET_SCHEMA_VERSION", "DatasetConfig", "SplitGroup", "PlannedSample", "plan_dataset", "build_dataset",
            "side_by_side"]
 
-DATASET_SCHEMA_VERSION = 1
+DATASET_SCHEMA_VERSION = 2
+"""2: entries carry ``shown`` (the shown frames' facts), ``descriptions`` and ``frame_oracle``."""
 
 
 @dataclass
@@ -51,6 +59,8 @@ class DatasetConfig:
     """Pairs per task in the train/test splits and in the per-task sets (paper: 1500)."""
     hard_pairs_per_task: int = 15
     """Pairs per task in the hard sets (Hard Test, button-press (hard))."""
+    test_pairs_per_task: int | None = None
+    """Pairs per task in the test split (``None``: ``pairs_per_task``); Table 1's Test column wants >= 300 non-tie."""
     segment_length: int | None = None
     """Env steps per segment; ``None`` compares whole episodes."""
     frame_stride: int = 5
@@ -66,12 +76,19 @@ class DatasetConfig:
     train_tasks: tuple[str, ...] = TRAIN_TASKS
     test_tasks: tuple[str, ...] = TEST_TASKS
     rule: PreferenceRule = field(default_factory=PreferenceRule)
+    analysis_style: str = "grounded"
+    """``grounded`` (what the shown frames can show) or ``simulator`` (god's-eye figures), see
+    :data:`~rlaif.data.templates.ANALYSIS_STYLES`."""
     seed: int = 0
     write_videos: bool = True
     """Write one mp4 per sample (the LLaVA media); the frame bank is always written."""
     video_scale: int = 2
     chunk_size: int = 256
     """Segments per frame-bank chunk."""
+
+    def __post_init__(self) -> None:
+        if self.analysis_style not in ANALYSIS_STYLES:
+            raise ValueError(f"analysis_style must be one of {ANALYSIS_STYLES}, got {self.analysis_style!r}")
 
     def fingerprint(self) -> str:
         data = json.dumps(_jsonable(asdict(self)), sort_keys=True)
@@ -96,6 +113,8 @@ class PlannedSample:
     starts: tuple[int, int]
     length: tuple[int, int]
     outcomes: tuple[SegmentOutcome, SegmentOutcome]
+    shown: tuple[ShownFrames, ShownFrames]
+    descriptions: tuple[str, str]
     preference: float
     reason: str
     hard: bool
@@ -128,6 +147,9 @@ class PlannedSample:
             "analysis": self.analysis,
             "evaluation": self.evaluation,
             "outcomes": [self.outcomes[0].to_dict(), self.outcomes[1].to_dict()],
+            "shown": [self.shown[0].to_dict(), self.shown[1].to_dict()],
+            "descriptions": list(self.descriptions),
+            "frame_oracle": preference_to_verdict(frame_oracle(*self.shown)),
             "conversations": self.conversations,
         }
 
@@ -207,6 +229,8 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
 
     for g in groups:
         need = config.hard_pairs_per_task if g.hard else config.pairs_per_task
+        if g.name == "test" and config.test_pairs_per_task is not None:
+            need = config.test_pairs_per_task
         rng = _rng(config.seed, "pairs", g.name, g.task)
         seen: set = set()
         found = 0
@@ -229,24 +253,28 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
             if key in seen:
                 continue
             outcomes = tuple(segment_outcome(p[3], p[1], p[1] + p[2]) for p in picks)
+            shown_idx = [_segment_frames(p[4], p[1], p[2], config, store_stride) for p in picks]
+            shown = tuple(shown_frames(p[3], p[1], p[4][idx]) for p, idx in zip(picks, shown_idx))
             cmp = compare_outcomes(outcomes[0], outcomes[1], config.rule)
             if g.hard and not cmp.hard:
                 continue
             seen.add(key)
             found += 1
             seg_ids = []
-            for eid, start, length, _steps, frame_steps in picks:
+            for (eid, start, length, _steps, _frame_steps), idx in zip(picks, shown_idx):
                 skey = (eid, start, length)
                 if skey not in segment_index:
                     segment_index[skey] = len(segments)
-                    segments.append((eid, _segment_frames(frame_steps, start, length, config, store_stride)))
+                    segments.append((eid, idx))
                 seg_ids.append(segment_index[skey])
             sample_rng = _rng(config.seed, "text", g.name, g.task, found)
             ids: dict[str, int] = {}
             goal = get_task(g.task).goal
             question = render_question(goal, sample_rng, ids)
             instruction = render_instruction(sample_rng, ids)
-            analysis = render_analysis(outcomes[0], outcomes[1], cmp, sample_rng, ids, task=get_task(g.task))
+            d1, d2, comparison = analysis_parts(config.analysis_style, outcomes, cmp, sample_rng, ids,
+                                                task=get_task(g.task), shown=shown)
+            analysis = " ".join([d1, d2, comparison])
             evaluation = render_evaluation(cmp, sample_rng, ids)
             video_first = sample_rng.random() < 0.5
             counters[g.name] += 1
@@ -254,6 +282,7 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
                 id=f"{g.name}-{g.task}-{found - 1:05d}", split=g.name, task=g.task,
                 segments=(seg_ids[0], seg_ids[1]), episodes=(picks[0][0], picks[1][0]),
                 starts=(picks[0][1], picks[1][1]), length=(picks[0][2], picks[1][2]), outcomes=outcomes,
+                shown=shown, descriptions=(d1, d2),
                 preference=cmp.preference, reason=cmp.reason, hard=cmp.hard, video_first=video_first,
                 template_ids=ids, conversations=build_turns(question, instruction, analysis, evaluation, video_first),
                 question=question, instruction=instruction, analysis=analysis, evaluation=evaluation,
@@ -275,18 +304,9 @@ def side_by_side(frames_a: np.ndarray, frames_b: np.ndarray, gap: int = 4) -> np
 
 
 def _atomic_save_npy(path: Path, array: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, array)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    np.save(buf, array)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def build_dataset(store_root: str | os.PathLike, out: str | os.PathLike, config: DatasetConfig = DatasetConfig(), *,
@@ -308,9 +328,14 @@ def build_dataset(store_root: str | os.PathLike, out: str | os.PathLike, config:
             )
         import shutil
 
-        shutil.rmtree(out)
-        out.mkdir(parents=True)
-    _atomic_write_text(build_file, json.dumps(fingerprint))
+        # The dataset's own files only: a store collected into OUT (``rlaif dataset`` puts it at
+        # OUT/trajectories) is this build's input and is kept.
+        keep = Path(store_root).resolve()
+        for child in out.iterdir():
+            if keep == child.resolve() or keep.is_relative_to(child.resolve()):
+                continue
+            shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+    atomic_write_text(build_file, json.dumps(fingerprint))
 
     samples, segments, stats = plan_dataset(store, config)
     chunk_dir = out / "frames"
@@ -351,7 +376,7 @@ def build_dataset(store_root: str | os.PathLike, out: str | os.PathLike, config:
     bar.close()
 
     for split, recs in records.items():
-        _atomic_write_text(out / f"{split}.json", json.dumps(recs, indent=1))
+        atomic_write_text(out / f"{split}.json", json.dumps(recs, indent=1))
     frame_shape = list(bank[0].shape) if len(segments) else []
     manifest = {
         "schema": DATASET_SCHEMA_VERSION,
@@ -367,7 +392,7 @@ def build_dataset(store_root: str | os.PathLike, out: str | os.PathLike, config:
     }
     card = make_card(samples, manifest, stats)
     write_card(out, card, samples, bank)
-    _atomic_write_text(out / "dataset.json", json.dumps(manifest, indent=2))
+    atomic_write_text(out / "dataset.json", json.dumps(manifest, indent=2))
     return card
 
 

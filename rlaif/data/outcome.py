@@ -35,6 +35,9 @@ from tensordict import TensorDictBase
 
 __all__ = [
     "SegmentOutcome",
+    "ShownFrames",
+    "shown_frames",
+    "frame_oracle",
     "PreferenceRule",
     "Comparison",
     "segment_outcome",
@@ -104,6 +107,75 @@ def segment_outcome(steps: TensorDictBase, start: int = 0, end: int | None = Non
         near_fraction=float((nxt["info", "near_object"] > 0.5).float().mean()),
         mean_reward=float(reward.mean()),
     )
+
+
+@dataclass(frozen=True)
+class ShownFrames:
+    """What the shown frames of a segment can tell: the god's-eye facts at each shown frame's step.
+
+    The frame-grounded analysis text and the *frame oracle* (the rule recomputed
+    from these facts alone, the ceiling the frames allow) are built from this.
+    """
+
+    steps: tuple[int, ...]
+    """Segment-relative env step of each shown frame (0 = the segment's first state)."""
+    success: tuple[bool, ...]
+    """``success`` at any step since the previous shown frame (the frame's own step for the first)."""
+    progress: tuple[float, ...]
+    """Dense reward / 10 at each frame's step."""
+
+    @property
+    def first_success_frame(self) -> int:
+        """1-based index of the first shown frame with success; -1 if none."""
+        return next((i + 1 for i, s in enumerate(self.success) if s), -1)
+
+    def to_dict(self) -> dict:
+        return {"steps": list(self.steps), "success": list(self.success), "progress": list(self.progress)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ShownFrames":
+        return cls(tuple(int(x) for x in d["steps"]), tuple(bool(x) for x in d["success"]),
+                   tuple(float(x) for x in d["progress"]))
+
+
+def shown_frames(steps: TensorDictBase, start: int, frame_steps) -> ShownFrames:
+    """The facts of frames showing the states after absolute env steps ``frame_steps`` of a segment at ``start``.
+
+    A frame at absolute step ``t`` shows the state after ``t`` actions, so its
+    facts are those of ``steps["next"][t - 1]`` (step 0, the reset state, has
+    none: it reads as not successful, with the first step's reward).
+    """
+    nxt = steps["next"]
+    success = nxt["success"].reshape(-1)
+    reward = nxt["env_reward"].reshape(-1).float()
+    ts = [int(t) for t in frame_steps]
+    out_s, out_p = [], []
+    for j, t in enumerate(ts):
+        lo = max(0, (ts[j - 1] if j > 0 else t - 1))
+        hi = max(t, 1)
+        out_s.append(bool(success[lo:hi].any()) if t > 0 else False)
+        out_p.append(max(0.0, min(1.0, float(reward[hi - 1]) / MAX_REWARD)))
+    return ShownFrames(tuple(t - start for t in ts), tuple(out_s), tuple(out_p))
+
+
+def frame_oracle(a: ShownFrames, b: ShownFrames, rule: "PreferenceRule" = None) -> float:
+    """The rule's preference recomputed from the shown frames' facts only (1.0 / 0.0 / 0.5).
+
+    Success = any shown frame succeeds; speed = the first successful shown
+    frame (frames one apart are further apart than the rule's time margin at
+    the datasets' strides, so any frame gap decides); progress = the last
+    shown frame's, with the rule's progress margin.
+    """
+    rule = rule or PreferenceRule()
+    fa, fb = a.first_success_frame, b.first_success_frame
+    if (fa > 0) != (fb > 0):
+        return 1.0 if fb > 0 else 0.0
+    if fa > 0:
+        return 0.5 if fa == fb else (1.0 if fb < fa else 0.0)
+    gap = b.progress[-1] - a.progress[-1]
+    if abs(gap) <= rule.progress_margin:
+        return 0.5
+    return 1.0 if gap > 0 else 0.0
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import random
 import re
 
-from rlaif.data.outcome import Comparison, SegmentOutcome
+from rlaif.data.outcome import Comparison, SegmentOutcome, ShownFrames
 from rlaif.envs.tasks import TaskInfo
 
 __all__ = [
@@ -31,6 +31,13 @@ __all__ = [
     "render_question",
     "render_instruction",
     "render_analysis",
+    "ANALYSIS_STYLES",
+    "PROGRESS_LEVELS",
+    "progress_level",
+    "describe_shown",
+    "describe_outcome",
+    "analysis_parts",
+    "render_grounded_analysis",
     "render_evaluation",
     "build_turns",
     "parse_verdict",
@@ -142,7 +149,8 @@ def _change_phrase(o: SegmentOutcome) -> str:
     return "about the same as at its start"
 
 
-def _describe(k: int, o: SegmentOutcome, task: TaskInfo, rng: random.Random, ids: dict[str, int]) -> str:
+def describe_outcome(k: int, o: SegmentOutcome, task: TaskInfo, rng: random.Random, ids: dict[str, int]) -> str:
+    """The ``simulator``-style sentence for trajectory ``k`` (steps, progress, distance, grasp, mean reward)."""
     if o.success:
         text = _pick(rng, _SUCCESS, f"success_{k}", ids).format(k=k, t=o.first_success, n=o.length)
     else:
@@ -163,13 +171,100 @@ def _describe(k: int, o: SegmentOutcome, task: TaskInfo, rng: random.Random, ids
 
 def render_analysis(o1: SegmentOutcome, o2: SegmentOutcome, cmp: Comparison, rng: random.Random,
                     ids: dict[str, int], *, task: TaskInfo) -> str:
-    """X_a for (trajectory 1 = segment_0 with ``o1``, trajectory 2 = segment_1 with ``o2``)."""
+    """X_a in the ``simulator`` style for (trajectory 1 = segment_0 with ``o1``, trajectory 2 = segment_1 with ``o2``)."""
+    return " ".join(analysis_parts("simulator", (o1, o2), cmp, rng, ids, task=task))
+
+
+# ------------------------------------------------------ frame-grounded analysis
+ANALYSIS_STYLES = ("grounded", "simulator")
+"""``grounded``: only what the shown frames can show (completed or not, from which shown frame, a coarse
+progress level); ``simulator``: the god's-eye figures (steps, centimetres, grasp time, mean reward)."""
+
+PROGRESS_LEVELS = ((0.25, "little"), (0.5, "some"), (0.75, "good"), (float("inf"), "high"))
+"""Upper bounds of the rule's progress (late dense reward / 10) for each coarse level."""
+
+_G_SUCCESS = (
+    "Trajectory {k} completes the task; it is done from frame {j} of {n}.",
+    "In trajectory {k} the robot succeeds, from frame {j} of {n} on.",
+)
+_G_FAILURE = (
+    "Trajectory {k} does not complete the task; it ends with {level} progress.",
+    "In trajectory {k} the robot does not succeed and ends with {level} progress.",
+)
+_G_COMPARE = {
+    "success": (
+        "Only trajectory {w} completes the task, so trajectory {w} is better.",
+        "Trajectory {w} succeeds and trajectory {l} does not, so trajectory {w} is better.",
+    ),
+    "speed": (
+        "Both complete the task, but trajectory {w} is done earlier, so trajectory {w} is better.",
+        "Both succeed; trajectory {w} is faster, so trajectory {w} is better.",
+    ),
+    "progress": (
+        "Neither completes the task, but trajectory {w} ends with more progress, so trajectory {w} is better.",
+        "Both fail; trajectory {w} gets closer to the goal, so trajectory {w} is better.",
+    ),
+    "tie_speed": (
+        "Both complete the task at about the same time, so they are comparable.",
+        "Both succeed and neither is clearly faster, so they are comparable.",
+    ),
+    "tie_progress": (
+        "Neither completes the task and both end with similar progress, so they are comparable.",
+        "Both fail with about the same progress, so they are comparable.",
+    ),
+}
+
+
+def progress_level(progress: float) -> str:
+    """The coarse word for a progress in [0, 1] (see :data:`PROGRESS_LEVELS`)."""
+    return next(word for bound, word in PROGRESS_LEVELS if progress < bound)
+
+
+def describe_shown(k: int, shown: ShownFrames, o: SegmentOutcome, rng: random.Random, ids: dict[str, int]) -> str:
+    """The grounded sentence for trajectory ``k``: completed or not, from which shown frame, or its progress level.
+
+    Success follows the rule (``o.success``); its frame is the first shown
+    frame with success, else (a success between two shown frames that did not
+    last) the first shown frame after it.
+    """
+    n = len(shown.steps)
+    if o.success:
+        j = shown.first_success_frame
+        if j < 0:
+            j = next((i + 1 for i, t in enumerate(shown.steps) if t >= o.first_success), n)
+        return _pick(rng, _G_SUCCESS, f"success_{k}", ids).format(k=k, j=j, n=n)
+    return _pick(rng, _G_FAILURE, f"failure_{k}", ids).format(k=k, level=progress_level(o.progress))
+
+
+def render_grounded_analysis(s1: ShownFrames, s2: ShownFrames, o1: SegmentOutcome, o2: SegmentOutcome,
+                             cmp: Comparison, rng: random.Random, ids: dict[str, int]) -> str:
+    """X_a in the ``grounded`` style: one sentence per trajectory, then the comparison (the verdict line follows)."""
+    return " ".join(analysis_parts("grounded", (o1, o2), cmp, rng, ids, shown=(s1, s2)))
+
+
+def analysis_parts(style: str, outcomes: tuple[SegmentOutcome, SegmentOutcome], cmp: Comparison,
+                   rng: random.Random, ids: dict[str, int], *, task: TaskInfo | None = None,
+                   shown: tuple[ShownFrames, ShownFrames] | None = None) -> tuple[str, str, str]:
+    """The analysis's three parts: trajectory 1's sentence, trajectory 2's, and the comparison.
+
+    ``style`` is one of :data:`ANALYSIS_STYLES`; ``grounded`` needs ``shown``, ``simulator`` needs ``task``.
+    """
     winner = cmp.verdict  # 1, 2, or 0 for a tie
     loser = {2: 1, 1: 2}.get(winner, 0)
-    comparison = _pick(rng, _COMPARE[cmp.reason], "compare", ids).format(
-        w=winner, l=loser, gap=int(round(abs(cmp.gap)))
-    )
-    return " ".join([_describe(1, o1, task, rng, ids), _describe(2, o2, task, rng, ids), comparison])
+    if style == "grounded":
+        if shown is None:
+            raise ValueError("the grounded analysis needs the shown frames' facts (shown=...)")
+        d1, d2 = (describe_shown(k + 1, shown[k], outcomes[k], rng, ids) for k in (0, 1))
+        comparison = _pick(rng, _G_COMPARE[cmp.reason], "compare", ids).format(w=winner, l=loser)
+        return d1, d2, comparison
+    if style == "simulator":
+        if task is None:
+            raise ValueError("the simulator analysis needs the task (task=...)")
+        comparison = _pick(rng, _COMPARE[cmp.reason], "compare", ids).format(
+            w=winner, l=loser, gap=int(round(abs(cmp.gap))))
+        return describe_outcome(1, outcomes[0], task, rng, ids), describe_outcome(2, outcomes[1], task, rng, ids), \
+            comparison
+    raise ValueError(f"analysis style must be one of {ANALYSIS_STYLES}, got {style!r}")
 
 
 def render_evaluation(cmp: Comparison, rng: random.Random, ids: dict[str, int]) -> str:

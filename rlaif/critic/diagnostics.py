@@ -1,0 +1,257 @@
+"""Where a critic's judgement fails, measured stage by stage (frames -> vision -> binding -> verdict).
+
+Each function returns a JSON-ready dict; :func:`run_diagnostics` gathers them
+into ``diagnostics.json`` beside Table 1 (``rlaif evaluate-critic``), and the
+report shows one line per diagnostic. Read them in order; the first ceiling
+that is low is the stage that holds the critic back:
+
+* :func:`frame_oracle_scores`: the ground-truth rule recomputed from the god's-eye
+  facts of the *shown frames only* (:func:`rlaif.data.outcome.frame_oracle`):
+  the ceiling the frames allow.
+* :func:`vision_scores`: the frozen vision encoder's pretraining head on frames
+  of held-out episodes of the training tasks and of the test tasks, per target
+  (compact backbones only).
+* :func:`feature_probe`: a linear Bradley–Terry probe from the frozen pooled
+  features of the two trajectories to the verdict, fitted on the training
+  split: the ceiling that vision allows a linear reader.
+* :func:`binding_scores`: the teacher-forced loss of the answer with the true
+  video, with the two trajectories swapped, and with another sample's video.
+  Swapped > true means the critic knows which frames are trajectory 1's; other
+  > true means it reads the video at all.
+* :func:`verdict_source`: the forced binary verdict right after the prompt,
+  after the ground-truth analysis, and (from Table 1's records) after the
+  critic's own analysis. High after the ground-truth analysis and low after its
+  own means the analysis, i.e. the reading of the video, is the weak part.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from rlaif.critic.data import encode_split
+from rlaif.critic.evaluate import binary_prefix, pick_pairs, wilson_interval
+from rlaif.critic.model import CriticGPT
+from rlaif.data.dataset import InstructionDataset
+from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
+
+__all__ = ["accuracy_record", "frame_oracle_scores", "vision_scores", "feature_probe", "binding_scores",
+           "verdict_source", "run_diagnostics", "diagnostics_lines"]
+
+
+def accuracy_record(correct: int, n: int, **extra) -> dict:
+    """``{"accuracy", "ci95", "pairs", "correct", ...}`` for ``correct`` of ``n``."""
+    lo, hi = wilson_interval(correct, n)
+    return {"accuracy": correct / n if n else float("nan"), "ci95": [lo, hi], "pairs": n, "correct": correct, **extra}
+
+
+def _non_tie(entries: Sequence[dict]) -> list[int]:
+    return [i for i, e in enumerate(entries) if e["verdict"] != 0]
+
+
+# ------------------------------------------------------------ frame oracle
+def frame_oracle_scores(dataset: InstructionDataset) -> dict:
+    """Accuracy of the rule on the shown frames' facts against the full-rate ground truth, on non-tie pairs.
+
+    A frame-oracle tie on a decided pair counts as wrong (reported as ``said_tie``).
+    """
+    idx = _non_tie(dataset.entries)
+    if idx and "shown" not in dataset.entries[idx[0]]:
+        raise ValueError(f"{dataset.root}: entries have no 'shown' frame facts (a schema-1 dataset); rebuild it")
+    verdicts = [preference_to_verdict(frame_oracle(*(ShownFrames.from_dict(s) for s in dataset.entries[i]["shown"])))
+                for i in idx]
+    truth = [dataset.entries[i]["verdict"] for i in idx]
+    return accuracy_record(sum(v == t for v, t in zip(verdicts, truth)), len(idx),
+                           said_tie=sum(v == 0 for v in verdicts))
+
+
+# ------------------------------------------------------------------ vision
+def vision_scores(backbone_dir, groups: dict[str, Sequence[str]], store) -> dict:
+    """The vision pretraining head's held-out quality per target on each group of episodes (compact backbones)."""
+    from rlaif.critic.compact import evaluate_vision, load_vision_head, vision_targets
+
+    encoder, head = load_vision_head(backbone_dir)
+    out = {}
+    for name, ids in groups.items():
+        if not ids:
+            continue
+        frames, targets = vision_targets(store.load(e) for e in ids)
+        out[name] = {"episodes": len(ids), **evaluate_vision(encoder, head, frames, targets)}
+    return out
+
+
+# ------------------------------------------------------------ feature probe
+def _pair_features(features: torch.Tensor) -> torch.Tensor:
+    """``(N, 2, K, P, C)`` -> ``(N, K * C)``: trajectory 2's per-frame pooled features minus trajectory 1's."""
+    f = features.float().mean(3)
+    return (f[:, 1] - f[:, 0]).flatten(1)
+
+
+def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
+                  evals: dict[str, tuple[torch.Tensor, Sequence[dict]]], *, steps: int = 300,
+                  weight_decay: float = 1e-3, seed: int = 0) -> dict:
+    """A linear Bradley–Terry probe ``P(2 better) = sigmoid(w . (f2 - f1))`` fitted on the training split's
+    non-tie pairs (antisymmetric, so the order of the two trajectories cannot bias it), scored per split."""
+    idx = _non_tie(train_entries)
+    x = _pair_features(train_features[idx])
+    y = torch.tensor([float(train_entries[i]["verdict"] == 2) for i in idx])
+    mean, std = x.mean(0), x.std(0).clamp(min=1e-4)
+    xs = x / std  # no centring: keeps the probe antisymmetric in the two trajectories
+    g = torch.Generator().manual_seed(seed)
+    w = torch.zeros(x.shape[1], requires_grad=True)
+    opt = torch.optim.Adam([w], lr=1e-2)
+    for _ in range(steps):
+        batch = torch.randint(len(xs), (min(256, len(xs)),), generator=g)
+        loss = F.binary_cross_entropy_with_logits(xs[batch] @ w, y[batch]) + weight_decay * (w * w).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    del mean
+    out = {}
+    for name, (feats, entries) in {"train": (train_features, train_entries), **evals}.items():
+        ids = _non_tie(entries)
+        if not ids:
+            continue
+        with torch.no_grad():
+            said = torch.where((_pair_features(feats[ids]) / std) @ w > 0, 2, 1)
+        truth = torch.tensor([entries[i]["verdict"] for i in ids])
+        out[name] = accuracy_record(int((said == truth).sum()), len(ids))
+    return out
+
+
+# ------------------------------------------------------------------ binding
+def _answer_losses(critic: CriticGPT, prompts, answers, features, verdict_only: bool = False) -> torch.Tensor:
+    """Per-sample mean cross-entropy of the answer tokens (or of the verdict digit alone)."""
+    enc = critic.tokenize(prompts, answers)
+    labels = enc["labels"]
+    if verdict_only:  # keep only the last labelled token before EOS: the digit after "Answer:"
+        keep = torch.full_like(labels, -100)
+        for r in range(labels.shape[0]):
+            pos = (labels[r] != -100).nonzero().flatten()
+            digit = pos[-2] if len(pos) >= 2 else pos[-1]
+            keep[r, digit] = labels[r, digit]
+        labels = keep
+    embeds, mask, labels = critic._embed(enc["input_ids"], enc["attention_mask"], features, labels)
+    logits = critic.lm(inputs_embeds=embeds, attention_mask=mask).logits
+    target = labels[:, 1:]
+    ce = F.cross_entropy(logits[:, :-1].transpose(1, 2).float(), target, ignore_index=-100, reduction="none")
+    count = (target != -100).sum(1).clamp(min=1)
+    return ce.sum(1) / count
+
+
+@torch.no_grad()
+def binding_scores(critic: CriticGPT, dataset: InstructionDataset, features: torch.Tensor, *,
+                   max_pairs: int = 128, batch_size: int = 16, seed: int = 0) -> dict:
+    """Teacher-forced answer loss (per token, and of the verdict digit) with the true video, the two trajectories
+    swapped, and another sample's video, on non-tie pairs drawn evenly across tasks."""
+    idx = pick_pairs(dataset.entries, max_pairs, seed)
+    sums = {f"{v}_{part}": 0.0 for v in ("true", "swapped", "other") for part in ("answer", "verdict")}
+    for s in range(0, len(idx), batch_size):
+        chunk = idx[s:s + batch_size]
+        prompts = [dataset.entries[i]["conversations"][0]["value"] for i in chunk]
+        answers = [dataset.entries[i]["conversations"][1]["value"] for i in chunk]
+        feats = features[chunk]
+        videos = {"true": feats, "swapped": feats.flip(1), "other": feats.roll(1, 0)}
+        for name, f in videos.items():
+            sums[f"{name}_answer"] += float(_answer_losses(critic, prompts, answers, f).sum())
+            sums[f"{name}_verdict"] += float(_answer_losses(critic, prompts, answers, f, verdict_only=True).sum())
+    out = {k: v / max(1, len(idx)) for k, v in sums.items()}
+    out["pairs"] = len(idx)
+    out["swap_gap"] = out["swapped_answer"] - out["true_answer"]
+    out["other_gap"] = out["other_answer"] - out["true_answer"]
+    return out
+
+
+# ----------------------------------------------------------- verdict source
+@torch.no_grad()
+def verdict_source(critic: CriticGPT, dataset: InstructionDataset, features: torch.Tensor, *,
+                   records: Sequence[dict] | None = None, max_pairs: int = 128, batch_size: int = 16,
+                   seed: int = 0) -> dict:
+    """Binary-verdict accuracy right after the prompt and after the ground-truth analysis (teacher-forced);
+    with ``records`` (Table 1's, same split), also after the critic's own analysis."""
+    from rlaif.data.templates import ANSWER_PREFIX
+
+    idx = pick_pairs(dataset.entries, max_pairs, seed)
+    right = {"after_prompt": 0, "after_truth_analysis": 0}
+    for s in range(0, len(idx), batch_size):
+        chunk = idx[s:s + batch_size]
+        prompts = [dataset.entries[i]["conversations"][0]["value"] for i in chunk]
+        truth = torch.tensor([dataset.entries[i]["verdict"] for i in chunk])
+        conts = {"after_prompt": [ANSWER_PREFIX] * len(chunk),
+                 "after_truth_analysis": [binary_prefix(dataset.entries[i]["analysis"]) for i in chunk]}
+        for name, cont in conts.items():
+            lp = critic.choice_logits(prompts, cont, [" 1", " 2"], features=features[chunk])
+            right[name] += int((torch.where(lp[:, 0] >= lp[:, 1], 1, 2) == truth).sum())
+    out = {k: accuracy_record(v, len(idx)) for k, v in right.items()}
+    if records:
+        out["after_own_analysis"] = accuracy_record(sum(r["binary_verdict"] == r["truth"] for r in records),
+                                                    len(records))
+    return out
+
+
+# ----------------------------------------------------------------- gather
+def run_diagnostics(critic: CriticGPT, datasets: dict[str, InstructionDataset], *, backbone_dir=None,
+                    records: dict[str, Sequence[dict]] | None = None, max_pairs: int = 128,
+                    progress: bool = True) -> dict:
+    """Every diagnostic for a critic on a dataset's splits (``datasets`` must hold ``"train"``)."""
+    if "train" not in datasets:
+        raise ValueError("the diagnostics need the training split (for the feature probe)")
+    out: dict = {"frame_oracle": {s: frame_oracle_scores(d) for s, d in datasets.items()}}
+    if backbone_dir is not None:
+        from rlaif.collect import TrajectoryStore
+
+        store = TrajectoryStore(datasets["train"].manifest["store"]["root"])
+        episodes = {s: sorted({e for x in d.entries for e in x["episodes"]}) for s, d in datasets.items() if s != "train"}
+        by_task: dict[str, set] = {}
+        for x in datasets["test"].entries if "test" in datasets else []:
+            by_task.setdefault(x["task"], set()).update(x["episodes"])
+        groups = {**episodes, **{f"test/{t}": sorted(ids) for t, ids in sorted(by_task.items())}}
+        out["vision"] = vision_scores(backbone_dir, groups, store)
+        summary = Path(backbone_dir) / "backbone.json"
+        if summary.exists() and json.loads(summary.read_text()).get("vision_heldout", {}).get("frames"):
+            out["vision"] = {"train (held-out episodes)": json.loads(summary.read_text())["vision_heldout"],
+                             **out["vision"]}
+    features = {s: encode_split(critic, d, progress=progress, desc=f"features {s}") for s, d in datasets.items()}
+    out["feature_probe"] = feature_probe(features["train"], datasets["train"].entries,
+                                         {s: (features[s], d.entries) for s, d in datasets.items() if s != "train"})
+    out["binding"], out["verdict_source"] = {}, {}
+    for s, d in tqdm(datasets.items(), desc="binding / verdict source", disable=not progress):
+        out["binding"][s] = binding_scores(critic, d, features[s], max_pairs=max_pairs)
+        out["verdict_source"][s] = verdict_source(critic, d, features[s], records=(records or {}).get(s),
+                                                  max_pairs=max_pairs)
+    return out
+
+
+def diagnostics_lines(diag: dict, splits: Sequence[str] = ("train", "test", "hard_test")) -> list[str]:
+    """One markdown line per diagnostic (the report's and the README's summary)."""
+    def acc(rec: dict | None) -> str:
+        return "n/a" if not rec else f"{rec['accuracy']:.2f}"
+
+    def per_split(table: dict) -> str:
+        return " / ".join(f"{s} {acc(table.get(s))}" for s in splits if s in table)
+
+    lines = [f"- **Frame oracle** (the rule on the shown frames' facts; the frames' ceiling): "
+             f"{per_split(diag.get('frame_oracle', {}))}"]
+    vision = diag.get("vision")
+    if vision:
+        parts = [f"{g} success {v['success_balanced_accuracy']:.2f} (balanced), progress R² {v['progress_r2']:.2f}"
+                 for g, v in vision.items() if "success_balanced_accuracy" in v]
+        lines.append("- **Vision head** on held-out episodes: " + "; ".join(parts))
+    lines.append(f"- **Linear probe** on frozen features (vision's ceiling for a linear reader): "
+                 f"{per_split(diag.get('feature_probe', {}))}")
+    b = diag.get("binding", {})
+    if b:
+        lines.append("- **Binding** (answer loss per token, true / swapped / other video): " + "; ".join(
+            f"{s} {b[s]['true_answer']:.3f} / {b[s]['swapped_answer']:.3f} / {b[s]['other_answer']:.3f}"
+            for s in splits if s in b))
+    v = diag.get("verdict_source", {})
+    if v:
+        lines.append("- **Verdict source** (binary accuracy after the prompt / the true analysis / its own): " + "; ".join(
+            f"{s} {acc(v[s].get('after_prompt'))} / {acc(v[s].get('after_truth_analysis'))} / "
+            f"{acc(v[s].get('after_own_analysis'))}" for s in splits if s in v))
+    return lines
