@@ -32,7 +32,8 @@ import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 
 from recipes._config import apply_preset, cfg, start_run
-from recipes.train_policy import REWARDS, TrainPolicyConfig
+from recipes.train_policy import TrainPolicyConfig
+from rlaif.agents import REWARDS
 from rlaif.envs import get_task
 
 PRESETS: dict[str, dict] = {

@@ -36,8 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +47,12 @@ import torch
 from tqdm.auto import tqdm
 
 from recipes._config import apply_preset, cfg, start_run
+from rlaif.agents import (
+    AGENTS, REWARDS, PolicyEnvConfig, PolicyEnvFactory, latest_checkpoint, load_checkpoint, make_agent,
+    make_policy_collector, make_policy_env, make_policy_replay, save_checkpoint,
+)
 from rlaif.envs import get_task
+from rlaif.eval import evaluate_policy, record_episode
 
 PRESETS: dict[str, dict] = {
     # DrQ-v2's Meta-World configuration (facebookresearch/drqv2 cfgs, the seed paper's 300K).
@@ -61,8 +64,6 @@ PRESETS: dict[str, dict] = {
                 update_every=2, n_step=3, lr=3e-4, feature_dim=50, hidden_dim=256, std_steps=10_000,
                 eval_every=5_000, eval_episodes=10, replay_capacity=200_000, frames_per_batch=50),
 }
-REWARDS = ("env", "sparse", "reward_model", "liv")
-AGENTS = ("drqv2", "sac")
 
 
 @dataclass
@@ -150,47 +151,13 @@ class TrainPolicyConfig:
         return self.agent == "drqv2" or self.reward in ("reward_model", "liv")
 
 
-# ------------------------------------------------------------------ builders
-def make_reward_transform(config: TrainPolicyConfig):
-    from torchrl.envs import SuccessReward
-
-    from rlaif.reward import RewardModelTransform, load_reward_model
-    from rlaif.reward.liv import load_liv
-
-    if config.reward == "env":
-        return None
-    if config.reward == "sparse":
-        return SuccessReward()
-    model = load_reward_model(config.reward_model) if config.reward == "reward_model" else load_liv(config.liv)
-    return RewardModelTransform(model.eval())
-
-
-def make_env(config: TrainPolicyConfig, *, seed: int, pixels: bool | None = None, reward: bool = True):
-    """The training (or evaluation) env: Meta-World + step counter + reward [+ frame stack for drqv2]."""
-    from torchrl.envs import CatFrames, Compose, StepCounter, TransformedEnv
-
-    from rlaif.envs import make_metaworld_env
-
-    pixels = config.pixels_needed if pixels is None else pixels
-    base = make_metaworld_env(config.task, from_pixels=pixels, image_size=config.image_size,
-                              action_repeat=config.action_repeat, camera=config.camera, seed=seed)
-    transforms = [StepCounter()]
-    rt = make_reward_transform(config) if reward else None
-    if rt is not None:
-        transforms.append(rt)
-    if config.agent == "drqv2":
-        transforms.append(CatFrames(N=config.frame_stack, dim=-3, in_keys=["pixels"], out_keys=["pixels_stack"]))
-    return TransformedEnv(base, Compose(*transforms))
-
-
-class _EnvFactory:
-    """Picklable env constructor for the collector's worker processes."""
-
-    def __init__(self, config: TrainPolicyConfig, seed: int) -> None:
-        self.config, self.seed = config, seed
-
-    def __call__(self):
-        return make_env(self.config, seed=self.seed)
+# ------------------------------------------------------------------ wiring
+def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
+    """The recipe's env settings as the library's :class:`~rlaif.agents.PolicyEnvConfig`."""
+    path = config.reward_model if config.reward == "reward_model" else config.liv if config.reward == "liv" else None
+    return PolicyEnvConfig(config.task, reward=config.reward, reward_path=path, pixels=config.pixels_needed,
+                           image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
+                           frame_stack=config.frame_stack if config.agent == "drqv2" else None)
 
 
 def _device(config: TrainPolicyConfig) -> torch.device:
@@ -199,64 +166,18 @@ def _device(config: TrainPolicyConfig) -> torch.device:
     return torch.device(config.device)
 
 
-class DrQV2Agent:
-    """The DrQ-v2 pieces of the recipe: policy, loss, optimizers, soft update, schedule."""
-
-    def __init__(self, config: TrainPolicyConfig, action_spec, device: torch.device) -> None:
-        from torchrl.objectives import SoftUpdate
-
-        from rlaif.agents import Actor, Critic, DrQV2Loss, DrQV2Policy, Encoder, LinearSchedule
-
-        c_in = 3 * config.frame_stack
-        self.encoder = Encoder(c_in, channels_last=config.channels_last).to(device)
-        repr_dim = Encoder.out_dim(config.image_size)
-        a = action_spec.shape[-1]
-        self.actor = Actor(repr_dim, a, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim).to(device)
-        critic = Critic(repr_dim, a, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim).to(device)
-        if config.compile:  # in place: same parameters and state-dict keys, compiled forward
-            self.encoder.compile()
-        self.policy = DrQV2Policy(self.encoder, self.actor, in_key="pixels_stack")
-        self.loss = DrQV2Loss(self.encoder, self.actor, critic)
-        self.schedule = LinearSchedule(1.0, 0.1, config.std_steps)
-        self.target_updater = SoftUpdate(self.loss, tau=config.tau)
-        fused = {"fused": True} if device.type == "cuda" else {"foreach": True}
-        self.critic_optim = torch.optim.Adam(list(self.encoder.parameters())
-                                             + list(self.loss.critic_params.values(True, True)), lr=config.lr, **fused)
-        self.actor_optim = torch.optim.Adam(self.actor.parameters(), lr=config.lr, **fused)
-
-    def set_step(self, step: int) -> None:
-        std = self.schedule(step)
-        self.policy.stddev = std
-        self.loss.stddev = std
-
-    def update(self, batch) -> dict[str, float]:
-        out = self.loss.update(batch, self.critic_optim, self.actor_optim)
-        self.target_updater.step()
-        return {k: float(v) for k, v in out.items()}
-
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"critic": self.critic_optim, "actor": self.actor_optim}
+def agent_for(config: TrainPolicyConfig, action_spec, device: torch.device):
+    """The recipe's agent, from its config (:func:`~rlaif.agents.make_agent`)."""
+    return make_agent(config.agent, action_spec, device, frame_stack=config.frame_stack,
+                      image_size=config.image_size, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim,
+                      lr=config.lr, tau=config.tau, gamma=config.gamma, std_steps=config.std_steps,
+                      channels_last=config.channels_last, compile=config.compile)
 
 
-def make_agent(config: TrainPolicyConfig, action_spec, device: torch.device):
-    if config.agent == "drqv2":
-        return DrQV2Agent(config, action_spec, device)
-    from rlaif.agents import make_sac_agent
-
-    agent = make_sac_agent(39, action_spec, hidden=config.hidden_dim, gamma=config.gamma, lr=config.lr, tau=config.tau)
-    agent.set_step = lambda step: None
-    return agent
-
-
-def make_replay(config: TrainPolicyConfig, scratch: Path):
-    from rlaif.agents import FrameReplay
-
-    shutil.rmtree(scratch, ignore_errors=True)  # memmap scratch of a previous (killed) process; the checkpoint has the data
-    if config.agent == "drqv2":
-        return FrameReplay(config.replay_capacity, streams=config.workers, frame_key="pixels", obs_keys=(),
-                           stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma, scratch_dir=scratch)
-    return FrameReplay(config.replay_capacity, streams=config.workers, frame_key=None, obs_keys=("observation",),
-                       stack=1, n_step=1, gamma=config.gamma, scratch_dir=scratch)
+def replay_for(config: TrainPolicyConfig, scratch: Path):
+    return make_policy_replay(config.agent, config.replay_capacity, streams=config.workers,
+                              frame_stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma,
+                              scratch=scratch)
 
 
 def make_logger(config: TrainPolicyConfig, out: Path):
@@ -277,117 +198,19 @@ def make_logger(config: TrainPolicyConfig, out: Path):
         raise SystemExit(f"--logger {config.logger} needs its package ({exc}); install it or use --logger csv")
 
 
-# ----------------------------------------------------------------- evaluation
-@torch.no_grad()
-def evaluate(config: TrainPolicyConfig, policy, env, *, record: bool) -> tuple[dict, np.ndarray | None]:
-    """Success rate and returns of ``eval_episodes`` deterministic episodes; frames of the first if ``record``.
-
-    ``return`` sums ``("next", "reward")`` (the training reward when ``env`` carries it), ``env_return``
-    Meta-World's dense reward; success means ``success`` at any step of the episode.
-    """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    successes, returns, env_returns, video = [], [], [], None
-    base = env.base_env
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for ep in range(config.eval_episodes):
-            td = env.rollout(base.max_episode_steps, policy, break_when_any_done=True)
-            successes.append(bool(td["next", "success"].any()))
-            returns.append(float(td["next", "reward"].sum()))
-            env_returns.append(float(td["next", "env_reward"].sum()))
-            if record and ep == 0:
-                if "pixels" in td.keys():
-                    video = torch.cat([td["pixels"][:1], td["next", "pixels"]]).numpy()  # (T+1, 3, H, W)
-    metrics = {"success_rate": float(np.mean(successes)), "return": float(np.mean(returns)),
-               "env_return": float(np.mean(env_returns))}
-    return metrics, video
-
-
-@torch.no_grad()
-def record_episode(config: TrainPolicyConfig, policy, seed: int) -> np.ndarray:
-    """Frames ``(T+1, 3, H, W)`` of one deterministic episode, rendered even when the agent is state-based."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    env = make_env(config, seed=seed, pixels=True, reward=False)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(env.base_env.max_episode_steps, policy, break_when_any_done=True)
-    env.close()
-    return torch.cat([td["pixels"][:1], td["next", "pixels"]]).numpy()
-
-
-# ---------------------------------------------------------------- checkpoints
-def _agent_state(agent) -> dict:
-    state = {"loss": agent.loss.state_dict(), "optimizers": {k: o.state_dict() for k, o in agent.optimizers().items()}}
-    if hasattr(agent, "policy") and hasattr(agent.policy, "state_dict"):
-        state["policy"] = agent.policy.state_dict()
-    return state
-
-
-def save_checkpoint(root: Path, agent, replay, counters: dict) -> Path:
-    """Write ``root/latest`` whole (temporary directory, then renames), so a kill leaves a readable checkpoint."""
-    root.mkdir(parents=True, exist_ok=True)
-    tmp, final, old = root / ".latest.tmp", root / "latest", root / ".latest.old"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    torch.save(_agent_state(agent), tmp / "agent.pt")
-    replay.dumps(tmp / "replay")
-    rng = {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}
-    torch.save(rng, tmp / "rng.pt")
-    (tmp / "state.json").write_text(json.dumps(counters))
-    shutil.rmtree(old, ignore_errors=True)
-    if final.exists():
-        os.rename(final, old)
-    os.rename(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def latest_checkpoint(root: Path) -> Path | None:
-    for p in (root / "latest", root / ".latest.old"):  # .old survives a kill between the two renames
-        if (p / "state.json").exists():
-            return p
-    return None
-
-
-def load_checkpoint(path: Path, agent, replay) -> dict:
-    state = torch.load(path / "agent.pt", weights_only=False)
-    agent.loss.load_state_dict(state["loss"])
-    for k, o in agent.optimizers().items():
-        o.load_state_dict(state["optimizers"][k])
-    if "policy" in state:
-        agent.policy.load_state_dict(state["policy"])
-    replay.loads(path / "replay")
-    rng = torch.load(path / "rng.pt", weights_only=False)
-    torch.set_rng_state(rng["torch"])
-    np.random.set_state(rng["numpy"])
-    return json.loads((path / "state.json").read_text())
-
-
 # ---------------------------------------------------------------------- run
-def make_collector(config: TrainPolicyConfig, policy, *, steps_left: int, random_steps: int, seed: int):
-    from torchrl.collectors import Collector, MultiSyncCollector
-
-    per_batch = config.frames_per_batch * config.workers
-    kwargs = dict(frames_per_batch=per_batch, total_frames=max(per_batch, steps_left),
-                  init_random_frames=random_steps if random_steps > 0 else None)
-    if config.workers == 1:
-        return Collector(make_env(config, seed=seed), policy, env_device="cpu", storing_device="cpu",
-                         policy_device=_device(config), auto_register_policy_transforms=False, **kwargs)
-    factories = [_EnvFactory(config, seed + 1000 * i) for i in range(config.workers)]
-    return MultiSyncCollector(factories, policy, cat_results="stack", **kwargs)
-
-
 def run(config: TrainPolicyConfig) -> dict:
     torch.set_num_threads(config.threads)
     out = start_run(config)
     device = _device(config)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
-    probe = make_env(config, seed=config.seed, pixels=False, reward=False)
+    envs = env_config(config)
+    probe = make_policy_env(envs, seed=config.seed, pixels=False, reward=False)
     action_spec = probe.action_spec
     probe.close()
-    agent = make_agent(config, action_spec, device)
-    replay = make_replay(config, out / "replay_scratch")
+    agent = agent_for(config, action_spec, device)
+    replay = replay_for(config, out / "replay_scratch")
     ckpt_root = out / "checkpoint"
     counters = {"steps": 0, "updates": 0, "episodes_started": 0, "resumes": 0, "evals": [], "next_eval": 0}
     latest = latest_checkpoint(ckpt_root)
@@ -401,7 +224,7 @@ def run(config: TrainPolicyConfig) -> dict:
     # so the training reward's return is only reported when it is cheap (env / sparse) or drqv2 renders anyway.
     eval_pixels = config.agent == "drqv2"
     eval_reward = eval_pixels or not config.pixels_needed
-    eval_env = make_env(config, seed=config.seed + 10_000, pixels=eval_pixels, reward=eval_reward)
+    eval_env = make_policy_env(envs, seed=config.seed + 10_000, pixels=eval_pixels, reward=eval_reward)
     total = config.total_steps
     seed_steps = config.seed_frames // config.action_repeat
     eval_every_steps = max(1, config.eval_every // config.action_repeat)
@@ -411,11 +234,13 @@ def run(config: TrainPolicyConfig) -> dict:
     def do_eval(final: bool = False) -> None:
         frame = counters["steps"] * config.action_repeat
         record = config.eval_video and (config.agent == "drqv2" or final)
-        metrics, video = evaluate(config, agent.policy, eval_env, record=record)
+        metrics, video = evaluate_policy(agent.policy, eval_env, config.eval_episodes, record=record)
         if not eval_reward:
             metrics["return"] = None
         if record and video is None:  # state-based agent: render one episode for the video / frames strip
-            video = record_episode(config, agent.policy, config.seed + 20_000)
+            render_env = make_policy_env(envs, seed=config.seed + 20_000, pixels=True, reward=False)
+            video = record_episode(agent.policy, render_env)
+            render_env.close()
         metrics["frame"] = frame
         counters["evals"].append(metrics)
         for k in ("success_rate", "return", "env_return"):
@@ -435,9 +260,11 @@ def run(config: TrainPolicyConfig) -> dict:
         do_eval()
         counters["next_eval"] = eval_every_steps
     if steps_left > 0:
-        collector = make_collector(config, agent.policy, steps_left=steps_left,
-                                   random_steps=max(0, seed_steps - counters["steps"]),
-                                   seed=config.seed + 100_003 * counters["resumes"])
+        seed = config.seed + 100_003 * counters["resumes"]
+        factories = [PolicyEnvFactory(envs, seed + 1000 * i) for i in range(config.workers)]
+        collector = make_policy_collector(factories, agent.policy, frames_per_batch=config.frames_per_batch,
+                                          total_frames=steps_left, random_frames=max(0, seed_steps - counters["steps"]),
+                                          policy_device=device)
         bar = tqdm(total=total * config.action_repeat, initial=counters["steps"] * config.action_repeat,
                    desc=f"train-policy {config.agent}/{config.reward}", unit="frame", disable=not config.progress)
         t0, f0 = time.perf_counter(), counters["steps"]

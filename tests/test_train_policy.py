@@ -188,15 +188,13 @@ def test_drqv2_checkpoint_roundtrip_restores_everything(tmp_path):
     from tensordict import TensorDict
     from torchrl.data import Bounded
 
-    from recipes.train_policy import (DrQV2Agent, TrainPolicyConfig, latest_checkpoint, load_checkpoint,
-                                      make_replay, save_checkpoint)
+    from rlaif.agents import DrQV2Agent, latest_checkpoint, load_checkpoint, make_policy_replay, save_checkpoint
 
-    config = TrainPolicyConfig(out=str(tmp_path), reward="env", agent="drqv2", image_size=16, hidden_dim=16,
-                               feature_dim=8, replay_capacity=100, batch_size=4, std_steps=100)
+    hp = dict(image_size=16, hidden_dim=16, feature_dim=8, std_steps=100)
     spec = Bounded(-1.0, 1.0, (4,))
     torch.manual_seed(0)
-    agent = DrQV2Agent(config, spec, torch.device("cpu"))
-    replay = make_replay(config, tmp_path / "scratch_a")
+    agent = DrQV2Agent(spec, torch.device("cpu"), **hp)
+    replay = make_policy_replay("drqv2", 100, scratch=tmp_path / "scratch_a")
     t = 30
     replay.extend_batch(TensorDict({
         "pixels": torch.randint(0, 255, (t, 3, 16, 16), dtype=torch.uint8), "action": torch.rand(t, 4) * 2 - 1,
@@ -210,8 +208,8 @@ def test_drqv2_checkpoint_roundtrip_restores_everything(tmp_path):
         agent.update(replay.sample(4))
     save_checkpoint(tmp_path / "ckpt", agent, replay, {"steps": 40, "evals": []})
     torch.manual_seed(1)
-    fresh = DrQV2Agent(config, spec, torch.device("cpu"))
-    fresh_replay = make_replay(config, tmp_path / "scratch_b")
+    fresh = DrQV2Agent(spec, torch.device("cpu"), **hp)
+    fresh_replay = make_policy_replay("drqv2", 100, scratch=tmp_path / "scratch_b")
     counters = load_checkpoint(latest_checkpoint(tmp_path / "ckpt"), fresh, fresh_replay)
     assert counters["steps"] == 40
     a, b = agent.loss.state_dict(), fresh.loss.state_dict()
@@ -236,3 +234,29 @@ def test_two_env_workers_use_a_multisync_collector(tmp_path):
     # 200 steps in 2 batches of 2 workers x 50 steps; each worker is its own replay stream with its own episode
     assert m["frames"] == 800 and m["updates"] == 2 * 50
     assert m["episodes_started"] == 2 and m["replay_rows"] == 200 + 2
+
+
+def test_a_tampered_checkpoint_is_refused_not_executed(tmp_path):
+    """agent.pt is loaded with weights_only=True: a pickle that would run code raises CheckpointError."""
+    import pickle
+
+    from torchrl.data import Bounded
+
+    from rlaif.agents import CheckpointError, load_checkpoint, make_agent, make_policy_replay, save_checkpoint
+
+    agent = make_agent("sac", Bounded(-1.0, 1.0, (4,)), torch.device("cpu"), hidden_dim=8)
+    replay = make_policy_replay("sac", 10, scratch=tmp_path / "scratch")
+    ckpt = save_checkpoint(tmp_path / "ckpt", agent, replay, {"steps": 0})
+    marker = tmp_path / "executed"
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    (ckpt / "agent.pt").write_bytes(pickle.dumps({"loss": Payload()}))
+    with pytest.raises(CheckpointError, match="other than tensors"):
+        load_checkpoint(ckpt, agent, replay)
+    assert not marker.exists()  # the payload never ran
+    (ckpt / "agent.pt").write_bytes(b"\x00garbage")
+    with pytest.raises(CheckpointError, match="agent.pt"):
+        load_checkpoint(ckpt, agent, replay)

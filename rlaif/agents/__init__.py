@@ -13,8 +13,27 @@ from rlaif.agents.drqv2 import (
 )
 from rlaif.agents.replay import FrameReplay, transitions_to_rows
 from rlaif.agents.sac import SACAgent, make_sac_agent
+from rlaif.agents.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
+from rlaif.agents.training import (
+    AGENTS, REWARDS, DrQV2Agent, PolicyEnvConfig, PolicyEnvFactory, make_agent, make_policy_collector, make_policy_env,
+    make_policy_replay, make_reward_transform,
+)
 
 __all__ = [
+    "AGENTS",
+    "REWARDS",
+    "CheckpointError",
+    "DrQV2Agent",
+    "PolicyEnvConfig",
+    "PolicyEnvFactory",
+    "latest_checkpoint",
+    "load_checkpoint",
+    "make_agent",
+    "make_policy_collector",
+    "make_policy_env",
+    "make_policy_replay",
+    "make_reward_transform",
+    "save_checkpoint",
     "Actor",
     "Critic",
     "DrQV2Loss",

@@ -45,6 +45,9 @@ class SACAgent:
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_optim, "critic": self.critic_optim, "alpha": self.alpha_optim}
 
+    def set_step(self, step: int) -> None:
+        """SAC has no schedule (its exploration is the learned temperature); the same interface as DrQ-v2's."""
+
 
 def make_sac_agent(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, depth: int = 3, gamma: float = 0.99,
                    lr: float = 3e-4, alpha_lr: float = 1e-4, init_alpha: float = 0.1, tau: float = 0.005,
