@@ -220,3 +220,24 @@ def test_recipe_collects_then_builds(tmp_path):
     assert config["preset"] == "cpu" and config["image_size"] == 32 and config["num_frames"] == 8
     bad = subprocess.run(args[:4] + ["--preset", "gpu"], capture_output=True, text=True)
     assert bad.returncode != 0 and "unknown preset 'gpu'" in bad.stderr
+
+
+def test_overwrite_as_the_error_advises_keeps_the_collected_store(store, tmp_path):
+    """A rebuild with other settings is refused with advice to use --overwrite; following it rebuilds the
+    dataset's own files and keeps the trajectories the build collected into OUT/trajectories."""
+    out = tmp_path / "ds"
+    shutil.copytree(store, out / "trajectories")  # what `rlaif dataset` without --store collects there
+    base = [sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), "--pairs-per-task", "4",
+            "--test-pairs-per-task", "4", "--hard-pairs-per-task", "2", "--segment-length", "250", "--frame-stride",
+            "10", "--num-frames", "6", "--no-progress", "--train-tasks", ",".join(TRAIN), "--test-tasks",
+            ",".join(TEST), "--per-task-sets", "plate-slide-side", "--episodes-per-task", "8", "--image-size", "32",
+            "--store-frame-stride", "5", "--workers", "1", "--no-write-videos"]  # the copied store is complete
+    first = subprocess.run(base, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr[-2000:]
+    episodes = sorted(p.name for p in (out / "trajectories" / "episodes").iterdir())
+    refused = subprocess.run(base[:-1] + ["--num-frames", "4"], capture_output=True, text=True)
+    assert refused.returncode != 0 and "--overwrite" in refused.stderr
+    again = subprocess.run(base + ["--num-frames", "4", "--overwrite"], capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert sorted(p.name for p in (out / "trajectories" / "episodes").iterdir()) == episodes
+    assert InstructionDataset(out, "train", check_videos=False)[0]["frames"].shape[1] == 4
