@@ -41,7 +41,7 @@ from rlaif.critic import (
 )
 from rlaif.critic.compact import evaluate_vision, pretrain_multimodal, vision_target_weights
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
-from rlaif.critic.compact import lm_pretraining_text
+from rlaif.critic.compact import FRAME_WORDS, lm_pretraining_text
 from rlaif.critic.data import encode_split, epoch_batches, split_text, take
 from rlaif.data.dataset import InstructionDataset
 from rlaif.utils.io import atomic_dir
@@ -79,6 +79,9 @@ class FinetuneConfig:
     vision_steps: int = cfg(800, "compact: vision-encoder pretraining steps")
     lm_steps: int = cfg(400, "compact: LM pretraining steps (text of the training split)")
     mm_steps: int = cfg(500, "compact: stage-1 steps, the projector on pair-video captions (LLaVA's stage 1)")
+    lm_transcript: bool = cfg(True, "compact: pretrain the LM with a text transcript of the shown frames (one "
+                                    "word per frame: done, or its progress level) in the video's place, so it "
+                                    "learns to read per-frame tokens; stage 1 maps frames onto such tokens")
     mm_train_lm: bool = cfg(False, "compact: also unfreeze the LM in stage 1 (the earlier recipe; LLaVA: off)")
     vision_weighting: str = cfg("rule", "compact: vision loss weights, 'rule' (success and progress dominate) or "
                                         "'uniform' (every target alike, the earlier recipe)")
@@ -132,8 +135,10 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     from rlaif.collect import TrajectoryStore
 
     torch.manual_seed(config.seed)
-    texts = lm_pretraining_text(train.entries)
-    tokenizer = train_tokenizer(texts, vocab_size=config.vocab_size)
+    texts = lm_pretraining_text(train.entries,
+                                transcript_tokens_per_frame=config.tokens_per_frame if config.lm_transcript else 0)
+    tokenizer = train_tokenizer(texts, vocab_size=config.vocab_size,
+                                extra_tokens=FRAME_WORDS if config.lm_transcript else ())
     sizes = CompactConfig(vision_channels=config.vision_channels, vision_dim=config.vision_dim, lm_dim=config.lm_dim,
                           lm_layers=config.lm_layers, lm_heads=config.lm_heads, lm_ffn=config.lm_ffn,
                           vocab_size=config.vocab_size)

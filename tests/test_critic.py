@@ -293,3 +293,25 @@ def test_feature_probe_reads_a_linear_signal_and_is_blind_to_noise():
     noise = [{"verdict": int(v)} for v in torch.randint(1, 3, (200,), generator=g)]
     blind = feature_probe(feats[:150], noise[:150], {"test": (feats[150:], noise[150:])}, steps=400)
     assert blind["test"]["accuracy"] < 0.75
+
+
+def test_frame_transcript_is_laid_out_like_the_video_tokens():
+    from rlaif.critic.compact import FRAME_WORDS, frame_transcript, lm_pretraining_text, train_tokenizer
+    from rlaif.data.templates import VIDEO_TOKEN
+
+    shown = [{"steps": [0, 10, 20], "success": [False, True, True], "progress": [0.1, 1.0, 1.0]},
+             {"steps": [0, 10, 20], "success": [False, False, False], "progress": [0.1, 0.3, 0.6]}]
+    entry = {"id": "x", "shown": shown,
+             "conversations": [{"from": "human", "value": f"{VIDEO_TOKEN}\nWhich is better?"},
+                               {"from": "gpt", "value": "Trajectory 1 completes the task.\nAnswer: 1"}]}
+    assert frame_transcript(entry) == "<traj1><little><done><done><traj2><little><some><good>"
+    text = lm_pretraining_text([entry], transcript_tokens_per_frame=2)[0]
+    tok = train_tokenizer([text] * 4, vocab_size=300, extra_tokens=FRAME_WORDS)
+    pieces = tok.convert_ids_to_tokens(tok(text)["input_ids"])
+    start = pieces.index("<traj1>")
+    assert pieces[start - 1] != "Ġ"  # nothing between the text before the video and its first marker
+    assert pieces[start:start + 2 * (1 + 3 * 2)] == (["<traj1>"] + ["<little>"] * 2 + ["<done>"] * 4 + ["<traj2>"]
+                                                      + ["<little>"] * 2 + ["<some>"] * 2 + ["<good>"] * 2)
+    assert VIDEO_TOKEN not in lm_pretraining_text([entry])[0]
+    with pytest.raises(ValueError, match="no 'shown'"):
+        frame_transcript({"id": "old"})

@@ -56,6 +56,8 @@ __all__ = [
     "pretrain_vision",
     "pretrain_lm",
     "lm_pretraining_text",
+    "FRAME_WORDS",
+    "frame_transcript",
     "caption_examples",
     "pretrain_multimodal",
     "save_compact_backbone",
@@ -112,15 +114,16 @@ class CompactVisionEncoder(nn.Module):
 
 
 # ----------------------------------------------------------------- tokenizer
-def train_tokenizer(texts: Iterable[str], vocab_size: int = 2048):
-    """A byte-level BPE ``PreTrainedTokenizerFast`` fitted to ``texts`` (with ``<s> </s> <pad> <unk>``)."""
+def train_tokenizer(texts: Iterable[str], vocab_size: int = 2048, extra_tokens: Sequence[str] = ()):
+    """A byte-level BPE ``PreTrainedTokenizerFast`` fitted to ``texts`` (with ``<s> </s> <pad> <unk>`` and
+    ``extra_tokens`` as unsplittable special tokens)."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast
 
     tok = Tokenizer(models.BPE(unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS),
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS) + list(extra_tokens),
                                   initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
     tok.train_from_iterator(texts, trainer=trainer)
     return PreTrainedTokenizerFast(tokenizer_object=tok, bos_token="<s>", eos_token="</s>", pad_token="<pad>",
@@ -268,13 +271,50 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
 
 
 # ------------------------------------------------------------ LM pretraining
-def lm_pretraining_text(entries: Iterable[dict], chat: ChatFormat = ChatFormat()) -> list[str]:
-    """The conversations of dataset entries as plain text, video placeholder removed."""
+FRAME_WORDS = ("<traj1>", "<traj2>", "<done>", "<little>", "<some>", "<good>", "<high>")
+"""The frame-transcript vocabulary: a trajectory marker each, then one word per shown frame (success, else its
+progress level, :data:`~rlaif.data.templates.PROGRESS_LEVELS`). Special tokens of the compact tokenizer."""
+
+
+def frame_transcript(entry: dict, tokens_per_frame: int = 1) -> str:
+    """The shown frames of a dataset entry as text laid out like its video tokens.
+
+    ``<traj1>`` then one word per frame (repeated ``tokens_per_frame`` times),
+    then ``<traj2>`` and its frames: as many tokens as the projector's
+    ``2 * (1 + K * P)``. The words are the god's-eye facts of the frames
+    (``entry["shown"]``): ``<done>`` where the frame shows success, else the
+    frame's progress level.
+    """
+    from rlaif.data.templates import progress_level
+
+    if "shown" not in entry:
+        raise ValueError(f"dataset entry {entry.get('id')!r} has no 'shown' frame facts (a schema-1 dataset); "
+                         "rebuild it with `rlaif dataset`")
+    parts = []
+    for k, shown in enumerate(entry["shown"]):
+        words = ["<done>" if ok else f"<{progress_level(p)}>" for ok, p in zip(shown["success"], shown["progress"])]
+        parts.append(FRAME_WORDS[k] + "".join(w * tokens_per_frame for w in words))
+    return "".join(parts)
+
+
+def lm_pretraining_text(entries: Iterable[dict], chat: ChatFormat = ChatFormat(), *,
+                        transcript_tokens_per_frame: int = 0) -> list[str]:
+    """The conversations of dataset entries as plain text for the LM's pretraining.
+
+    The video placeholder is removed (``transcript_tokens_per_frame=0``), or
+    replaced by the entry's :func:`frame_transcript`, so the LM learns from
+    text alone to read per-frame tokens of two trajectories, in the video's
+    place, and to ground its analysis on them; stage 1 then teaches the
+    projector to turn frames into such tokens. The words come from the
+    training split's own god's-eye information, as everything else the LM reads.
+    """
     out = []
     for e in entries:
         human, gpt = e["conversations"][0]["value"], e["conversations"][1]["value"]
-        human = " ".join(human.replace(VIDEO_TOKEN, " ").split())
-        out.append(f"{chat.prompt(human)} {gpt.strip()}")
+        fill = frame_transcript(e, transcript_tokens_per_frame) if transcript_tokens_per_frame else " "
+        human = " ".join(human.replace(VIDEO_TOKEN, f" {fill} ").split())
+        # as the splice: nothing between the text before the video and its first token
+        out.append(f"{chat.prompt(human)} {gpt.strip()}".replace(" " + FRAME_WORDS[0], FRAME_WORDS[0]))
     return out
 
 
