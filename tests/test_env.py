@@ -132,3 +132,31 @@ def test_parallel_env():
         assert not torch.equal(td[0]["observation"], td[1]["observation"])
     finally:
         env.close()
+
+
+def test_bad_actions_and_sizes_raise_clear_errors():
+    env = make_metaworld_env("reach", from_pixels=False, seed=0)
+    td = env.reset()
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="NaN or infinite"):
+            env.step(td.set("action", torch.tensor([0.0, bad, 0.0, 0.0])))
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        env.step(td.clone().set("action", torch.zeros(3)))
+    env.close()
+    for bad in ("84", 84.0, True):
+        with pytest.raises(TypeError, match="image_size must be an int"):
+            make_metaworld_env("reach", image_size=bad)
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        make_metaworld_env("reach", image_size=(32, 32, 3))
+
+
+def test_a_script_that_never_closes_its_env_exits_cleanly():
+    """OSMesa's context finaliser must not run after its library is gone (it printed an ignored AttributeError)."""
+    import subprocess
+    import sys
+
+    code = ("import rlaif\nfrom rlaif.envs import make_metaworld_env\n"
+            "env = make_metaworld_env('reach', image_size=32, seed=0)\nprint(env.reset()['pixels'].shape)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and "torch.Size([3, 32, 32])" in proc.stdout
+    assert "Exception ignored" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

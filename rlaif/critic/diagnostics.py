@@ -227,8 +227,10 @@ def run_diagnostics(critic: CriticGPT, datasets: dict[str, InstructionDataset], 
     return out
 
 
-def diagnostics_lines(diag: dict, splits: Sequence[str] = ("train", "test", "hard_test")) -> list[str]:
-    """One markdown line per diagnostic (the report's and the README's summary)."""
+def diagnostics_lines(diag: dict, splits: Sequence[str] | None = None) -> list[str]:
+    """One markdown line per diagnostic (the report's and the README's summary); ``splits`` default: all."""
+    if splits is None:
+        splits = list(diag.get("frame_oracle", {}))
     def acc(rec: dict | None) -> str:
         return "n/a" if not rec else f"{rec['accuracy']:.2f}"
 

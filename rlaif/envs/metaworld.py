@@ -35,10 +35,21 @@ ACTION_DIM = 4
 
 
 def _image_hw(image_size: int | Sequence[int]) -> tuple[int, int]:
-    if isinstance(image_size, int):
-        h = w = image_size
+    def side(x) -> int:
+        if isinstance(x, bool) or not isinstance(x, (int, np.integer)):
+            raise TypeError(f"image_size must be an int or a pair of ints, got {image_size!r} "
+                            f"({type(x).__name__}); e.g. image_size=84")
+        return int(x)
+
+    if isinstance(image_size, (str, bytes)) or not isinstance(image_size, (int, np.integer, Sequence)):
+        raise TypeError(f"image_size must be an int or a pair of ints, got {image_size!r} "
+                        f"({type(image_size).__name__}); e.g. image_size=84")
+    if isinstance(image_size, Sequence):
+        if len(image_size) != 2:
+            raise ValueError(f"image_size as a sequence must be (H, W), got {image_size!r}")
+        h, w = (side(s) for s in image_size)
     else:
-        h, w = (int(s) for s in image_size)
+        h = w = side(image_size)
     if h <= 0 or w <= 0:
         raise ValueError(f"image_size must be positive, got {image_size!r}")
     return h, w
@@ -192,6 +203,12 @@ class MetaWorldEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float32)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},) (Meta-World's 3 hand deltas and the gripper), "
+                             f"got {tuple(action.shape)}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action {action.tolist()} has NaN or infinite entries; a policy produced it (check "
+                             "its inputs and losses for NaN)")
         action = np.clip(action, -1.0, 1.0)
         total, success, truncated = 0.0, False, False
         for _ in range(self.action_repeat):

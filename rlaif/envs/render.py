@@ -10,6 +10,9 @@ not, and with OSMesa it then returns frames of another env's scene
 
 from __future__ import annotations
 
+import atexit
+import weakref
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +45,20 @@ class RenderConfig:
             reflections=(not cheap) if self.reflections is None else bool(self.reflections),
             multisamples=(0 if cheap else model_samples) if self.multisamples is None else int(self.multisamples),
         )
+
+
+_LIVE: "weakref.WeakSet[FrameRenderer]" = weakref.WeakSet()
+"""Renderers not yet closed: closed at interpreter exit, while the GL library is still loaded (otherwise
+OSMesa's context finaliser runs after its library was torn down and prints an ignored AttributeError)."""
+
+
+@atexit.register
+def _close_live_renderers() -> None:
+    for renderer in list(_LIVE):
+        try:
+            renderer.close()
+        except Exception:  # exiting anyway: a renderer that fails to close must not hide the others
+            pass
 
 
 class FrameRenderer:
@@ -83,6 +100,7 @@ class FrameRenderer:
         self._renderer = None
         try:
             self._renderer = mujoco.Renderer(model, height, width)
+            _LIVE.add(self)
         except Exception as exc:  # mujoco.FatalError when no GL context could be made current
             raise GLBackendError(
                 f"MuJoCo could not render with the {self.backend!r} OpenGL backend ({type(exc).__name__}: {exc}).\n"
@@ -113,6 +131,7 @@ class FrameRenderer:
         if getattr(self, "_renderer", None) is not None:
             self._renderer.close()
             self._renderer = None
+            _LIVE.discard(self)
 
     def __del__(self):
         try:
