@@ -135,8 +135,10 @@ def _liv(config: CompareRewardsConfig, out: Path, task: str) -> str:
     episodes = [frames_with_info(store.load(i)) for i in ids]
     goal = get_task(task).goal
     encoder, text = train_liv(episodes, [goal] * len(episodes), steps=config.liv_steps, seed=0)
+    frames = {"image_size": store.settings["image_size"][0], "camera": store.settings["camera"],
+              "frame_stride": store.settings["frame_stride"]}
     save_liv(target, LIVReward.from_text(encoder, text, goal), extra={"task": task, "goal_text": goal,
-                                                                     "episodes": len(episodes)})
+                                                                     "episodes": len(episodes), "frames": frames})
     return str(target)
 
 

@@ -132,6 +132,7 @@ class TrainPolicyConfig:
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         apply_preset(self, PRESETS)
+        self._check_reward_frames()
         if self.agent == "sac" and self.n_step != 1:
             self.n_step = 1  # TorchRL's SACLoss bootstraps one step
         if self.tau is None:
@@ -140,6 +141,17 @@ class TrainPolicyConfig:
                   "eval_episodes", "frames_per_batch", "frame_stack", "n_step"):
             if getattr(self, k) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+
+    def _check_reward_frames(self) -> None:
+        """A learned reward must see the frames it was trained on (size and camera), before any work starts."""
+        from rlaif.reward.model import check_frames
+
+        meta_file = {"reward_model": ("model.json", self.reward_model), "liv": ("liv.json", self.liv)}.get(self.reward)
+        if meta_file is None:
+            return
+        frames = json.loads((Path(meta_file[1]) / meta_file[0]).read_text()).get("frames")
+        check_frames(frames, image_size=self.image_size, camera=self.camera, source=f"--{self.reward.replace('_', '-')} "
+                                                                                   f"{meta_file[1]}")
 
     # env steps, the unit of the collector
     @property

@@ -168,7 +168,8 @@ def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, va
         goal = get_task(config.task).goal
         encoder, text = train_liv(train_eps, [goal] * len(train_eps), steps=config.liv_steps, seed=config.seed)
         liv_text = LIVReward.from_text(encoder, text, goal)
-        save_liv(out / "liv", liv_text, extra={"task": config.task, "goal_text": goal, "episodes": len(train_eps)})
+        save_liv(out / "liv", liv_text, extra={"task": config.task, "goal_text": goal, "episodes": len(train_eps),
+                                               "frames": frames_contract(config)})
         finals = torch.stack([ep["pixels"][-1] for ep in train_eps if bool(ep["next", "success"].any())])
         liv_image = LIVReward.from_goal_frames(encoder, finals)
         rewards["LIV compact (text goal)"] = lambda f: liv_text.rewards(f["pixels"])
@@ -178,6 +179,11 @@ def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, va
     result = reward_quality(val_eps, successes, rewards, val_pairs)
     write_reward_quality(result, out, title=f"{config.task}: {len(val_eps)} held-out episodes")
     return result
+
+
+def frames_contract(config) -> dict:
+    """The frames the reward is trained on (saved with it; other frames are refused where it is used)."""
+    return {"image_size": config.image_size, "camera": "corner2", "frame_stride": config.store_frame_stride}
 
 
 def run(config: TrainRewardConfig) -> dict:
@@ -233,7 +239,8 @@ def run(config: TrainRewardConfig) -> dict:
             if k != "epoch":
                 logger.log_scalar(k, v, step=epoch)
         _save_checkpoint(ckpt, epoch, model, optim, history)
-    save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]})
+    save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]},
+                      frames=frames_contract(config))
     quality = _reward_quality(config, model, train_eps, val_eps, val, out)
     metrics = {
         "task": config.task,

@@ -280,3 +280,14 @@ def test_order_swapping_cancels_position_bias(verdict):
     hard = _combine(torch.tensor([[1.0, 0, 0], [float("nan")] * 3]), torch.tensor([[1.0, 0, 0], [0, 0, 1.0]]),
                     hard=True)
     assert hard.tolist() == [[1.0, 0, 0], [0, 0, 1.0]]
+
+
+def test_truncated_adapters_name_the_file_and_the_fix(reference, tmp_path):
+    from rlaif.critic.checkpoint import load_run_critic
+
+    ckpt = tmp_path / "run"
+    shutil.copytree(reference, ckpt)
+    f = ckpt / "checkpoints" / "frac_1" / "trainable.safetensors"
+    f.write_bytes(f.read_bytes()[:100])
+    with pytest.raises(ValueError, match=r"trainable.safetensors is not a readable safetensors file.*rlaif finetune"):
+        load_run_critic(ckpt)

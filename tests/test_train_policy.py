@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -260,3 +261,48 @@ def test_a_tampered_checkpoint_is_refused_not_executed(tmp_path):
     (ckpt / "agent.pt").write_bytes(b"\x00garbage")
     with pytest.raises(CheckpointError, match="agent.pt"):
         load_checkpoint(ckpt, agent, replay)
+
+
+def test_a_reward_is_refused_on_frames_it_was_not_trained_on(tmp_path):
+    """model.json / liv.json carry the frames' size and camera; a mismatch fails at the boundary, naming both."""
+    from recipes.train_policy import TrainPolicyConfig
+    from rlaif.envs import make_metaworld_env
+    from rlaif.reward import RewardModelTransform, load_reward_model
+    from torchrl.envs import TransformedEnv
+
+    torch.manual_seed(0)
+    path = tmp_path / "rm"
+    save_reward_model(path, RewardModel(RewardModelConfig(channels=4, hidden=8, ensemble_size=2)),
+                      frames={"image_size": 32, "camera": "corner2", "frame_stride": 5})
+    with pytest.raises(ValueError, match=r"image_size=32.*image_size=48"):
+        TrainPolicyConfig(out=str(tmp_path / "x"), reward="reward_model", reward_model=str(path), image_size=48)
+    with pytest.raises(ValueError, match=r"camera='corner2'.*camera='corner3'"):
+        TrainPolicyConfig(out=str(tmp_path / "x"), reward="reward_model", reward_model=str(path), image_size=32,
+                          camera="corner3")
+    TrainPolicyConfig(out=str(tmp_path / "x"), reward="reward_model", reward_model=str(path), image_size=32)
+    env = TransformedEnv(make_metaworld_env("reach", image_size=48, seed=0),
+                         RewardModelTransform(load_reward_model(path)))
+    with pytest.raises(ValueError, match="trained on 32x32 frames, but the env gives 48x48"):
+        env.rollout(2)
+    env.close()
+    ok = TransformedEnv(make_metaworld_env("reach", image_size=32, seed=0), RewardModelTransform(load_reward_model(path)))
+    assert ok.rollout(2)["next", "reward"].shape == (2, 1)
+    ok.close()
+    liv = tmp_path / "liv"
+    save_liv(liv, LIVReward(LIVEncoder(8, 4), torch.randn(8)), extra={"frames": {"image_size": 64, "camera": "corner2"}})
+    with pytest.raises(ValueError, match="image_size=64"):
+        TrainPolicyConfig(out=str(tmp_path / "x"), reward="liv", liv=str(liv), image_size=32)
+
+
+def test_a_truncated_safetensors_file_names_the_file_and_the_fix(tmp_path):
+    path = Path(_reward_model(tmp_path / "rm"))
+    data = (path / "model.safetensors").read_bytes()
+    (path / "model.safetensors").write_bytes(data[: len(data) // 2])
+    from rlaif.reward import load_reward_model
+
+    with pytest.raises(ValueError, match=r"model.safetensors is not a readable safetensors file.*retrain"):
+        load_reward_model(path)
+    liv = Path(_liv(tmp_path / "liv"))
+    (liv / "liv.safetensors").write_bytes(b"\x08\x00")
+    with pytest.raises(ValueError, match="liv.safetensors is not a readable safetensors file"):
+        load_liv(liv)

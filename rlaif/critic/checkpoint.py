@@ -84,7 +84,13 @@ def load_trainable(critic: CriticGPT, path: str | Path) -> dict:
     if not (path / "trainable.safetensors").exists():
         raise FileNotFoundError(f"{path} has no trainable.safetensors (not a critic checkpoint)")
     device = next(critic.projector.parameters()).device
-    critic.load_trainable_state_dict(load_file(str(path / "trainable.safetensors"), device=str(device)))
+    try:
+        state = load_file(str(path / "trainable.safetensors"), device=str(device))
+    except Exception as exc:  # safetensors' SafetensorError: truncated or not a safetensors file
+        raise ValueError(f"{path / 'trainable.safetensors'} is not a readable safetensors file ({exc}); it may be "
+                         "truncated by a killed job: rerun `rlaif finetune` on its run directory (it resumes) or "
+                         "restore the file") from None
+    critic.load_trainable_state_dict(state)
     return json.loads((path / "meta.json").read_text())
 
 

@@ -182,5 +182,11 @@ def load_liv(path) -> LIVReward:
     meta = json.loads(meta_path.read_text())
     reward = LIVReward(LIVEncoder(meta["dim"], meta["channels"]), torch.zeros(meta["dim"]),
                        in_key=meta["in_key"], out_key=meta["out_key"])
-    reward.load_state_dict(load_file(str(weights)))
+    try:
+        state = load_file(str(weights))
+    except Exception as exc:  # safetensors' SafetensorError: truncated or not a safetensors file
+        raise ValueError(f"{weights} is not a readable safetensors file ({exc}); it may be truncated by a killed "
+                         "job: retrain the LIV reward or restore the file") from None
+    reward.load_state_dict(state)
+    reward.frames = meta.get("frames")
     return reward.eval()

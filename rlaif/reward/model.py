@@ -12,7 +12,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import EnsembleModule, TensorDictModule, TensorDictModuleBase
 from torch import nn
 
-__all__ = ["RewardModelConfig", "RewardNet", "RewardModel", "save_reward_model", "load_reward_model"]
+__all__ = [
+    "check_frames", "RewardModelConfig", "RewardNet", "RewardModel", "save_reward_model", "load_reward_model"]
 
 
 @dataclass
@@ -176,8 +177,13 @@ class RewardModel(TensorDictModuleBase):
         return [p for p in self.parameters() if p.requires_grad]
 
 
-def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None = None) -> Path:
-    """Write ``model.safetensors`` and ``model.json`` (config + ``extra``) into the directory ``path``."""
+def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None = None,
+                      frames: dict | None = None) -> Path:
+    """Write ``model.safetensors`` and ``model.json`` (config + ``extra``) into the directory ``path``.
+
+    ``frames``: the input contract, the frames it was trained on (``image_size``, ``camera``, ``frame_stride``);
+    :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse other frames.
+    """
     from safetensors.torch import save_file
 
     path = Path(path)
@@ -186,9 +192,24 @@ def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None =
     tmp = path / "model.safetensors.tmp"
     save_file(state, str(tmp))
     tmp.replace(path / "model.safetensors")
-    (path / "model.json").write_text(json.dumps({"config": asdict(model.config), "in_key": model.in_key,
-                                                 "out_key": model.out_key, **(extra or {})}, indent=2))
+    meta = {"config": asdict(model.config), "in_key": model.in_key, "out_key": model.out_key, **(extra or {})}
+    if frames is not None:
+        meta["frames"] = frames
+    (path / "model.json").write_text(json.dumps(meta, indent=2))
     return path
+
+
+def check_frames(expected: dict | None, *, image_size: int | None = None, camera: str | None = None,
+                 source: str = "the reward model") -> None:
+    """Raise ``ValueError`` naming both values when frames differ from a model's input contract."""
+    if not expected:
+        return
+    for name, got in (("image_size", image_size), ("camera", camera)):
+        want = expected.get(name)
+        if got is not None and want is not None and got != want:
+            raise ValueError(f"{source} was trained on {name}={want!r} frames, but this env gives {name}={got!r}; "
+                             f"use {name}={want!r} (e.g. --{name.replace('_', '-')} {want}) or retrain it on these "
+                             "frames")
 
 
 def load_reward_model(path: str | Path) -> RewardModel:
@@ -201,8 +222,14 @@ def load_reward_model(path: str | Path) -> RewardModel:
         raise FileNotFoundError(f"{path} is not a reward model directory (needs model.json and model.safetensors)")
     meta = json.loads(meta_path.read_text())
     model = RewardModel(RewardModelConfig(**meta["config"]), in_key=meta["in_key"], out_key=meta["out_key"])
-    missing, unexpected = model.load_state_dict(load_file(str(weights)), strict=False)
+    try:
+        state = load_file(str(weights))
+    except Exception as exc:  # safetensors' SafetensorError: truncated or not a safetensors file
+        raise ValueError(f"{weights} is not a readable safetensors file ({exc}); it may be truncated by a killed "
+                         "job: retrain the reward model (rlaif train-reward) or restore the file") from None
+    missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ValueError(f"{weights} does not match the architecture in {meta_path}: "
                          f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    model.frames = meta.get("frames")
     return model

@@ -63,6 +63,11 @@ class RewardModelTransform(Transform):
             raise KeyError(f"RewardModelTransform reads {self.in_keys[0]!r}, which the env does not emit; "
                            "make the env with from_pixels=True (make_metaworld_env(..., from_pixels=True)) "
                            "or pass in_key=<your frame key>")
+        contract = getattr(self.reward_model, "frames", None)
+        if contract and contract.get("image_size") and tuple(pixels.shape[-2:]) != (contract["image_size"],) * 2:
+            raise ValueError(f"the reward model was trained on {contract['image_size']}x{contract['image_size']} "
+                             f"frames, but the env gives {pixels.shape[-2]}x{pixels.shape[-1]}; render at "
+                             f"image_size={contract['image_size']} or retrain the reward model on these frames")
         flat = pixels.reshape(-1, *pixels.shape[-3:])
         predict = getattr(self.reward_model, "predict", None)
         if callable(predict):  # the tensor fast path: no TensorDict built per step
