@@ -82,6 +82,8 @@ class FinetuneConfig:
     lm_transcript: bool = cfg(True, "compact: pretrain the LM with a text transcript of the shown frames (one "
                                     "word per frame: done, or its progress level) in the video's place, so it "
                                     "learns to read per-frame tokens; stage 1 maps frames onto such tokens")
+    mm_align: float = cfg(1.0, "compact, with --lm-transcript: weight of stage 1's alignment of the video tokens "
+                               "to the LM's embeddings of the frame transcript (0 = captions alone)")
     mm_train_lm: bool = cfg(False, "compact: also unfreeze the LM in stage 1 (the earlier recipe; LLaVA: off)")
     vision_weighting: str = cfg("rule", "compact: vision loss weights, 'rule' (success and progress dominate) or "
                                         "'uniform' (every target alike, the earlier recipe)")
@@ -165,7 +167,8 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     features = encode_split(stage1, train, progress=config.progress)
     projector.set_feature_stats(features)
     mm = pretrain_multimodal(stage1, features, train.entries, steps=config.mm_steps, seed=config.seed,
-                             train_lm=config.mm_train_lm, progress=config.progress)
+                             train_lm=config.mm_train_lm, progress=config.progress,
+                             align_weight=config.mm_align if config.lm_transcript else 0.0)
     tail = lambda xs: sum(xs[-50:]) / len(xs[-50:])  # noqa: E731
     summary = {"lm_loss_first": lm_losses[0], "lm_loss_last": tail(lm_losses),
                "vision_loss_first": vision_losses[0], "vision_loss_last": tail(vision_losses),
@@ -175,6 +178,7 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
                "caption_check_loss_own_video": mm["check_loss_own_video"],
                "caption_check_loss_swapped_video": mm["check_loss_swapped_video"],
                "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
+               "stage1_check_align_loss": mm["check_align_loss"],
                "stage1_train_lm": mm["train_lm"],
                "vision_frames": int(fit.sum()), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
                "vocab": len(tokenizer), "sizes": sizes.__dict__}

@@ -379,9 +379,22 @@ def caption_examples(entries: Sequence[dict]) -> list[tuple[int, str, str]]:
     return out
 
 
+def transcript_targets(critic: CriticGPT, entries: Sequence[dict]) -> torch.Tensor:
+    """Token ids ``(N, 2 * (1 + K * P))`` of each entry's :func:`frame_transcript`, in the video tokens' order."""
+    p = critic.projector.tokens_per_frame
+    rows = []
+    for e in entries:
+        ids = critic.tokenizer(frame_transcript(e, p), add_special_tokens=False)["input_ids"]
+        rows.append(ids)
+    if len({len(r) for r in rows}) != 1:
+        raise ValueError("frame transcripts of different lengths: is every frame word a single token? (the "
+                         "tokenizer must be trained with extra_tokens=FRAME_WORDS)")
+    return torch.tensor(rows)
+
+
 def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequence[dict], *, steps: int = 400,
                         batch_size: int = 32, lr: float = 1e-3, seed: int = 0, train_lm: bool = False,
-                        progress: bool = True) -> dict:
+                        align_weight: float = 0.0, progress: bool = True) -> dict:
     """Stage 1, the compact analogue of LLaVA-1.5's pretraining: the projector learns to caption pair videos.
 
     As LLaVA's stage 1, only the projector (with its markers and frame
@@ -393,6 +406,12 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
     of this stage: caption loss with each caption's own video, with its two
     trajectories swapped, and with another caption's video (gaps > 0 mean the
     video, and which trajectory is which, are used).
+
+    ``align_weight > 0`` (an LM pretrained on frame transcripts, whose tokenizer
+    has :data:`FRAME_WORDS`): the projector's video tokens are also pulled
+    toward the frozen LM's input embeddings of the transcript they stand for
+    (mean squared error scaled by the embeddings' variance), so the projector
+    learns to write the "words" the LM already reads.
     """
     examples = caption_examples(entries)
     g = torch.Generator().manual_seed(seed)
@@ -414,6 +433,15 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.0)
     sched = get_cosine_schedule_with_warmup(opt, max(1, steps // 20), steps)
 
+    targets = transcript_targets(critic, entries) if align_weight > 0 else None
+    embedding = critic.lm.get_input_embeddings().weight.detach()
+    scale = float(embedding.var())
+
+    def align_loss(items) -> torch.Tensor:
+        idx = torch.tensor([x[0] for x in items])
+        tokens = critic.projector(features[idx])  # (B, 2 * (1 + K * P), D)
+        return ((tokens.float() - embedding[targets[idx]].float()) ** 2).mean() / scale
+
     def batch_loss(items, video: str = "own") -> torch.Tensor:
         enc = critic.tokenize([x[1] for x in items], [x[2] for x in items])
         idx = torch.tensor([x[0] for x in items])
@@ -430,6 +458,8 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
     for _ in tqdm(range(steps), desc="pretrain video-LM", disable=not progress):
         items = [train[i] for i in torch.randint(len(train), (batch_size,), generator=g).tolist()]
         loss = batch_loss(items)
+        if targets is not None:
+            loss = loss + align_weight * align_loss(items)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -443,7 +473,8 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
         other = float(batch_loss(check, "other"))
     for p in critic.lm.parameters():
         p.requires_grad_(False)
-    return {"losses": losses, "check_loss_own_video": own, "check_loss_swapped_video": swapped,
+    align = float(align_loss(check)) if targets is not None else None
+    return {"losses": losses, "check_align_loss": align, "check_loss_own_video": own, "check_loss_swapped_video": swapped,
             "check_loss_other_video": other, "video_gap": other - own, "swap_gap": swapped - own,
             "captions": len(train), "train_lm": train_lm}
 
