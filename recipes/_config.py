@@ -79,8 +79,11 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *, prog: str |
             values[f.name] = getattr(args, f.name)
     try:
         return cls(**values)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, FileNotFoundError) as exc:
         parser.error(str(exc))
+        raise  # unreachable
+    except KeyError as exc:  # an unknown name (task, split): its message, without KeyError's quoting
+        parser.error(str(exc.args[0]) if exc.args else repr(exc))
         raise  # unreachable
 
 

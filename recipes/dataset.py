@@ -76,6 +76,29 @@ class DatasetRecipeConfig:
 
     def __post_init__(self) -> None:
         apply_preset(self, PRESETS)
+        from rlaif.data.templates import ANALYSIS_STYLES
+        from rlaif.envs import get_task
+
+        # every name is checked here, before hours of collection (get_task suggests the closest names)
+        for name in (*self.train_tasks, *self.test_tasks):
+            get_task(name)
+        both = set(self.train_tasks) & set(self.test_tasks)
+        if both:
+            raise ValueError(f"{', '.join(sorted(both))} in both --train-tasks and --test-tasks")
+        for name in self.per_task_sets:
+            base = name[: -len("-hard")] if name.endswith("-hard") else name
+            get_task(base)
+            if base not in (*self.train_tasks, *self.test_tasks):
+                raise ValueError(f"per-task set {name!r}: {base!r} is neither a train nor a test task")
+        if self.analysis_style not in ANALYSIS_STYLES:
+            raise ValueError(f"analysis_style must be one of {ANALYSIS_STYLES}, got {self.analysis_style!r}")
+        for k in ("episodes_per_task", "image_size", "store_frame_stride", "workers", "frame_stride", "num_frames",
+                  "pairs_per_task", "hard_pairs_per_task"):
+            if getattr(self, k) is not None and getattr(self, k) < 1:
+                raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.store and not (Path(self.store) / "store.json").exists():
+            raise FileNotFoundError(f"--store {self.store} is not a trajectory store (no store.json); run "
+                                    "`rlaif collect` first, or leave --store unset to collect into OUT")
 
 
 def run(config: DatasetRecipeConfig) -> dict:

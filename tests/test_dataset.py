@@ -241,3 +241,22 @@ def test_overwrite_as_the_error_advises_keeps_the_collected_store(store, tmp_pat
     assert again.returncode == 0, again.stderr[-2000:]
     assert sorted(p.name for p in (out / "trajectories" / "episodes").iterdir()) == episodes
     assert InstructionDataset(out, "train", check_videos=False)[0]["frames"].shape[1] == 4
+
+
+def test_bad_arguments_are_refused_before_any_collection(tmp_path):
+    out = tmp_path / "never"
+    cases = [
+        (["--per-task-sets", "none"], "none"),
+        (["--test-tasks", "reach,rech"], "rech"),
+        (["--train-tasks", "reach", "--test-tasks", "reach"], "in both"),
+        (["--per-task-sets", "push-hard", "--train-tasks", "reach", "--test-tasks", "button-press"], "neither"),
+        (["--pairs-per-task", "0"], "pairs_per_task must be >= 1"),
+        (["--analysis-style", "verbose"], "analysis_style"),
+        (["--store", str(tmp_path / "nowhere")], "not a trajectory store"),
+    ]
+    for extra, message in cases:
+        proc = subprocess.run([sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), *extra],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, (extra, proc.stderr[-500:])
+        assert message in proc.stderr and "Traceback" not in proc.stderr, (extra, proc.stderr[-500:])
+        assert not out.exists()  # refused before anything was written or collected
