@@ -241,13 +241,30 @@ def test_update_steps_critic_first_then_actor_with_the_updated_critic():
                         ("next", "pixels"): torch.randint(0, 255, (8, 9, 16, 16), dtype=torch.uint8),
                         ("next", "reward"): torch.randn(8, 1)}, [8])
     before = {k: v.clone() for k, v in loss.state_dict().items()}
+    torch.manual_seed(1)
     out = loss.update(batch, copt, aopt)
     assert set(out.keys()) >= {"loss_critic", "loss_actor"}
-    after = loss.state_dict()
+    after = {k: v.clone() for k, v in loss.state_dict().items()}
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert any(k.startswith("encoder.") for k in changed)
     assert any(k.startswith("actor.") for k in changed)
     assert any(k.startswith("critic_params.") for k in changed)
     assert not any(k.startswith("target_critic_params.") for k in changed)  # only SoftUpdate moves the target
-    # the actor's gradient is that of -min(Q) under the critic *after* its step
-    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in actor.parameters())
+    got = [p.grad.clone() for p in actor.parameters()]
+
+    def actor_grads(critic_state: dict) -> list[torch.Tensor]:
+        """The actor's gradient at its pre-update weights, on the same features and noise, under a critic."""
+        loss.load_state_dict(before)
+        torch.manual_seed(1)
+        _, h = loss.critic_loss(batch)  # the features (and random draws) of the update's critic step
+        loss.load_state_dict({**before, **{k: v for k, v in critic_state.items() if k.startswith("critic_params.")}})
+        for p in actor.parameters():
+            p.grad = None
+        loss.actor_loss(h).backward(inputs=list(actor.parameters()))
+        return [p.grad.clone() for p in actor.parameters()]
+
+    with_updated = actor_grads(after)
+    with_old = actor_grads(before)
+    # the actor step used the critic *after* its step: its gradient is the updated critic's, not the old one's
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(got, with_updated))
+    assert not all(torch.allclose(a, b, atol=1e-6) for a, b in zip(got, with_old))
