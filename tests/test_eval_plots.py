@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import assert_image
 
 from rlaif.eval import aggregate_curves, mean_and_stderr, plot_frames_strip, plot_success_curves
 
@@ -51,7 +52,7 @@ def test_plot_success_curves_one_panel_per_task(tmp_path):
         path = plot_success_curves(data, tmp_path / "curves.png", title="t")
     finally:
         plt.subplots = orig
-    assert path.stat().st_size > 5000
+    assert_image(path)
     axes = made[0][0]
     assert len(axes) == 2 and axes[0].get_title() == "reach"
     labels = [t.get_text() for t in axes[1].get_legend().get_texts()]
@@ -65,6 +66,6 @@ def test_plot_success_curves_one_panel_per_task(tmp_path):
 def test_plot_frames_strip(tmp_path):
     strips = {"sparse": np.zeros((3, 3, 16, 16), np.uint8), "env": np.full((3, 16, 16, 3), 200, np.uint8)}
     path = plot_frames_strip(strips, tmp_path / "strip.png")
-    assert path.stat().st_size > 2000
+    assert_image(path, (30, 60))
     with pytest.raises(ValueError, match="frames must be"):
         plot_frames_strip({"x": np.zeros((16, 16, 3), np.uint8)}, tmp_path / "bad.png")

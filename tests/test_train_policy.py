@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_image
 import torch
 
 from rlaif.reward import RewardModel, RewardModelConfig, save_reward_model
@@ -60,7 +61,7 @@ def test_sac_with_reward_model_smoke(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 400 and m["agent"] == "sac" and m["reward"] == "reward_model"
     assert [e["frame"] for e in m["evals"]] == [0, 200, 400]
-    assert all(0.0 <= e["success_rate"] <= 1.0 for e in m["evals"])
+    assert all(e["success_rate"] in (0.0, 1.0) for e in m["evals"])  # one eval episode each (TINY)
     assert m["evals"][-1]["return"] is None  # the state agent's eval env does not render for the reward
     assert m["updates"] == 2 * 25  # one update per 2 steps in each batch once the seed steps are in
     assert m["replay_rows"] == 100 + m["episodes_started"]
@@ -173,8 +174,8 @@ def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
     table = (out / "results.md").read_text()
     assert "| reach | reward_model (oracle) |" in table
     assert len(list(csv.DictReader(open(out / "results.csv")))) == 3
-    assert (out / "success_curves.png").stat().st_size > 5000
-    assert (out / "frames_strip_reach.png").stat().st_size > 5000
+    assert_image(out / "success_curves.png")
+    assert_image(out / "frames_strip_reach.png", (30, 90))
     run_metrics = out / "runs" / "reach" / "env" / "seed1" / "metrics.json"
     stamp = run_metrics.stat().st_mtime_ns
     start = time.time()

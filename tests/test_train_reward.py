@@ -6,6 +6,7 @@ import sys
 import time
 
 import torch
+from conftest import assert_image
 
 from rlaif.reward import load_reward_model
 
@@ -26,12 +27,14 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
     metrics = json.loads((tmp_path / "ref" / "metrics.json").read_text())
     assert [h["epoch"] for h in metrics["history"]] == [0, 1, 2, 3]
     assert metrics["label_agreement_with_ground_truth"] == 1.0 and metrics["abstained"] == 0
-    assert 0.0 <= metrics["final_val_agreement"] <= 1.0
+    # oracle labels on a few pairs: the model agrees with held-out ground truth better than a coin would
+    hist = metrics["history"]
+    assert metrics["final_val_agreement"] == hist[-1]["val_agreement"] and metrics["final_val_agreement"] > 0.5
     quality = json.loads((tmp_path / "ref" / "reward_quality.json").read_text())["summary"]
     assert set(quality) == {"env dense", "sparse (trivial)", "LIV compact (text goal)", "LIV compact (goal frames)",
                             "reward model (oracle)"}
-    assert all(0.0 <= v["pairwise_agreement"] <= 1.0 for v in quality.values())
-    assert (tmp_path / "ref" / "reward_quality.png").stat().st_size > 1000
+    assert quality["env dense"]["pairwise_agreement"] > 0.9  # the rule's progress is the dense reward
+    assert_image(tmp_path / "ref" / "reward_quality.png")
     from rlaif.reward.liv import load_liv
 
     liv = load_liv(tmp_path / "ref" / "liv")  # the LIV baseline is kept for `train-policy --reward liv`

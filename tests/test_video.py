@@ -32,10 +32,10 @@ def test_video_and_png_roundtrip(tmp_path, suffix):
     assert cv2.imread(str(tmp_path / "p.png")).shape == (16, 16, 3)
 
 
-def test_bad_frames():
+def test_bad_frames(tmp_path):
     with pytest.raises(ValueError, match="uint8"):
-        write_video("/tmp/x.mp4", np.zeros((2, 8, 8, 3), dtype=np.float32))
+        write_video(tmp_path / "x.mp4", np.zeros((2, 8, 8, 3), dtype=np.float32))
     with pytest.raises(ValueError, match="suffix"):
-        write_video("/tmp/x.avi", np.zeros((2, 8, 8, 3), dtype=np.uint8))
+        write_video(tmp_path / "x.avi", np.zeros((2, 8, 8, 3), dtype=np.uint8))
     with pytest.raises(ValueError, match="channels"):
         contact_sheet([("x", np.zeros((2, 5, 8, 8), dtype=np.uint8))])
