@@ -102,9 +102,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "tasks": ("reach",), "seeds": (0, 1),
         "dataset": {"preset": "cpu"},
-        # lighter than the Table 1 run (`rlaif finetune` defaults: 800/400/500 steps, 8 epochs)
-        "finetune": {"vision_steps": 600, "lm_steps": 300, "mm_steps": 400, "epochs": 6.0},
-        "evaluate-critic": {"fractions": (0.5, 1.0), "max_pairs": 60},
+        # the design the README's ablation table selected on held-out episodes of training tasks: an LM
+        # pretrained on frame transcripts, one token per frame, stage 1 aligned to the transcript's embeddings
+        "finetune": {"vision_steps": 1500, "lm_steps": 400, "mm_steps": 500, "epochs": 4.0, "tokens_per_frame": 1,
+                     "lm_transcript": True, "mm_align": 1.0},
+        # every non-tie pair of every column but Train (400 of its ~3,600)
+        "evaluate-critic": {"fractions": (1.0,), "max_pairs": None, "train_max_pairs": 400},
         "train-reward": {"episodes": 30, "image_size": 64, "segment_frames": 50, "train_pairs": 200,
                          "val_pairs": 100, "epochs": 4, "workers": 2, "critic_verdict": "scored",
                          # the compact critic prefers the second trajectory shown: judge both orders (measured:
@@ -275,6 +278,8 @@ def stage_configs(config: PipelineConfig, run_dir: Path, stage: Stage) -> list[A
                     critic_run=d("finetune"), **base) for task in config.tasks]
     if stage.name == "compare-rewards":
         base.setdefault("rewards", ("sparse", "liv", "reward_model"))
+        # policies see the frames the rewards were trained on (the rewards refuse others)
+        base.setdefault("image_size", stage_configs(config, run_dir, _BY_NAME["train-reward"])[0].image_size)
         reward_dir = Path(d("train-reward"))
         return [cls(out=d("compare-rewards"), tasks=tuple(config.tasks), seeds=tuple(config.seeds),
                     reward_models=(f"criticgpt={reward_dir}/{{task}}/reward_model",),
