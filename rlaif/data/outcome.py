@@ -3,7 +3,7 @@
 Everything that decides "which of two segments is better" lives here: the
 dataset builder uses it to label pairs and pick the hard set, the critic's
 evaluation uses it as ground truth, and the oracle labeller of the reward
-stage calls it. Conventions (``../shared/DESIGN.md``):
+stage calls it. Conventions (``docs/design.md``):
 
 * a pair is ``(segment_0, segment_1)``, shown to the critic as "trajectory 1"
   and "trajectory 2";

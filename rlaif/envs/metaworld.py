@@ -65,7 +65,7 @@ class MetaWorldEnv(EnvBase):
     ``max_path_length`` (500 Meta-World steps, i.e. ``ceil(500 / action_repeat)``
     env steps) and never terminate unless ``terminate_on_success``.
 
-    Emitted keys (``../shared/DESIGN.md``): ``pixels`` uint8 ``[3, H, W]``
+    Emitted keys (``docs/design.md``): ``pixels`` uint8 ``[3, H, W]``
     (upright; only with ``from_pixels``), ``observation`` float32 ``[39]``,
     ``env_reward`` and ``("next", "reward")`` float32 ``[1]`` (the dense
     Meta-World reward; transforms may overwrite ``reward`` but leave
