@@ -15,6 +15,8 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
+from rlaif.utils.config import field_caster
+
 __all__ = ["cfg", "parse_config", "config_to_dict", "start_run", "apply_preset"]
 
 T = TypeVar("T")
@@ -25,17 +27,6 @@ def cfg(default: Any, help: str) -> Any:
     if isinstance(default, (list, dict, set)):
         raise TypeError("use a tuple for sequence defaults")
     return dataclasses.field(default=default, metadata={"help": help})
-
-
-def _caster(tp: Any):
-    origin = typing.get_origin(tp)
-    if origin is tuple:
-        (inner, *_rest) = typing.get_args(tp)
-        return lambda s: tuple(inner(x.strip()) for x in s.split(",") if x.strip())
-    if origin is typing.Union:  # Optional[X]
-        inner = next(a for a in typing.get_args(tp) if a is not type(None))
-        return lambda s: None if s.lower() in ("none", "null", "") else _caster(inner)(s)
-    return tp
 
 
 def _build_parser(cls: type, prog: str | None, description: str | None) -> argparse.ArgumentParser:
@@ -51,7 +42,7 @@ def _build_parser(cls: type, prog: str | None, description: str | None) -> argpa
                                 help=f"{f.metadata.get('help', '')} (default: {default})")
         else:
             shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-            parser.add_argument(flag, dest=f.name, type=_caster(tp), default=argparse.SUPPRESS,
+            parser.add_argument(flag, dest=f.name, type=field_caster(tp), default=argparse.SUPPRESS,
                                 help=f"{f.metadata.get('help', '')} (default: {shown})")
     return parser
 

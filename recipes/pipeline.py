@@ -44,36 +44,21 @@ Presets (``--overrides STAGE.FIELD=VALUE`` changes any stage field):
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import importlib
 import json
-import os
-import platform
-import re
-import shutil
-import subprocess
-import sys
 import time
-import typing
 from dataclasses import dataclass
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import _caster, cfg, config_to_dict
+from recipes._config import cfg, config_to_dict
+from rlaif.pipeline import (
+    Manifest, Stage, join_overrides, launch_torchrun, run_stages, settings_without, stage_state, tree_digest,
+)
+from rlaif.pipeline import parse_overrides as _parse_overrides
 
-__all__ = ["PipelineConfig", "STAGES", "PRESETS", "run", "tree_digest", "stage_states"]
-
-
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    module: str  # recipes.<module>, with CONFIG and run(config)
-    directory: str  # below the run directory
-    inputs: tuple[str, ...]  # stages whose outputs it reads
-    required: tuple[str, ...]  # files (relative to the stage directory) a finished stage has; {task} expands
-    description: str
+__all__ = ["PipelineConfig", "STAGES", "PRESETS", "run", "tree_digest", "stage_states", "parse_overrides"]
 
 
 STAGES: tuple[Stage, ...] = (
@@ -93,8 +78,6 @@ STAGES: tuple[Stage, ...] = (
           ("report.html", "report.md"), "write the HTML + markdown report"),
 )
 _BY_NAME = {s.name: s for s in STAGES}
-# Directories inside stage outputs that hold resume state or logs, not results: not hashed.
-_UNHASHED_DIRS = {"logs", "state", "checkpoint", "replay_scratch"}
 # Fields that change how a stage runs, not what it produces: not compared for staleness.
 _FREE_FIELDS = {"progress", "threads"}
 
@@ -195,7 +178,7 @@ class PipelineConfig:
                              "with network access)")
         if self.finetune_procs < 1:
             raise ValueError(f"finetune_procs must be >= 1, got {self.finetune_procs}")
-        self.overrides = tuple(_join_overrides(self.overrides))
+        self.overrides = tuple(join_overrides(self.overrides))
         parse_overrides(self.overrides)  # fail now, at the command line, on a bad entry
 
 
@@ -203,7 +186,6 @@ CONFIG = PipelineConfig
 
 
 # ------------------------------------------------------------------ overrides
-_OVERRIDE = re.compile(r"^([a-z][a-z-]*)\.([a-z_][a-z0-9_-]*)=(.*)$", re.S)
 # fields the pipeline sets itself: where a stage reads and writes
 _OWNED = {
     "dataset": {"out", "store", "seed"},
@@ -215,45 +197,9 @@ _OWNED = {
 }
 
 
-def _join_overrides(items) -> list[str]:
-    """The CLI splits tuple flags on commas; glue back the pieces of comma-valued entries (``a.b=x,y``)."""
-    joined: list[str] = []
-    for item in items:
-        if _OVERRIDE.match(item) or not joined:
-            joined.append(item)
-        else:
-            joined[-1] += "," + item
-    return joined
-
-
 def parse_overrides(items) -> dict[str, dict[str, Any]]:
     """``STAGE.FIELD=VALUE`` strings -> ``{stage: {field: typed value}}``, checked against the stage configs."""
-    result: dict[str, dict[str, Any]] = {}
-    for item in items:
-        m = _OVERRIDE.match(item)
-        if not m:
-            raise ValueError(f"override {item!r} is not STAGE.FIELD=VALUE (e.g. finetune.epochs=4)")
-        stage, field, value = m.group(1), m.group(2).replace("-", "_"), m.group(3)
-        if stage not in _BY_NAME:
-            raise ValueError(f"override {item!r}: unknown stage {stage!r}; stages: {', '.join(_BY_NAME)}")
-        cls = importlib.import_module(_BY_NAME[stage].module).CONFIG
-        hints = typing.get_type_hints(cls)
-        if field not in hints:
-            raise ValueError(f"override {item!r}: {stage} has no field {field!r}; see `rlaif {stage} --help`")
-        if field in _OWNED[stage]:
-            raise ValueError(f"override {item!r}: the pipeline sets {stage}.{field} itself")
-        tp = hints[field]
-        if tp is bool or (typing.get_origin(tp) is typing.Union and set(typing.get_args(tp)) == {bool, type(None)}):
-            if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
-                raise ValueError(f"override {item!r}: {field} is a switch; give true or false")
-            typed = value.lower() in ("true", "1", "yes")
-        else:
-            try:
-                typed = _caster(tp)(value)
-            except ValueError as exc:
-                raise ValueError(f"override {item!r}: {exc}") from None
-        result.setdefault(stage, {})[field] = typed
-    return result
+    return _parse_overrides(items, _BY_NAME, _OWNED)
 
 
 # ------------------------------------------------------------------ stage configs
@@ -289,133 +235,8 @@ def stage_configs(config: PipelineConfig, run_dir: Path, stage: Stage) -> list[A
     raise AssertionError(stage.name)
 
 
-# ------------------------------------------------------------------ hashing
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def tree_digest(root: Path, base: Path, cache: dict[str, dict] | None = None) -> dict[str, Any]:
-    """sha256 over the (path, content hash) of every file below ``root`` except resume state and logs.
-
-    ``cache`` maps a path (relative to ``base``) to its last ``size``/``mtime_ns``/``sha256``, so an
-    unchanged file is not read again (the same shortcut git's index takes)."""
-    cache = {} if cache is None else cache
-    digest, count, total = hashlib.sha256(), 0, 0
-    files = []
-    if root.is_dir():
-        for dirpath, dirnames, filenames in os.walk(root):
-            dirnames[:] = sorted(n for n in dirnames if n not in _UNHASHED_DIRS and not n.startswith("."))
-            files += [Path(dirpath) / n for n in filenames if not n.startswith(".") and not n.endswith(".tmp")]
-    for path in sorted(files):
-        rel = path.relative_to(base).as_posix()
-        st = path.stat()
-        hit = cache.get(rel)
-        if hit and hit["size"] == st.st_size and hit["mtime_ns"] == st.st_mtime_ns:
-            sha = hit["sha256"]
-        else:
-            sha = _sha256_file(path)
-            cache[rel] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": sha}
-        digest.update(f"{rel}\0{sha}\n".encode())
-        count, total = count + 1, total + st.st_size
-    return {"sha256": digest.hexdigest(), "files": count, "bytes": total}
-
-
-# ------------------------------------------------------------------ manifest
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for pkg in ("rlaif", "torch", "torchrl", "tensordict", "transformers", "tokenizers", "metaworld", "mujoco",
-                "gymnasium", "numpy", "opencv-python-headless", "safetensors"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
-
-
-def _git_commit() -> str | None:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        proc = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return (proc.stdout.strip() + ("+dirty" if dirty else "")) if proc.returncode == 0 else None
-
-
-def _machine() -> dict[str, Any]:
-    import torch
-
-    info = {"platform": platform.platform(), "cpus": os.cpu_count(), "cuda": torch.cuda.is_available()}
-    if info["cuda"]:
-        info["gpus"] = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
-    return info
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-class Manifest:
-    """``RUN/manifest.json``, rewritten atomically after every change; hash cache in ``RUN/.pipeline/``."""
-
-    def __init__(self, run_dir: Path) -> None:
-        self.path, self.cache_path = run_dir / "manifest.json", run_dir / ".pipeline" / "hashes.json"
-        self.data: dict[str, Any] = json.loads(self.path.read_text()) if self.path.exists() else {"stages": {}}
-        self.cache: dict[str, dict] = json.loads(self.cache_path.read_text()) if self.cache_path.exists() else {}
-
-    def save(self) -> None:
-        for path, payload in ((self.path, self.data), (self.cache_path, self.cache)):
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(payload, indent=2))
-            os.replace(tmp, path)
-
-    def stage(self, name: str) -> dict[str, Any] | None:
-        return self.data["stages"].get(name)
-
-
-def _first_difference(a: Any, b: Any, prefix: str = "") -> str:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if a.get(k, "<unset>") != b.get(k, "<unset>"):
-                return _first_difference(a.get(k, "<unset>"), b.get(k, "<unset>"), f"{prefix}{k}.")
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        for i, (x, y) in enumerate(zip(a, b)):
-            if x != y:
-                return _first_difference(x, y, f"{prefix}{i}.")
-    return f"{prefix.rstrip('.')}: {a!r} -> {b!r}"
-
-
 def _settings(configs: list[Any]) -> list[dict]:
-    return [{k: v for k, v in config_to_dict(c).items() if k not in _FREE_FIELDS} for c in configs]
-
-
-def _state(manifest: Manifest, run_dir: Path, stage: Stage, configs: list[dict], forced: bool) -> tuple[str, str]:
-    """``(state, reason)``; state is ``fresh``, ``resume`` (interrupted, same settings) or ``restart``."""
-    rec = manifest.stage(stage.name)
-    inputs = {dep: (manifest.stage(dep) or {}).get("outputs", {}).get("sha256") for dep in stage.inputs}
-    if rec is None:
-        return "restart", "never run"
-    if rec.get("configs") != configs:
-        return "restart", "settings changed (" + _first_difference(rec.get("configs"), configs) + ")"
-    if rec.get("inputs") != inputs:
-        changed = [d for d in stage.inputs if rec.get("inputs", {}).get(d) != inputs[d]]
-        return "restart", f"inputs changed ({', '.join(changed)})"
-    if forced:
-        return "restart", "forced (--force)"
-    if rec.get("status") != "done":
-        return "resume", "interrupted; resuming from its checkpoints"
-    now = tree_digest(run_dir / stage.directory, run_dir, manifest.cache)
-    if now["sha256"] != rec.get("outputs", {}).get("sha256"):
-        return "restart", "outputs missing or modified on disk"
-    return "fresh", "done, same settings and inputs, outputs unchanged"
+    return settings_without(configs, _FREE_FIELDS)
 
 
 def stage_states(config: PipelineConfig) -> list[tuple[str, str, str]]:
@@ -425,7 +246,7 @@ def stage_states(config: PipelineConfig) -> list[tuple[str, str, str]]:
     rows = []
     for stage in STAGES:
         configs = _settings(stage_configs(config, run_dir, stage))
-        rows.append((stage.name, *_state(manifest, run_dir, stage, configs, stage.name in config.force)))
+        rows.append((stage.name, *stage_state(manifest, run_dir, stage, configs, stage.name in config.force)))
     return rows
 
 
@@ -448,17 +269,11 @@ def _check_paper_requirements(config: PipelineConfig, todo: list[Stage]) -> None
 
 
 def _run_stage(config: PipelineConfig, stage: Stage, configs: list[Any], run_dir: Path) -> None:
-    module = importlib.import_module(stage.module)
     if stage.name == "finetune" and config.finetune_procs > 1:
-        cfg_file = run_dir / ".pipeline" / "finetune.json"
-        cfg_file.parent.mkdir(parents=True, exist_ok=True)
-        cfg_file.write_text(json.dumps(config_to_dict(configs[0]), indent=2))
-        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
-               str(config.finetune_procs), "-m", "recipes.cli", "finetune", "--config", str(cfg_file)]
-        print("[pipeline] " + " ".join(cmd), flush=True)
-        if subprocess.run(cmd).returncode != 0:
-            raise SystemExit("[pipeline] the finetune stage failed under torchrun (see its output above)")
+        launch_torchrun(["recipes.cli", "finetune"], config.finetune_procs, config_to_dict(configs[0]),
+                        run_dir / ".pipeline" / "finetune.json")
         return
+    module = importlib.import_module(stage.module)
     for c in configs:
         module.run(c)
 
@@ -472,60 +287,17 @@ def run(config: PipelineConfig) -> dict:
             print(f"{name:<16} {state:<8} {reason}")
         return {}
     run_dir.mkdir(parents=True, exist_ok=True)
-    manifest = Manifest(run_dir)
     chosen = [s for s in STAGES if not config.stages or s.name in config.stages]
-    for stage in chosen:  # a stage run on its own needs what it reads
-        missing = [d for d in stage.inputs if d not in {s.name for s in chosen}
-                   and (manifest.stage(d) or {}).get("status") != "done"]
-        if missing:
-            raise SystemExit(f"stage {stage.name} reads {', '.join(missing)}, which has not finished in {run_dir}; "
-                             f"run `rlaif pipeline --out {run_dir} --stages {','.join(missing)}` first")
     if config.preset == "paper":
         _check_paper_requirements(config, chosen)
-    manifest.data.update({
-        "pipeline": config_to_dict(config), "preset": config.preset, "created": manifest.data.get("created", _now()),
-        "versions": _versions(), "git_commit": _git_commit(), "machine": _machine(),
-        "seeds": {"dataset": config.seed, "critic": config.seed, "reward_model": config.seed,
-                  "policy": list(config.seeds)},
-        "stage_order": [s.name for s in STAGES],
-    })
-    manifest.save()
-    logger = CSVLogger(exp_name="pipeline", log_dir=str(run_dir / "logs"))
+    header = {"pipeline": config_to_dict(config), "preset": config.preset,
+              "seeds": {"dataset": config.seed, "critic": config.seed, "reward_model": config.seed,
+                        "policy": list(config.seeds)}}
     t_start = time.time()
-    summary = []
-    for i, stage in enumerate(chosen, 1):
-        configs = stage_configs(config, run_dir, stage)
-        dicts = _settings(configs)
-        state, reason = _state(manifest, run_dir, stage, dicts, stage.name in config.force)
-        head = f"[pipeline {i}/{len(chosen)}] {stage.name}: {stage.description}"
-        if state == "fresh":
-            print(f"{head} -- fresh, skipped", flush=True)
-            summary.append((stage.name, "fresh", manifest.stage(stage.name).get("seconds", 0.0)))
-            continue
-        print(f"{head} -- running ({reason}); elapsed {(time.time() - t_start) / 60:.1f} min", flush=True)
-        target = run_dir / stage.directory
-        if state == "restart" and target.exists():
-            shutil.rmtree(target)
-        inputs = {dep: manifest.stage(dep)["outputs"]["sha256"] for dep in stage.inputs}
-        previous = manifest.stage(stage.name) or {}
-        seconds_before = previous.get("seconds", 0.0) if state == "resume" else 0.0
-        manifest.data["stages"][stage.name] = {"status": "running", "configs": dicts, "inputs": inputs,
-                                               "started": _now(), "seconds": seconds_before}
-        manifest.save()
-        t0 = time.time()
-        _run_stage(config, stage, configs, run_dir)
-        required = [r.format(task=t) for r in stage.required for t in (config.tasks if "{task}" in r else [None])]
-        absent = [r for r in required if not (target / r).exists()]
-        if absent:
-            raise SystemExit(f"[pipeline] stage {stage.name} finished without {', '.join(absent)} in {target}")
-        seconds = seconds_before + time.time() - t0
-        rec = manifest.data["stages"][stage.name]
-        rec.update(status="done", finished=_now(), seconds=round(seconds, 2),
-                   outputs=tree_digest(target, run_dir, manifest.cache))
-        manifest.save()
-        logger.log_scalar(f"seconds/{stage.name}", seconds, step=i)
-        print(f"[pipeline {i}/{len(chosen)}] {stage.name} done in {seconds / 60:.1f} min", flush=True)
-        summary.append((stage.name, "ran", seconds))
+    summary = run_stages(run_dir, STAGES, chosen, configs_of=lambda st: stage_configs(config, run_dir, st),
+                         settings_of=_settings, run_stage=lambda st, cs: _run_stage(config, st, cs, run_dir),
+                         forced=config.force, tasks=config.tasks, header=header,
+                         logger=CSVLogger(exp_name="pipeline", log_dir=str(run_dir / "logs")))
     total = time.time() - t_start
     print("\n| stage | this run | minutes (stage total) |\n|---|---|---:|")
     for name, what, seconds in summary:
@@ -533,4 +305,4 @@ def run(config: PipelineConfig) -> dict:
     report = run_dir / "report" / "report.html"
     print(f"\npipeline finished in {total / 60:.1f} min; manifest {run_dir / 'manifest.json'}"
           + (f"; report {report}" if report.exists() else ""))
-    return manifest.data
+    return json.loads((run_dir / "manifest.json").read_text())

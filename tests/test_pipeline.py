@@ -11,7 +11,8 @@ import time
 
 import pytest
 
-from recipes.pipeline import PipelineConfig, _join_overrides, parse_overrides, tree_digest
+from recipes.pipeline import PipelineConfig, parse_overrides
+from rlaif.pipeline import join_overrides as _join_overrides, tree_digest
 
 STAGES = ["dataset", "finetune", "evaluate-critic", "train-reward", "compare-rewards", "report"]
 
