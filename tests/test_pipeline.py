@@ -29,11 +29,24 @@ def _ran(stdout):
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def _finished_run(tmp_path_factory):
+    """One smoke pipeline run, and a pristine copy of it."""
     out = tmp_path_factory.mktemp("pipeline") / "run"
     proc = _pipeline(out)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert _ran(proc.stdout) == STAGES
+    pristine = out.parent / "pristine"
+    shutil.copytree(out, pristine, symlinks=True)  # copy2: contents and mtimes
+    return out, pristine
+
+
+@pytest.fixture
+def run_dir(_finished_run):
+    """The finished run, restored to its pristine state before each test: tests that change it (overrides,
+    kills, edits) do not depend on each other or on their order. Same path, so the manifest's paths hold."""
+    out, pristine = _finished_run
+    shutil.rmtree(out)
+    shutil.copytree(pristine, out, symlinks=True)
     return out
 
 
@@ -90,7 +103,7 @@ def test_changed_settings_rerun_that_stage_and_what_reads_it(run_dir):
 def test_a_killed_stage_resumes_keeping_its_finished_work(run_dir):
     first = run_dir / "policy" / "runs" / "reach" / "sparse" / "seed0" / "metrics.json"
     args = [sys.executable, "-m", "recipes.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir),
-            "--no-progress", "--overrides", "evaluate-critic.max_pairs=2", "--force", "compare-rewards"]
+            "--no-progress", "--force", "compare-rewards"]
     t0 = time.time_ns()
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     redone = lambda: first.exists() and first.stat().st_mtime_ns > t0  # noqa: E731  (the forced rerun wrote it)
@@ -103,15 +116,15 @@ def test_a_killed_stage_resumes_keeping_its_finished_work(run_dir):
     stamp = first.stat().st_mtime_ns
     rec = json.loads((run_dir / "manifest.json").read_text())["stages"]["compare-rewards"]
     assert rec["status"] == "running"
-    again = _pipeline(run_dir, "--overrides", "evaluate-critic.max_pairs=2")
+    again = _pipeline(run_dir)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "compare-rewards: " in again.stdout and "interrupted; resuming" in again.stdout
+    assert _ran(again.stdout) == ["compare-rewards", "report"] and "interrupted; resuming" in again.stdout
     assert first.stat().st_mtime_ns == stamp  # the finished policy run was kept, not redone
     assert json.loads((run_dir / "manifest.json").read_text())["stages"]["compare-rewards"]["status"] == "done"
 
 
 def test_one_stage_on_its_own(run_dir, tmp_path):
-    proc = _pipeline(run_dir, "--overrides", "evaluate-critic.max_pairs=2", "--stages", "report", "--force", "report")
+    proc = _pipeline(run_dir, "--stages", "report", "--force", "report")
     assert proc.returncode == 0 and _ran(proc.stdout) == ["report"], proc.stderr[-2000:]
     proc = _pipeline(tmp_path / "empty", "--stages", "finetune")
     assert proc.returncode != 0 and "reads dataset, which has not finished" in proc.stderr
@@ -200,7 +213,8 @@ def test_report_loads_in_headless_chromium_with_its_figures_and_video(run_dir):
     finally:
         browser.quit()
     assert state["title"].startswith("rlaif")
-    for section in ("Table 1: the critic's judgement accuracy", "A test pair, as the critic saw it",
+    for section in ("Table 1: the critic's judgement accuracy", "Where the critic's judgement fails: diagnostics",
+                    "A test pair, as the critic saw it",
                     "Reward quality (Figure 5 style)", "Policy learning (Figures 3 and 4 style)", "Manifest"):
         assert section in state["h2"]
     # reward quality, success curves and one frames strip, all decoded; nothing fetched from outside the file
@@ -211,12 +225,12 @@ def test_report_loads_in_headless_chromium_with_its_figures_and_video(run_dir):
     links = [part.split(")")[0] for part in md.split("](")[1:]]
     assert links and all((run_dir / "report" / link).exists() for link in links)
     assert "| CriticGPT |" in md and "0.999" in md  # ours and the paper's Table 1
+    assert "Frame oracle" in md and "Verdict source" in md  # the diagnostics' lines
 
 
 def test_finetune_stage_under_torchrun(run_dir):
-    """Last: it rewrites the run's critic. Two gloo processes through the pipeline's torchrun launch."""
-    proc = _pipeline(run_dir, "--overrides", "evaluate-critic.max_pairs=2", "--stages", "finetune", "--force",
-                     "finetune", "--finetune-procs", "2")
+    """Two gloo processes through the pipeline's torchrun launch (on its own copy of the finished run)."""
+    proc = _pipeline(run_dir, "--stages", "finetune", "--force", "finetune", "--finetune-procs", "2")
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "torch.distributed.run" in proc.stdout and _ran(proc.stdout) == ["finetune"]
     rec = json.loads((run_dir / "manifest.json").read_text())["stages"]["finetune"]
