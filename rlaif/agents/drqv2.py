@@ -31,6 +31,8 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.objectives import LossModule
 
+from rlaif.utils.image import RandomShiftsAug  # noqa: F401  (DrQ-v2's augmentation; re-exported here)
+
 __all__ = [
     "LinearSchedule",
     "Encoder",
@@ -161,52 +163,6 @@ class Critic(nn.Module):
     def forward(self, h: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([self.trunk(h), action], dim=-1)
         return self.Q1(x), self.Q2(x)
-
-
-class RandomShiftsAug(nn.Module):
-    """Random shift by up to ``pad`` pixels of replicate-padded images (DrQ-v2's augmentation).
-
-    Each image of the batch gets its own integer shift in ``[0, 2 * pad]`` on
-    both axes. ``mode="bilinear"`` is the original: replicate ``F.pad`` then a
-    bilinear ``grid_sample`` at the shifted pixel centres (float output).
-    ``mode="crop"`` (default) computes the same images as an integer crop with
-    clamped indices (replicate padding), in the input's dtype: at integer
-    shifts bilinear sampling *is* that crop, up to float rounding of the grid
-    (tested to 1e-2 on the 0-255 scale), without the float copy and the
-    interpolation. Needs square images.
-
-    Examples:
-        >>> aug = RandomShiftsAug(4)
-        >>> aug(torch.zeros(2, 9, 84, 84, dtype=torch.uint8)).shape
-        torch.Size([2, 9, 84, 84])
-    """
-
-    def __init__(self, pad: int = 4, *, mode: str = "crop") -> None:
-        super().__init__()
-        if mode not in ("crop", "bilinear"):
-            raise ValueError(f"mode must be 'crop' or 'bilinear', got {mode!r}")
-        self.pad, self.mode = int(pad), mode
-
-    def forward(self, x: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
-        n, c, h, w = x.shape
-        if h != w:
-            raise ValueError(f"RandomShiftsAug needs square images, got {h}x{w}")
-        if shift is None:  # (N, 1, 1, 2) integer pixel shifts (x, y)
-            shift = torch.randint(0, 2 * self.pad + 1, size=(n, 1, 1, 2), device=x.device)
-        if self.mode == "crop":
-            ar = torch.arange(h, device=x.device)
-            cols = (shift[:, 0, 0, 0:1].long() + ar - self.pad).clamp_(0, w - 1)  # (N, W)
-            rows = (shift[:, 0, 0, 1:2].long() + ar - self.pad).clamp_(0, h - 1)  # (N, H)
-            flat = x.reshape(n, c, h * w)
-            index = (rows.unsqueeze(2) * w + cols.unsqueeze(1)).reshape(n, 1, h * w).expand(n, c, h * w)
-            return torch.gather(flat, 2, index).reshape(n, c, h, w)
-        x = F.pad(x.float(), (self.pad,) * 4, mode="replicate")
-        eps = 1.0 / (h + 2 * self.pad)
-        arange = torch.linspace(-1.0 + eps, 1.0 - eps, h + 2 * self.pad, device=x.device, dtype=x.dtype)[:h]
-        arange = arange.unsqueeze(0).repeat(h, 1).unsqueeze(2)
-        base_grid = torch.cat([arange, arange.transpose(1, 0)], dim=2).unsqueeze(0).repeat(n, 1, 1, 1)
-        grid = base_grid + shift.to(x.dtype) * (2.0 / (h + 2 * self.pad))
-        return F.grid_sample(x, grid, padding_mode="zeros", align_corners=False)
 
 
 def clipped_noise_action(mean: torch.Tensor, std: float, clip: float | None) -> torch.Tensor:

@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Iterable, Sequence
 
 import torch
-import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm.auto import tqdm
@@ -39,8 +38,9 @@ from transformers import get_cosine_schedule_with_warmup
 
 from rlaif.critic.lora import LoRAConfig
 from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
-from rlaif.critic.splice import ChatFormat
+from rlaif.critic.splice import IGNORE_INDEX, ChatFormat, pad_right
 from rlaif.data.templates import VIDEO_TOKEN
+from rlaif.utils.image import RandomShiftsAug
 
 __all__ = [
     "CompactConfig",
@@ -51,7 +51,6 @@ __all__ = [
     "VisionHead",
     "vision_target_weights",
     "vision_targets",
-    "random_shift",
     "evaluate_vision",
     "pretrain_vision",
     "pretrain_lm",
@@ -203,17 +202,6 @@ class VisionHead(nn.Module):
         return self.linear(pooled) * self.std + self.mean
 
 
-def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Shift a batch of images ``(N, C, H, W)`` by one random integer offset of up to ``pad`` pixels
-    (replicate padding, then an exact crop: DrQ's augmentation)."""
-    h, w = x.shape[-2:]
-    dtype = x.dtype
-    xp = F.pad(x.float(), (pad,) * 4, mode="replicate")
-    dx, dy = torch.randint(0, 2 * pad + 1, (2,), generator=generator).tolist()
-    out = xp[..., dy: dy + h, dx: dx + w]
-    return out.round().to(dtype) if not dtype.is_floating_point else out.to(dtype)
-
-
 @torch.no_grad()
 def evaluate_vision(encoder: CompactVisionEncoder, head: VisionHead, frames: torch.Tensor, targets: torch.Tensor,
                     batch_size: int = 256) -> dict[str, float]:
@@ -255,10 +243,11 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     opt = torch.optim.AdamW(list(encoder.parameters()) + list(head.parameters()), lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     losses = []
+    shifts = RandomShiftsAug(4)  # DrQ's augmentation (each frame its own shift), seeded through ``g``
     encoder.train()
     for _ in tqdm(range(steps), desc="pretrain vision", disable=not progress):
         idx = torch.randint(len(frames), (batch_size,), generator=g)
-        x = random_shift(frames[idx], 4, g)
+        x = shifts(frames[idx], torch.randint(0, 9, (batch_size, 1, 1, 2), generator=g))
         pred = head(encoder(x).mean((1, 2)))
         loss = (((pred - z[idx]) ** 2).mean(0) * weights).sum()
         opt.zero_grad(set_to_none=True)
@@ -334,14 +323,8 @@ def pretrain_lm(lm, tokenizer, texts: Sequence[str], *, steps: int = 1500, batch
     for _ in tqdm(range(steps), desc="pretrain LM", disable=not progress):
         idx = torch.randint(len(rows), (batch_size,), generator=g).tolist()
         batch = [rows[i] for i in idx]
-        t = max(len(r) for r in batch)
-        ids = torch.full((batch_size, t), tokenizer.pad_token_id)
-        labels = torch.full((batch_size, t), -100)
-        mask = torch.zeros(batch_size, t, dtype=torch.long)
-        for i, r in enumerate(batch):
-            ids[i, : len(r)] = torch.tensor(r)
-            labels[i, : len(r)] = torch.tensor(r)
-            mask[i, : len(r)] = 1
+        ids, labels, mask = (pad_right(batch, tokenizer.pad_token_id), pad_right(batch, IGNORE_INDEX),
+                             pad_right([[1] * len(r) for r in batch], 0))
         loss = lm(input_ids=ids, attention_mask=mask, labels=labels).loss
         opt.zero_grad(set_to_none=True)
         loss.backward()

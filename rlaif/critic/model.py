@@ -27,13 +27,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from rlaif.utils.image import CLIP_MEAN, CLIP_STD
 from rlaif.critic.lora import LoRAConfig, apply_lora, lora_state_dict, parameter_report
 from rlaif.critic.splice import ChatFormat, IGNORE_INDEX, pad_right, splice_video, to_left_padding, tokenize_example, tokenize_prompt
 
 __all__ = ["CLIPVisionTower", "VideoProjector", "CriticGPT", "mlp2x_gelu"]
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 
 def mlp2x_gelu(in_dim: int, out_dim: int) -> nn.Module:

@@ -76,12 +76,9 @@ def tokenize_example(tokenizer, human: str, answer: str, fmt: ChatFormat = ChatF
 
 
 def pad_right(rows: Sequence[Sequence[int]], value: int) -> torch.Tensor:
-    """Right-pad lists of ints into a ``[B, T]`` int64 tensor."""
-    t = max(len(r) for r in rows)
-    out = torch.full((len(rows), t), value, dtype=torch.long)
-    for i, r in enumerate(rows):
-        out[i, : len(r)] = torch.as_tensor(list(r), dtype=torch.long)
-    return out
+    """Right-pad lists of ints into a ``[B, T]`` int64 tensor (``torch.nn.utils.rnn.pad_sequence``)."""
+    return torch.nn.utils.rnn.pad_sequence([torch.as_tensor(list(r), dtype=torch.long) for r in rows],
+                                           batch_first=True, padding_value=value)
 
 
 def splice_video(text_embeds: torch.Tensor, input_ids: torch.Tensor, attention_mask: torch.Tensor,

@@ -10,6 +10,13 @@ similarity (LIV's ``sim`` with ``metric="cos"``) between the frame's image
 embedding and the goal's embedding, the goal being goal frames (image goal) or
 the task's text (language goal).
 
+Why a CLIP of our own: ``open_clip`` (or OpenAI's ``clip``) would be the usual
+choice, but both import torchvision, and torchvision's registry wheel fails
+to load against the CPU torch build this project installs (``operator
+torchvision::nms does not exist``, tried as a new user would). The module is
+about 250 lines, its key layout is CLIP's, and its tests load tiny
+checkpoints with the official layout strictly.
+
 Preprocessing follows LIV's tensor path (``LIV.forward`` on a tensor): pixels
 in [0, 1], ``Resize(224)`` (bilinear, no antialiasing: what LIV's
 ``antialias=None`` meant on tensors; frames smaller than 224 are upsampled, where
@@ -55,10 +62,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from rlaif.utils.image import CLIP_MEAN, CLIP_STD
+
 __all__ = ["LIVCLIPConfig", "LIVCLIP", "load_liv_official", "tokenize", "OfficialLIVReward"]
 
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 _REQUIRED = ("visual.conv1.weight", "visual.layer1.0.conv1.weight", "visual.attnpool.positional_embedding",
              "visual.attnpool.c_proj.weight", "token_embedding.weight", "positional_embedding", "ln_final.weight",
              "text_projection")
