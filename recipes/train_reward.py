@@ -18,7 +18,6 @@ resumes from its last complete epoch checkpoint (``OUT/checkpoint/epoch_XXXX/``)
 from __future__ import annotations
 
 import json
-import os
 import random
 import shutil
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from tqdm.auto import tqdm
 from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
+from rlaif.utils.io import atomic_dir
 from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
 from rlaif.reward.labeller import CriticLabeller, OracleBackend, RemoteBackend
 from rlaif.reward.liv import LIVReward, save_liv, train_liv
@@ -138,20 +138,21 @@ def _save_checkpoint(root: Path, epoch: int, model: RewardModel, optim, history:
     """Write ``root/epoch_XXXX`` whole (into a temporary directory, then one rename) and drop older ones,
     so a kill at any point leaves the last complete checkpoint readable."""
     root.mkdir(parents=True, exist_ok=True)
-    tmp, final = root / f".epoch_{epoch:04d}.tmp", root / f"epoch_{epoch:04d}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    save_reward_model(tmp, model)
-    torch.save(optim.state_dict(), tmp / "optimizer.pt")
-    (tmp / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
-    shutil.rmtree(final, ignore_errors=True)
-    os.rename(tmp, final)
-    for old in root.glob("epoch_*"):
+    final = root / f"epoch_{epoch:04d}"
+
+    def write(tmp: Path) -> None:
+        save_reward_model(tmp, model)
+        torch.save(optim.state_dict(), tmp / "optimizer.pt")
+        (tmp / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
+
+    atomic_dir(final, write)
+    for old in root.glob("epoch_????"):
         if old != final:
             shutil.rmtree(old, ignore_errors=True)
 
 
 def _latest_checkpoint(root: Path) -> Path | None:
-    done = sorted(p for p in root.glob("epoch_*") if (p / "state.json").exists())
+    done = sorted(p for p in root.glob("epoch_????") if (p / "state.json").exists())
     return done[-1] if done else None
 
 

@@ -105,12 +105,13 @@ def test_train_policy_resumes_after_sigkill(tmp_path):
     while time.time() < deadline and not (state.exists() and json.loads(state.read_text())["steps"] >= 100):
         time.sleep(0.05)
         assert proc.poll() is None, proc.stderr.read()[-2000:]
-    time.sleep(0.3)  # land inside the next collection / update stretch or checkpoint write
+    # killed at a known point: right after the first checkpoint (100 steps), in the collection that follows it;
+    # the next checkpoint is 100 steps (seconds) away, far beyond the 50 ms polling
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "metrics.json").exists()
     killed_at = json.loads(state.read_text())["steps"]
-    assert killed_at in (100, 200, 300)
+    assert killed_at == 100
     resumed = _run("train-policy", out, *args)
     assert f"resumed from {out / 'checkpoint' / 'latest'} at frame {killed_at * 4}" in resumed.stdout
     m = json.loads((out / "metrics.json").read_text())
