@@ -20,7 +20,6 @@ A missing piece (a stage not run yet) is reported as missing, not fatal.
 
 from __future__ import annotations
 
-import base64
 import html
 import json
 import shutil
@@ -30,6 +29,7 @@ from typing import Any, Optional
 
 import rlaif  # noqa: F401  (headless GL backend first)
 from recipes._config import cfg
+from rlaif.eval.document import ReportDocument
 
 POSITIONAL = "run"  # `rlaif report RUN_DIR`
 
@@ -61,67 +61,11 @@ class ReportConfig:
 CONFIG = ReportConfig
 
 
-class _Doc:
-    """Builds the HTML and the markdown side by side, so the two never disagree."""
-
-    def __init__(self, out: Path) -> None:
-        self.out, self.html, self.md = out, [], []
-
-    def heading(self, text: str, level: int = 2) -> None:
-        self.html.append(f"<h{level}>{html.escape(text)}</h{level}>")
-        self.md.append(f"{'#' * level} {text}\n")
-
-    def para(self, text: str) -> None:
-        self.html.append(f"<p>{html.escape(text)}</p>")
-        self.md.append(text + "\n")
-
-    def pre(self, text: str, cls: str = "") -> None:
-        self.html.append(f"<pre class='{cls}'>{html.escape(text)}</pre>")
-        self.md.append("```\n" + text + "\n```\n")
-
-    def table(self, header: list[str], rows: list[list[Any]], caption: str = "") -> None:
-        fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else ("–" if v is None else str(v))  # noqa: E731
-        cells = "".join(f"<th>{html.escape(h)}</th>" for h in header)
-        body = "".join("<tr>" + "".join(f"<td>{html.escape(fmt(v))}</td>" for v in row) + "</tr>" for row in rows)
-        cap = f"<caption>{html.escape(caption)}</caption>" if caption else ""
-        self.html.append(f"<table>{cap}<thead><tr>{cells}</tr></thead><tbody>{body}</tbody></table>")
-        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in rows]
-        self.md.append((caption + "\n\n" if caption else "") + "\n".join(lines) + "\n")
-
-    def image(self, path: Path, alt: str) -> None:
-        name = f"figures/{len(list((self.out / 'figures').glob('*.png'))):02d}_{path.name}"
-        (self.out / name).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, self.out / name)
-        data = base64.b64encode(path.read_bytes()).decode()
-        self.html.append(f"<figure><img alt='{html.escape(alt)}' src='data:image/png;base64,{data}'>"
-                         f"<figcaption>{html.escape(alt)}</figcaption></figure>")
-        self.md.append(f"![{alt}]({name})\n")
-
-    def video(self, path: Path, caption: str) -> None:
-        data = base64.b64encode(path.read_bytes()).decode()
-        self.html.append(f"<figure><video controls loop muted autoplay playsinline "
-                         f"src='data:video/webm;base64,{data}'></video><figcaption>{html.escape(caption)}"
-                         f"</figcaption></figure>")
-        self.md.append(f"[{caption}]({path.relative_to(self.out).as_posix()})\n")
-
-    def missing(self, what: str) -> None:
-        self.html.append(f"<p class='missing'>Not available: {html.escape(what)}</p>")
-        self.md.append(f"*Not available: {what}*\n")
-
-
-_CSS = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
-table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}
-td:first-child,th:first-child{text-align:left}caption{text-align:left;font-style:italic;margin-bottom:4px}
-img,video{max-width:100%;image-rendering:pixelated}figure{margin:1em 0}pre{background:#f6f6f6;padding:8px;
-white-space:pre-wrap;font-size:13px}.missing{color:#a00}.note{background:#fff8e0;padding:8px}"""
-
-
 def _load(path: Path) -> Any:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _table1(doc: _Doc, run_dir: Path) -> None:
+def _table1(doc: ReportDocument, run_dir: Path) -> None:
     doc.heading("Table 1: the critic's judgement accuracy")
     free, binary = _load(run_dir / "table1" / "table1.json"), _load(run_dir / "table1" / "table1_binary.json")
     if not free:
@@ -155,7 +99,7 @@ def _table1(doc: _Doc, run_dir: Path) -> None:
               "The seed paper (LLaVA-1.5-7B, 24K training samples, GPUs)")
 
 
-def _diagnostics(doc: _Doc, run_dir: Path) -> None:
+def _diagnostics(doc: ReportDocument, run_dir: Path) -> None:
     doc.heading("Where the critic's judgement fails: diagnostics")
     diag = _load(run_dir / "table1" / "diagnostics.json")
     if not diag:
@@ -169,7 +113,7 @@ def _diagnostics(doc: _Doc, run_dir: Path) -> None:
         doc.para(line.lstrip("- ").replace("**", ""))
 
 
-def _sample_pair(doc: _Doc, run_dir: Path) -> None:
+def _sample_pair(doc: ReportDocument, run_dir: Path) -> None:
     doc.heading("A test pair, as the critic saw it")
     replies_file = run_dir / "table1" / "replies" / "criticgpt" / "test.jsonl"
     if not replies_file.exists():
@@ -194,7 +138,7 @@ def _sample_pair(doc: _Doc, run_dir: Path) -> None:
     doc.pre("Ground-truth chain of thought (from the simulator's god's-eye information):\n" + item["answer"])
 
 
-def _reward(doc: _Doc, run_dir: Path, tasks: list[str]) -> None:
+def _reward(doc: ReportDocument, run_dir: Path, tasks: list[str]) -> None:
     doc.heading("Reward quality (Figure 5 style)")
     if not tasks:
         doc.missing("RUN/reward/TASK (stage train-reward)")
@@ -218,7 +162,7 @@ def _reward(doc: _Doc, run_dir: Path, tasks: list[str]) -> None:
             doc.image(png, f"{task}: normalised returns per reward, successful vs failed episodes")
 
 
-def _policy(doc: _Doc, run_dir: Path) -> None:
+def _policy(doc: ReportDocument, run_dir: Path) -> None:
     doc.heading("Policy learning (Figures 3 and 4 style)")
     results = _load(run_dir / "policy" / "results.json")
     if not results:
@@ -242,7 +186,7 @@ def run(config: ReportConfig) -> dict:
     shutil.rmtree(out / "figures", ignore_errors=True)
     out.mkdir(parents=True, exist_ok=True)
     manifest = _load(run_dir / "manifest.json") or {}
-    doc = _Doc(out)
+    doc = ReportDocument(out)
     doc.heading(config.title, 1)
     stages = manifest.get("stages", {})
     preset = manifest.get("preset", "unknown")
@@ -273,9 +217,6 @@ def run(config: ReportConfig) -> dict:
         doc.html.append("</details>")
     else:
         doc.missing("RUN/manifest.json")
-    page = (f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(config.title)}</title>"
-            f"<style>{_CSS}</style></head><body>" + "\n".join(doc.html) + "</body></html>\n")
-    (out / "report.html").write_text(page)
-    (out / "report.md").write_text("\n".join(doc.md))
+    doc.write(config.title)
     print(f"report at {out / 'report.html'} (and report.md)")
     return {"html": str(out / "report.html"), "markdown": str(out / "report.md")}
