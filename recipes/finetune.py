@@ -20,6 +20,7 @@ so N processes compute the same update as one.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import sys
@@ -35,16 +36,11 @@ from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
 
 from recipes._config import cfg, config_to_dict
-from rlaif.critic import (
-    CompactConfig, CompactVisionEncoder, CriticGPT, VideoProjector, build_compact_lm, mlp2x_gelu, pretrain_lm,
-    pretrain_vision, save_compact_backbone, train_tokenizer, vision_targets,
-)
-from rlaif.critic.compact import evaluate_vision, pretrain_multimodal, vision_target_weights
+from rlaif.critic import CriticGPT
+from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
-from rlaif.critic.compact import FRAME_WORDS, lm_pretraining_text
 from rlaif.critic.data import encode_split, epoch_batches, split_text, take
 from rlaif.data.dataset import InstructionDataset
-from rlaif.utils.io import atomic_dir
 
 FRACTIONS = (0.125, 0.25, 0.5, 1.0)
 _FREE = ("progress", "threads", "device", "save_every")  # fields a resumed run may change
@@ -128,67 +124,15 @@ def _dist(device: str) -> tuple[int, int]:
 
 
 def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path) -> Path:
-    """The compact backbone (tokenizer, LM, vision encoder) from the training split alone; skipped if present."""
+    """The compact backbone from the training split alone (:func:`~rlaif.critic.backbone.build_compact_backbone`);
+    skipped if present."""
     path = Path(config.backbone_dir) if config.backbone_dir else out / "backbone"
     if (path / "backbone.json").exists():
         return path
     if config.backbone_dir:
         raise FileNotFoundError(f"--backbone-dir {path} has no backbone.json; leave it unset to build one in OUT")
-    from rlaif.collect import TrajectoryStore
-
-    torch.manual_seed(config.seed)
-    texts = lm_pretraining_text(train.entries,
-                                transcript_tokens_per_frame=config.tokens_per_frame if config.lm_transcript else 0)
-    tokenizer = train_tokenizer(texts, vocab_size=config.vocab_size,
-                                extra_tokens=FRAME_WORDS if config.lm_transcript else ())
-    sizes = CompactConfig(vision_channels=config.vision_channels, vision_dim=config.vision_dim, lm_dim=config.lm_dim,
-                          lm_layers=config.lm_layers, lm_heads=config.lm_heads, lm_ffn=config.lm_ffn,
-                          vocab_size=config.vocab_size)
-    lm = build_compact_lm(tokenizer, sizes)
-    lm_losses = pretrain_lm(lm, tokenizer, texts, steps=config.lm_steps, seed=config.seed, progress=config.progress)
-    store = TrajectoryStore(train.manifest["store"]["root"])
-    episode_ids = sorted({e for entry in train.entries for e in entry["episodes"]})  # training split only
-    frames, targets, owner = vision_targets((store.load(e) for e in episode_ids), with_episode=True)
-    g = torch.Generator().manual_seed(config.seed)
-    n_held = int(round(config.vision_holdout * len(episode_ids)))
-    held = torch.zeros(len(episode_ids), dtype=torch.bool)
-    held[torch.randperm(len(episode_ids), generator=g)[:n_held]] = True
-    fit = ~held[owner]
-    encoder = CompactVisionEncoder(channels=config.vision_channels, dim=config.vision_dim)
-    weights = vision_target_weights() if config.vision_weighting == "rule" else torch.ones(targets.shape[1])
-    vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=config.vision_steps,
-                                          seed=config.seed, weights=weights, progress=config.progress)
-    vision_check = evaluate_vision(encoder, head, frames[~fit], targets[~fit]) if n_held else {}
-    # Stage 1 (LLaVA's pretraining): the projector learns to read both trajectories' video tokens on captions.
-    projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
-                               tokens_per_frame=config.tokens_per_frame,
-                               init_std=float(lm.get_input_embeddings().weight.detach().std()))
-    stage1 = CriticGPT(encoder, projector, lm, tokenizer, lora=None)
-    features = encode_split(stage1, train, progress=config.progress)
-    projector.set_feature_stats(features)
-    mm = pretrain_multimodal(stage1, features, train.entries, steps=config.mm_steps, seed=config.seed,
-                             train_lm=config.mm_train_lm, progress=config.progress,
-                             align_weight=config.mm_align if config.lm_transcript else 0.0)
-    tail = lambda xs: sum(xs[-50:]) / len(xs[-50:])  # noqa: E731
-    summary = {"lm_loss_first": lm_losses[0], "lm_loss_last": tail(lm_losses),
-               "vision_loss_first": vision_losses[0], "vision_loss_last": tail(vision_losses),
-               "vision_heldout": {"episodes": n_held, **vision_check},
-               "caption_loss_first": mm["losses"][0] if mm["losses"] else None,
-               "caption_loss_last": tail(mm["losses"]) if mm["losses"] else None,
-               "caption_check_loss_own_video": mm["check_loss_own_video"],
-               "caption_check_loss_swapped_video": mm["check_loss_swapped_video"],
-               "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
-               "stage1_check_align_loss": mm["check_align_loss"],
-               "stage1_train_lm": mm["train_lm"],
-               "vision_frames": int(fit.sum()), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
-               "vocab": len(tokenizer), "sizes": sizes.__dict__}
-
-    def write(tmp: Path) -> None:
-        save_compact_backbone(tmp, encoder, lm, tokenizer, projector=projector, head=head)
-        (tmp / "backbone.json").write_text(json.dumps(summary, indent=2))
-
-    atomic_dir(path, write)
-    return path
+    recipe = BackboneRecipe(**{f.name: getattr(config, f.name) for f in dataclasses.fields(BackboneRecipe)})
+    return build_compact_backbone(train, path, recipe, progress=config.progress)
 
 
 def _make_optimizer(critic: CriticGPT, config: FinetuneConfig, total_steps: int):

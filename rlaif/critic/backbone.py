@@ -1,0 +1,105 @@
+"""Building the compact backbone of :mod:`rlaif.critic.compact` from a dataset's training split, in one call."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from rlaif.critic.compact import (
+    FRAME_WORDS, CompactConfig, CompactVisionEncoder, build_compact_lm, evaluate_vision, lm_pretraining_text,
+    pretrain_lm, pretrain_multimodal, pretrain_vision, save_compact_backbone, train_tokenizer, vision_target_weights,
+    vision_targets,
+)
+from rlaif.critic.data import encode_split
+from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
+from rlaif.utils.io import atomic_dir
+
+__all__ = ["BackboneRecipe", "build_compact_backbone"]
+
+
+@dataclass
+class BackboneRecipe:
+    """How the compact backbone is built (``rlaif finetune``'s compact fields, documented there)."""
+
+    seed: int = 0
+    vocab_size: int = 2048
+    lm_dim: int = 128
+    lm_layers: int = 4
+    lm_heads: int = 4
+    lm_ffn: int = 384
+    vision_dim: int = 128
+    vision_channels: int = 32
+    lm_steps: int = 400
+    vision_steps: int = 1500
+    vision_weighting: str = "rule"
+    vision_holdout: float = 0.1
+    tokens_per_frame: int = 1
+    lm_transcript: bool = True
+    mm_steps: int = 500
+    mm_align: float = 1.0
+    mm_train_lm: bool = False
+
+
+def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, progress: bool = True) -> Path:
+    """Tokenizer, LM (text pretraining), vision encoder (god's-eye pretraining) and stage-1 projector from the
+    training split ``train`` (an :class:`~rlaif.data.InstructionDataset`) alone, written atomically to ``path``
+    with ``backbone.json`` (the losses and the held-out checks of every stage)."""
+    path = Path(path)
+    from rlaif.collect import TrajectoryStore
+
+    torch.manual_seed(recipe.seed)
+    texts = lm_pretraining_text(train.entries,
+                                transcript_tokens_per_frame=recipe.tokens_per_frame if recipe.lm_transcript else 0)
+    tokenizer = train_tokenizer(texts, vocab_size=recipe.vocab_size,
+                                extra_tokens=FRAME_WORDS if recipe.lm_transcript else ())
+    sizes = CompactConfig(vision_channels=recipe.vision_channels, vision_dim=recipe.vision_dim, lm_dim=recipe.lm_dim,
+                          lm_layers=recipe.lm_layers, lm_heads=recipe.lm_heads, lm_ffn=recipe.lm_ffn,
+                          vocab_size=recipe.vocab_size)
+    lm = build_compact_lm(tokenizer, sizes)
+    lm_losses = pretrain_lm(lm, tokenizer, texts, steps=recipe.lm_steps, seed=recipe.seed, progress=progress)
+    store = TrajectoryStore(train.manifest["store"]["root"])
+    episode_ids = sorted({e for entry in train.entries for e in entry["episodes"]})  # training split only
+    frames, targets, owner = vision_targets((store.load(e) for e in episode_ids), with_episode=True)
+    g = torch.Generator().manual_seed(recipe.seed)
+    n_held = int(round(recipe.vision_holdout * len(episode_ids)))
+    held = torch.zeros(len(episode_ids), dtype=torch.bool)
+    held[torch.randperm(len(episode_ids), generator=g)[:n_held]] = True
+    fit = ~held[owner]
+    encoder = CompactVisionEncoder(channels=recipe.vision_channels, dim=recipe.vision_dim)
+    weights = vision_target_weights() if recipe.vision_weighting == "rule" else torch.ones(targets.shape[1])
+    vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=recipe.vision_steps,
+                                          seed=recipe.seed, weights=weights, progress=progress)
+    vision_check = evaluate_vision(encoder, head, frames[~fit], targets[~fit]) if n_held else {}
+    # Stage 1 (LLaVA's pretraining): the projector learns to read both trajectories' video tokens on captions.
+    projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
+                               tokens_per_frame=recipe.tokens_per_frame,
+                               init_std=float(lm.get_input_embeddings().weight.detach().std()))
+    stage1 = CriticGPT(encoder, projector, lm, tokenizer, lora=None)
+    features = encode_split(stage1, train, progress=progress)
+    projector.set_feature_stats(features)
+    mm = pretrain_multimodal(stage1, features, train.entries, steps=recipe.mm_steps, seed=recipe.seed,
+                             train_lm=recipe.mm_train_lm, progress=progress,
+                             align_weight=recipe.mm_align if recipe.lm_transcript else 0.0)
+    tail = lambda xs: sum(xs[-50:]) / len(xs[-50:])  # noqa: E731
+    summary = {"recipe": asdict(recipe), "lm_loss_first": lm_losses[0], "lm_loss_last": tail(lm_losses),
+               "vision_loss_first": vision_losses[0], "vision_loss_last": tail(vision_losses),
+               "vision_heldout": {"episodes": n_held, **vision_check},
+               "caption_loss_first": mm["losses"][0] if mm["losses"] else None,
+               "caption_loss_last": tail(mm["losses"]) if mm["losses"] else None,
+               "caption_check_loss_own_video": mm["check_loss_own_video"],
+               "caption_check_loss_swapped_video": mm["check_loss_swapped_video"],
+               "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
+               "stage1_check_align_loss": mm["check_align_loss"],
+               "stage1_train_lm": mm["train_lm"],
+               "vision_frames": int(fit.sum()), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
+               "vocab": len(tokenizer), "sizes": sizes.__dict__}
+
+    def write(tmp: Path) -> None:
+        save_compact_backbone(tmp, encoder, lm, tokenizer, projector=projector, head=head)
+        (tmp / "backbone.json").write_text(json.dumps(summary, indent=2))
+
+    atomic_dir(path, write)
+    return path
