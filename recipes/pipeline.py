@@ -120,7 +120,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                     "per_task_sets": ("plate-slide-side",), "episodes_per_task": 4, "image_size": 32,
                     "segment_length": 200, "frame_stride": 20, "num_frames": 3, "pairs_per_task": 8,
                     "test_pairs_per_task": 8, "hard_pairs_per_task": 4, "write_videos": False},
-        "finetune": {"vision_steps": 3, "lm_steps": 3, "mm_steps": 3, "vocab_size": 300, "lm_dim": 32,
+        "finetune": {"vision_steps": 3, "lm_steps": 3, "mm_steps": 3, "vocab_size": 400, "lm_dim": 32,
                      "lm_layers": 1, "lm_heads": 2, "lm_ffn": 64, "vision_dim": 16, "vision_channels": 8,
                      "batch_size": 4, "micro_batch": 2, "lora_rank": 2, "tokens_per_frame": 1, "epochs": 1.0,
                      "threads": 1},

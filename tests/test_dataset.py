@@ -210,8 +210,8 @@ def test_recipe_collects_then_builds(tmp_path):
     out = tmp_path / "ds"
     args = [sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), "--train-tasks", "plate-slide-side",
             "--test-tasks", "reach", "--per-task-sets", "plate-slide-side", "--episodes-per-task", "6",
-            "--image-size", "32", "--pairs-per-task", "4", "--hard-pairs-per-task", "2", "--workers", "1",
-            "--no-progress"]
+            "--image-size", "32", "--pairs-per-task", "4", "--test-pairs-per-task", "4", "--hard-pairs-per-task", "2",
+            "--workers", "1", "--no-progress"]
     proc = subprocess.run(args, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert len(TrajectoryStore(out / "trajectories")) == 12

@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
 from rlaif.data import DatasetConfig, build_dataset
 
-TINY = ["--vision-steps", "3", "--lm-steps", "3", "--mm-steps", "3", "--vocab-size", "300", "--lm-dim", "32", "--lm-layers", "1",
+TINY = ["--vision-steps", "3", "--lm-steps", "3", "--mm-steps", "3", "--vocab-size", "400", "--lm-dim", "32", "--lm-layers", "1",
         "--lm-heads", "2", "--lm-ffn", "64", "--vision-dim", "16", "--vision-channels", "8", "--batch-size", "4",
         "--micro-batch", "2", "--lora-rank", "2", "--tokens-per-frame", "1", "--lora-dropout", "0", "--no-progress",
         "--threads", "1"]

@@ -97,7 +97,8 @@ def test_changed_settings_rerun_that_stage_and_what_reads_it(run_dir):
     assert _ran(proc.stdout) == ["evaluate-critic", "report"]  # the reward and policy stages do not read Table 1
     assert "settings changed (0.max_pairs: 4 -> 2)" in proc.stdout
     table = json.loads((run_dir / "table1" / "table1.json").read_text())
-    assert all(s["pairs"] <= 2 for row in table.values() for s in row.values())
+    assert all(s["pairs"] <= 2 for row in table.values() for split, s in row.items() if split != "train")
+    assert all(row["train"]["pairs"] <= 4 for row in table.values())  # train_max_pairs, unchanged
 
 
 def test_a_killed_stage_resumes_keeping_its_finished_work(run_dir):
@@ -118,7 +119,8 @@ def test_a_killed_stage_resumes_keeping_its_finished_work(run_dir):
     assert rec["status"] == "running"
     again = _pipeline(run_dir)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert _ran(again.stdout) == ["compare-rewards", "report"] and "interrupted; resuming" in again.stdout
+    # the resumed stage finishes; the report follows only if its outputs came out different
+    assert _ran(again.stdout)[:1] == ["compare-rewards"] and "interrupted; resuming" in again.stdout
     assert first.stat().st_mtime_ns == stamp  # the finished policy run was kept, not redone
     assert json.loads((run_dir / "manifest.json").read_text())["stages"]["compare-rewards"]["status"] == "done"
 

@@ -285,6 +285,9 @@ class CriticGPT(nn.Module):
                 if full[:len(cont)] != cont or len(full) == len(cont):
                     raise ValueError(f"choice {choice!r} does not tokenize as a continuation of {c[-30:]!r}")
                 ids.append(full[len(cont)])
+            if len(set(ids)) != len(ids):
+                raise ValueError(f"choices {list(choices)} share their first token after {c[-30:]!r} (ids {ids}): "
+                                 "the tokenizer must encode each as its own token (a larger BPE vocabulary)")
             choice_ids.append(ids)
         ids = pad_right(rows, self.tokenizer.pad_token_id)
         mask = pad_right([[1] * len(r) for r in rows], 0)
