@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
 
 from recipes._config import cfg, config_to_dict
-from rlaif.critic import CriticGPT
+from rlaif.critic import CompactConfig, CriticGPT
 from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
 from rlaif.critic.data import encode_split, epoch_batches, split_text, take
@@ -131,7 +131,10 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
         return path
     if config.backbone_dir:
         raise FileNotFoundError(f"--backbone-dir {path} has no backbone.json; leave it unset to build one in OUT")
-    recipe = BackboneRecipe(**{f.name: getattr(config, f.name) for f in dataclasses.fields(BackboneRecipe)})
+    sizes = CompactConfig(**{f.name: getattr(config, f.name) for f in dataclasses.fields(CompactConfig)
+                             if hasattr(config, f.name)})
+    recipe = BackboneRecipe(sizes=sizes, **{f.name: getattr(config, f.name) for f in dataclasses.fields(BackboneRecipe)
+                                            if f.name != "sizes"})
     return build_compact_backbone(train, path, recipe, progress=config.progress)
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -24,14 +24,8 @@ __all__ = ["BackboneRecipe", "build_compact_backbone"]
 class BackboneRecipe:
     """How the compact backbone is built (``rlaif finetune``'s compact fields, documented there)."""
 
+    sizes: CompactConfig = field(default_factory=CompactConfig)
     seed: int = 0
-    vocab_size: int = 2048
-    lm_dim: int = 128
-    lm_layers: int = 4
-    lm_heads: int = 4
-    lm_ffn: int = 384
-    vision_dim: int = 128
-    vision_channels: int = 32
     lm_steps: int = 400
     vision_steps: int = 1500
     vision_weighting: str = "rule"
@@ -53,11 +47,9 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     torch.manual_seed(recipe.seed)
     texts = lm_pretraining_text(train.entries,
                                 transcript_tokens_per_frame=recipe.tokens_per_frame if recipe.lm_transcript else 0)
-    tokenizer = train_tokenizer(texts, vocab_size=recipe.vocab_size,
+    sizes = recipe.sizes
+    tokenizer = train_tokenizer(texts, vocab_size=sizes.vocab_size,
                                 extra_tokens=FRAME_WORDS if recipe.lm_transcript else ())
-    sizes = CompactConfig(vision_channels=recipe.vision_channels, vision_dim=recipe.vision_dim, lm_dim=recipe.lm_dim,
-                          lm_layers=recipe.lm_layers, lm_heads=recipe.lm_heads, lm_ffn=recipe.lm_ffn,
-                          vocab_size=recipe.vocab_size)
     lm = build_compact_lm(tokenizer, sizes)
     lm_losses = pretrain_lm(lm, tokenizer, texts, steps=recipe.lm_steps, seed=recipe.seed, progress=progress)
     store = TrajectoryStore(train.manifest["store"]["root"])
@@ -68,7 +60,7 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     held = torch.zeros(len(episode_ids), dtype=torch.bool)
     held[torch.randperm(len(episode_ids), generator=g)[:n_held]] = True
     fit = ~held[owner]
-    encoder = CompactVisionEncoder(channels=recipe.vision_channels, dim=recipe.vision_dim)
+    encoder = CompactVisionEncoder(channels=sizes.vision_channels, dim=sizes.vision_dim)
     weights = vision_target_weights() if recipe.vision_weighting == "rule" else torch.ones(targets.shape[1])
     vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=recipe.vision_steps,
                                           seed=recipe.seed, weights=weights, progress=progress)

@@ -100,7 +100,7 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
     idx = _non_tie(train_entries)
     x = _pair_features(train_features[idx])
     y = torch.tensor([float(train_entries[i]["verdict"] == 2) for i in idx])
-    mean, std = x.mean(0), x.std(0).clamp(min=1e-4)
+    std = x.std(0).clamp(min=1e-4)
     xs = x / std  # no centring: keeps the probe antisymmetric in the two trajectories
     g = torch.Generator().manual_seed(seed)
     w = torch.zeros(x.shape[1], requires_grad=True)
@@ -111,7 +111,6 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
         opt.zero_grad()
         loss.backward()
         opt.step()
-    del mean
     out = {}
     for name, (feats, entries) in {"train": (train_features, train_entries), **evals}.items():
         ids = _non_tie(entries)
@@ -125,23 +124,19 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
 
 
 # ------------------------------------------------------------------ binding
-def _answer_losses(critic: CriticGPT, prompts, answers, features, verdict_only: bool = False) -> torch.Tensor:
-    """Per-sample mean cross-entropy of the answer tokens (or of the verdict digit alone)."""
+def _answer_losses(critic: CriticGPT, prompts, answers, features) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per sample, from one forward pass: the mean cross-entropy of the answer tokens, and that of the verdict
+    digit alone (the last answer token before EOS)."""
     enc = critic.tokenize(prompts, answers)
-    labels = enc["labels"]
-    if verdict_only:  # keep only the last labelled token before EOS: the digit after "Answer:"
-        keep = torch.full_like(labels, -100)
-        for r in range(labels.shape[0]):
-            pos = (labels[r] != -100).nonzero().flatten()
-            digit = pos[-2] if len(pos) >= 2 else pos[-1]
-            keep[r, digit] = labels[r, digit]
-        labels = keep
-    embeds, mask, labels = critic._embed(enc["input_ids"], enc["attention_mask"], features, labels)
+    embeds, mask, labels = critic._embed(enc["input_ids"], enc["attention_mask"], features, enc["labels"])
     logits = critic.lm(inputs_embeds=embeds, attention_mask=mask).logits
     target = labels[:, 1:]
     ce = F.cross_entropy(logits[:, :-1].transpose(1, 2).float(), target, ignore_index=-100, reduction="none")
-    count = (target != -100).sum(1).clamp(min=1)
-    return ce.sum(1) / count
+    labelled = target != -100
+    count = labelled.sum(1)
+    last = labelled.float().cumsum(1).eq((count - 1).clamp(min=1).unsqueeze(1)) & labelled  # second to last
+    digit = last.float().argmax(1)
+    return ce.sum(1) / count.clamp(min=1), ce.gather(1, digit.unsqueeze(1)).squeeze(1)
 
 
 @torch.no_grad()
@@ -158,8 +153,9 @@ def binding_scores(critic: CriticGPT, dataset: InstructionDataset, features: tor
         feats = features[chunk]
         videos = {"true": feats, "swapped": feats.flip(1), "other": feats.roll(1, 0)}
         for name, f in videos.items():
-            sums[f"{name}_answer"] += float(_answer_losses(critic, prompts, answers, f).sum())
-            sums[f"{name}_verdict"] += float(_answer_losses(critic, prompts, answers, f, verdict_only=True).sum())
+            answer, verdict = _answer_losses(critic, prompts, answers, f)
+            sums[f"{name}_answer"] += float(answer.sum())
+            sums[f"{name}_verdict"] += float(verdict.sum())
     out = {k: v / max(1, len(idx)) for k, v in sums.items()}
     out["pairs"] = len(idx)
     out["swap_gap"] = out["swapped_answer"] - out["true_answer"]
