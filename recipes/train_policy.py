@@ -72,8 +72,11 @@ class TrainPolicyConfig:
 
     out: str = cfg("runs/policy", "output directory")
     task: str = cfg("reach", "Meta-World task")
-    reward: str = cfg("reward_model", "reward the learner gets: env | sparse | reward_model | liv")
-    reward_model: Optional[str] = cfg(None, "reward_model: directory written by `rlaif train-reward` (OUT/reward_model)")
+    reward: str = cfg("reward_model", "reward the learner gets: env | sparse | reward_model | liv | online (a reward "
+                                      "model learnt during training from the teacher's labels on the agent's own "
+                                      "segments, PEBBLE)")
+    reward_model: Optional[str] = cfg(None, "reward_model: directory written by `rlaif train-reward` (OUT/reward_model); "
+                                            "online: its warm start (default: a fresh ensemble)")
     liv: Optional[str] = cfg(None, "liv: directory written by rlaif.reward.liv.save_liv")
     agent: str = cfg("drqv2", "drqv2 (pixels, the paper) | sac (39-dim state, pixel reward: the CPU variant)")
     preset: str = cfg("cpu", "cpu | paper (DrQ-v2 Meta-World scale); flags below override it")
@@ -105,6 +108,27 @@ class TrainPolicyConfig:
     channels_last: bool = cfg(True, "drqv2: NHWC encoder convolutions (measured faster, benchmarks/bench_drqv2.py)")
     compile: bool = cfg(False, "drqv2: torch.compile the encoder (see benchmarks/bench_drqv2.py)")
     progress: bool = cfg(True, "show a progress bar")
+    # --- online preference feedback (--reward online); frames are env frames, like --frames
+    teacher: str = cfg("oracle", "online: who labels the segment pairs: oracle | criticgpt (--critic-run) | remote")
+    critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
+    critic_checkpoint: str = cfg("frac_1", "online, criticgpt: which checkpoint of the run")
+    critic_verdict: str = cfg("binary", "online, criticgpt: generate | scored | binary (see `rlaif train-reward`)")
+    critic_swap: bool = cfg(False, "online, criticgpt: judge each pair in both orders and combine")
+    endpoint: Optional[str] = cfg(None, "online, remote: base URL of an OpenAI-compatible server")
+    remote_model: Optional[str] = cfg(None, "online, remote: served model name")
+    mistake_rate: float = cfg(0.0, "online, oracle: B-Pref mistake probability")
+    skip_threshold: float = cfg(0.0, "online, oracle: abstain when both segments fail below this progress")
+    myopic_fraction: float = cfg(1.0, "online, oracle: judge only this last fraction of each segment")
+    feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames)")
+    feedback_every: int = cfg(2000, "online: frames between queries")
+    feedback_pairs: int = cfg(32, "online: pairs asked per query")
+    feedback_budget: int = cfg(256, "online: total labels")
+    segment: int = cfg(25, "online: env steps per segment (PEBBLE: 50)")
+    selection: str = cfg("disagreement", "online: query selection: uniform | disagreement | entropy (B-Pref)")
+    reward_epochs: int = cfg(20, "online: most passes over the labels per update (stops at --reward-accuracy)")
+    reward_accuracy: float = cfg(0.97, "online: training accuracy that ends an update (PEBBLE: 0.97)")
+    heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
+    teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
     def __post_init__(self) -> None:
         get_task(self.task)
@@ -112,9 +136,9 @@ class TrainPolicyConfig:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         if self.agent not in AGENTS:
             raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {self.agent!r}")
-        if self.reward not in REWARDS:
-            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
-        if self.reward == "reward_model":
+        if self.reward not in (*REWARDS, "online"):
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, online; got {self.reward!r}")
+        if self.reward == "reward_model" or (self.reward == "online" and self.reward_model):
             if not self.reward_model:
                 raise ValueError("--reward reward_model needs --reward-model DIR (the OUT/reward_model directory "
                                  "written by `rlaif train-reward`)")
@@ -132,6 +156,8 @@ class TrainPolicyConfig:
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         apply_preset(self, PRESETS)
+        if self.reward == "online":
+            self._check_feedback()
         self._check_reward_frames()
         if self.agent == "sac" and self.n_step != 1:
             self.n_step = 1  # TorchRL's SACLoss bootstraps one step
@@ -146,12 +172,38 @@ class TrainPolicyConfig:
         """A learned reward must see the frames it was trained on (size and camera), before any work starts."""
         from rlaif.reward.model import check_frames
 
-        meta_file = {"reward_model": ("model.json", self.reward_model), "liv": ("liv.json", self.liv)}.get(self.reward)
+        meta_file = {"reward_model": ("model.json", self.reward_model), "liv": ("liv.json", self.liv),
+                     "online": ("model.json", self.reward_model) if self.reward_model else None}.get(self.reward)
         if meta_file is None:
             return
         frames = json.loads((Path(meta_file[1]) / meta_file[0]).read_text()).get("frames")
         check_frames(frames, image_size=self.image_size, camera=self.camera, source=f"--{self.reward.replace('_', '-')} "
                                                                                    f"{meta_file[1]}")
+
+    def _check_feedback(self) -> None:
+        from rlaif.reward import TEACHERS
+
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
+        if self.teacher == "criticgpt" and not (self.critic_run and (Path(self.critic_run) / "critic.json").exists()):
+            raise ValueError(f"--teacher criticgpt needs --critic-run DIR, a `rlaif finetune` output directory "
+                             f"(with critic.json); got {self.critic_run!r}")
+        if self.teacher == "remote" and not (self.endpoint and self.remote_model):
+            raise ValueError("--teacher remote needs --endpoint URL and --remote-model NAME")
+        if self.critic_verdict not in ("generate", "scored", "binary"):
+            raise ValueError(f"critic_verdict must be generate, scored or binary, got {self.critic_verdict!r}")
+        self.feedback_config()  # validates the schedule before any work
+
+    def feedback_config(self):
+        """The online schedule in env steps (:class:`~rlaif.reward.FeedbackConfig`)."""
+        from rlaif.reward import FeedbackConfig
+
+        ar = self.action_repeat
+        start = self.feedback_start if self.feedback_start is not None else self.seed_frames
+        return FeedbackConfig(first_query=start // ar, every=max(1, self.feedback_every // ar),
+                              pairs_per_query=self.feedback_pairs, budget=self.feedback_budget, segment=self.segment,
+                              selection=self.selection, max_epochs=self.reward_epochs,
+                              target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs)
 
     # env steps, the unit of the collector
     @property
@@ -160,14 +212,15 @@ class TrainPolicyConfig:
 
     @property
     def pixels_needed(self) -> bool:
-        return self.agent == "drqv2" or self.reward in ("reward_model", "liv")
+        return self.agent == "drqv2" or self.reward in ("reward_model", "liv", "online")
 
 
 # ------------------------------------------------------------------ wiring
 def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
     """The recipe's env settings as the library's :class:`~rlaif.agents.PolicyEnvConfig`."""
     path = config.reward_model if config.reward == "reward_model" else config.liv if config.reward == "liv" else None
-    return PolicyEnvConfig(config.task, reward=config.reward, reward_path=path, pixels=config.pixels_needed,
+    reward = "env" if config.reward == "online" else config.reward  # online: the replay is labelled, not the env
+    return PolicyEnvConfig(config.task, reward=reward, reward_path=path, pixels=config.pixels_needed,
                            image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
                            frame_stack=config.frame_stack if config.agent == "drqv2" else None)
 
@@ -187,9 +240,30 @@ def agent_for(config: TrainPolicyConfig, action_spec, device: torch.device):
 
 
 def replay_for(config: TrainPolicyConfig, scratch: Path):
-    return make_policy_replay(config.agent, config.replay_capacity, streams=config.workers,
+    # never more rows than the run writes (its steps and one first row per episode): a checkpoint copies them all
+    capacity = min(config.replay_capacity, config.total_steps + config.total_steps // 50 + 64 * config.workers)
+    return make_policy_replay(config.agent, capacity, streams=config.workers,
                               frame_stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma,
-                              scratch=scratch)
+                              scratch=scratch, frames=config.reward == "online")
+
+
+def make_feedback(config: TrainPolicyConfig, out: Path):
+    """The online teacher loop (``--reward online``), restored from ``OUT/feedback`` when a run resumes."""
+    from rlaif.reward import OnlineFeedback, RewardModel, RewardModelConfig, load_reward_model, make_teacher
+    labeller = make_teacher(config.teacher, task=config.task, cache=out / "feedback" / "labels.jsonl",
+                            seed=config.seed, mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
+                            myopic_fraction=config.myopic_fraction, critic_run=config.critic_run,
+                            critic_checkpoint=config.critic_checkpoint, critic_verdict=config.critic_verdict,
+                            critic_swap=config.critic_swap, endpoint=config.endpoint,
+                            remote_model=config.remote_model, batch_size=config.teacher_batch)
+    torch.manual_seed(config.seed)
+    model = load_reward_model(config.reward_model) if config.reward_model else RewardModel(RewardModelConfig(16, 128, 3))
+    frames = {"image_size": config.image_size, "camera": config.camera, "frame_stride": 1}
+    feedback = OnlineFeedback(config.feedback_config(), labeller, out / "feedback", model=model, frames=frames,
+                              seed=config.seed, env_reward_scale=1.0 / config.action_repeat)
+    if feedback.load():
+        print(f"online feedback resumed: {len(feedback.rounds)} rounds, {feedback.labels_used} labels")
+    return feedback
 
 
 def make_logger(config: TrainPolicyConfig, out: Path):
@@ -232,6 +306,25 @@ def run(config: TrainPolicyConfig) -> dict:
         agent.set_step(counters["steps"])
         print(f"resumed from {latest} at frame {counters['steps'] * config.action_repeat}")
     logger = make_logger(config, out)
+    feedback = make_feedback(config, out) if config.reward == "online" else None
+    extend_kwargs = {}
+    if feedback is not None:
+        from rlaif.reward import ORACLE_KEYS
+
+        extend_kwargs = {"extra_keys": ORACLE_KEYS}  # the ground truth of each segment, for the logs
+
+    def ask_teacher() -> None:
+        """One feedback round, checkpointed first: a kill during it resumes here and asks nothing twice."""
+        save_checkpoint(ckpt_root, agent, replay, counters)
+        record = feedback.query(replay, counters["steps"])
+        feedback.save()
+        frame = counters["steps"] * config.action_repeat
+        for k, v in record.items():
+            if isinstance(v, (int, float)) and v is not None and k not in ("round", "step"):
+                logger.log_scalar(f"feedback/{k}", v, step=frame)
+        print(f"feedback round {record['round']} at frame {frame}: {record['labels_total']} labels, teacher "
+              f"agreement {record['teacher_agreement']}, reward held-out agreement {record['heldout_agreement']:.3f}")
+
     # A state-based agent is evaluated without rendering: success and the env's dense return need no pixels,
     # so the training reward's return is only reported when it is cheap (env / sparse) or drqv2 renders anyway.
     eval_pixels = config.agent == "drqv2"
@@ -271,6 +364,10 @@ def run(config: TrainPolicyConfig) -> dict:
     if counters["steps"] == 0 and not counters["evals"]:
         do_eval()
         counters["next_eval"] = eval_every_steps
+    if feedback is not None and len(replay):
+        replay.relabel(lambda rows: feedback.reward(rows.get("pixels")))  # the saved reward model's labels
+        if feedback.due(counters["steps"]):
+            ask_teacher()  # a run killed during a round takes it up again before collecting
     if steps_left > 0:
         seed = config.seed + 100_003 * counters["resumes"]
         factories = [PolicyEnvFactory(envs, seed + 1000 * i) for i in range(config.workers)]
@@ -286,7 +383,9 @@ def run(config: TrainPolicyConfig) -> dict:
             steps = batch.numel()
             counters["steps"] += steps
             counters["episodes_started"] += int((batch["step_count"] == 0).sum())
-            replay.extend_batch(batch)
+            if feedback is not None:
+                batch.set(("next", "reward"), feedback.reward(batch.get(("next", "pixels"))))
+            replay.extend_batch(batch, **extend_kwargs)
             agent.set_step(counters["steps"])
             if counters["steps"] >= seed_steps:
                 for _ in range(max(1, steps // config.update_every)):
@@ -303,6 +402,8 @@ def run(config: TrainPolicyConfig) -> dict:
             logger.log_scalar("train/reward", float(batch["next", "reward"].mean()), step=frame)
             for k, v in last.items():
                 logger.log_scalar(f"train/{k}", v, step=frame)
+            if feedback is not None and feedback.due(counters["steps"]) and counters["steps"] < total:
+                ask_teacher()
             if counters["steps"] >= counters["next_eval"] or counters["steps"] >= total:
                 if counters["steps"] < total:
                     do_eval()
@@ -323,6 +424,10 @@ def run(config: TrainPolicyConfig) -> dict:
         "final_success_rate": counters["evals"][-1]["success_rate"], "evals": counters["evals"],
         "config": dataclasses.asdict(config),
     }
+    if feedback is not None:
+        feedback.save_final(out / "reward_model")
+        result["feedback"] = {"teacher": feedback.labeller.backend.name, "labels": feedback.labels_used,
+                              "rounds": feedback.rounds}
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     print(f"{config.task} {config.agent}/{config.reward} seed {config.seed}: final success rate "
           f"{result['final_success_rate']:.2f} after {result['frames']} frames")

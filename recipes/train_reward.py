@@ -33,7 +33,7 @@ from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, 
 from rlaif.envs import get_task
 from rlaif.utils.io import atomic_dir
 from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
-from rlaif.reward.labeller import CriticLabeller, OracleBackend, RemoteBackend
+from rlaif.reward.labeller import CriticLabeller, OracleBackend, make_teacher
 from rlaif.reward.liv import LIVReward, save_liv, train_liv
 from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
 from rlaif.reward.quality import reward_quality, write_reward_quality
@@ -109,18 +109,12 @@ def _episodes(config: TrainRewardConfig, out: Path):
 
 
 def _labeller(config: TrainRewardConfig, out: Path) -> CriticLabeller:
-    if config.critic == "oracle":
-        backend = OracleBackend(mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
-                                myopic_fraction=config.myopic_fraction, seed=config.seed)
-    elif config.critic == "criticgpt":
-        from rlaif.critic.backend import CriticGPTBackend
-
-        backend = CriticGPTBackend.from_run(config.critic_run, checkpoint=config.critic_checkpoint, task=config.task,
-                                           device=config.critic_device, verdict=config.critic_verdict,
-                                           swap=config.critic_swap)
-    else:
-        backend = RemoteBackend(config.endpoint, config.remote_model, task=config.task)
-    return CriticLabeller(backend, cache=out / "labels.jsonl")
+    return make_teacher(config.critic, task=config.task, cache=out / "labels.jsonl", seed=config.seed,
+                        mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
+                        myopic_fraction=config.myopic_fraction, critic_run=config.critic_run,
+                        critic_checkpoint=config.critic_checkpoint, critic_device=config.critic_device,
+                        critic_verdict=config.critic_verdict, critic_swap=config.critic_swap,
+                        endpoint=config.endpoint, remote_model=config.remote_model)
 
 
 @torch.no_grad()

@@ -231,6 +231,64 @@ class FrameReplay:
                 out.set((*prefix, k), win.get(k)[rows, col])
         return out
 
+    # -------------------------------------------------------- segment pairs
+    def _segment_starts(self, s: int, length: int) -> torch.Tensor:
+        """Absolute rows of stream ``s`` that start ``length`` consecutive transitions of one episode."""
+        lo, hi = max(0, self.written[s] - self.stream_capacity), self.written[s]
+        if hi - lo < length:
+            return torch.empty(0, dtype=torch.long)
+        first = self._get(s, torch.arange(lo, hi), ["first"])["first"].reshape(-1).long()
+        csum = torch.cat([torch.zeros(1, dtype=torch.long), first.cumsum(0)])
+        # rows r .. r + length - 1 hold no episode start (every row is a transition of the same episode)
+        ok = (csum[length:] - csum[:-length]) == 0
+        return ok.nonzero().squeeze(1) + lo
+
+    def sample_segments(self, num_pairs: int, length: int, generator: torch.Generator | None = None,
+                        extra_keys: Sequence[NestedKey] = ()) -> TensorDict:
+        """``num_pairs`` pairs of ``length``-step segments of the stored episodes (PEBBLE's query candidates).
+
+        Returns ``[N]`` with ``segment_0`` / ``segment_1`` (each ``[N, length]``:
+        the frames reached by the segment's transitions at ``frame_key``, and
+        ``extra_keys`` as stored by :meth:`extend_batch` under ``"next"``, the
+        layout :class:`~rlaif.reward.CriticLabeller` and
+        :class:`~rlaif.reward.PreferenceLoss` read) and ``index`` ``[N, 2]``
+        (each segment's first global row id). The two segments of a pair are
+        drawn independently (they may come from the same episode, as in PEBBLE).
+        """
+        if self.frame_key is None:
+            raise ValueError("sample_segments needs frames: build the FrameReplay with a frame_key")
+        starts = [self._segment_starts(s, length) for s in range(self.streams)]
+        sizes = torch.tensor([float(len(x)) for x in starts], dtype=torch.float64)
+        if float(sizes.sum()) == 0:
+            raise RuntimeError(f"FrameReplay.sample_segments: no episode has {length} stored transitions yet "
+                               f"({len(self)} rows); query later or use shorter segments")
+        keys = [self.frame_key, *extra_keys]
+        offsets = torch.arange(length)
+        segs = []
+        for _ in range(2):
+            which = torch.multinomial(sizes, num_pairs, replacement=True, generator=generator)
+            out = TensorDict(batch_size=[num_pairs, length])
+            index = torch.zeros(num_pairs, dtype=torch.long)
+            for s in range(self.streams):
+                pick = (which == s).nonzero().squeeze(1)
+                if not pick.numel():
+                    continue
+                src = starts[s][torch.randint(len(starts[s]), (pick.numel(),), generator=generator)]
+                rows = self._get(s, (src.unsqueeze(1) + offsets).reshape(-1), keys).reshape(pick.numel(), length)
+                for k in extra_keys:
+                    v, nk = rows.get(k), ("next", *((k,) if isinstance(k, str) else k))
+                    if nk not in out.keys(True):
+                        out.set(nk, torch.zeros(num_pairs, length, *v.shape[2:], dtype=v.dtype))
+                    out.get(nk)[pick] = v
+                frames = rows.get(self.frame_key)
+                if self.frame_key not in out.keys():
+                    out.set(self.frame_key, torch.zeros(num_pairs, length, *frames.shape[2:], dtype=frames.dtype))
+                out.get(self.frame_key)[pick] = frames
+                index[pick] = src + s * (1 << 40)
+            segs.append((out, index))
+        return TensorDict({"segment_0": segs[0][0], "segment_1": segs[1][0],
+                           "index": torch.stack([segs[0][1], segs[1][1]], 1)}, batch_size=[num_pairs])
+
     # ------------------------------------------------------------ relabelling
     @torch.no_grad()
     def relabel(self, reward_fn: Callable[[TensorDict], torch.Tensor], *, chunk: int = 1024) -> int:

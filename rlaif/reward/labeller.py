@@ -47,7 +47,8 @@ from rlaif.data.outcome import PreferenceRule, compare_outcomes, segment_outcome
 from rlaif.data.templates import INSTRUCTIONS, QUESTIONS, parse_verdict
 from rlaif.envs.tasks import get_task
 
-__all__ = ["Label", "OracleBackend", "RemoteBackend", "LabelCache", "CriticLabeller", "pair_hashes"]
+__all__ = ["Label", "OracleBackend", "RemoteBackend", "LabelCache", "CriticLabeller", "pair_hashes", "TEACHERS",
+           "make_teacher"]
 
 
 @dataclass(frozen=True)
@@ -327,3 +328,35 @@ class CriticLabeller(Transform):
 
     def _step(self, tensordict, next_tensordict):
         raise RuntimeError("CriticLabeller labels pairs of segments; it is not an environment transform")
+
+
+TEACHERS = ("oracle", "criticgpt", "remote")
+
+
+def make_teacher(kind: str, *, task: str, cache: str | os.PathLike | None = None, seed: int = 0,
+                 mistake_rate: float = 0.0, skip_threshold: float = 0.0, myopic_fraction: float = 1.0,
+                 critic_run: str | None = None, critic_checkpoint: str = "frac_1", critic_device: str = "cpu",
+                 critic_verdict: str = "generate", critic_swap: bool = False, endpoint: str | None = None,
+                 remote_model: str | None = None, batch_size: int = 64) -> CriticLabeller:
+    """The :class:`CriticLabeller` of a recipe's ``--critic`` / ``--teacher`` choice, with its label cache.
+
+    ``oracle``: :class:`OracleBackend` with B-Pref's noise modes; ``criticgpt``: a ``rlaif finetune`` run
+    (:class:`~rlaif.critic.backend.CriticGPTBackend`, batched); ``remote``: an OpenAI-compatible endpoint.
+    """
+    if kind == "oracle":
+        backend = OracleBackend(mistake_rate=mistake_rate, skip_threshold=skip_threshold,
+                                myopic_fraction=myopic_fraction, seed=seed)
+    elif kind == "criticgpt":
+        if not critic_run:
+            raise ValueError("the criticgpt teacher needs a `rlaif finetune` run directory (--critic-run DIR)")
+        from rlaif.critic.backend import CriticGPTBackend
+
+        backend = CriticGPTBackend.from_run(critic_run, checkpoint=critic_checkpoint, task=task, device=critic_device,
+                                            verdict=critic_verdict, swap=critic_swap)
+    elif kind == "remote":
+        if not (endpoint and remote_model):
+            raise ValueError("the remote teacher needs --endpoint URL and --remote-model NAME")
+        backend = RemoteBackend(endpoint, remote_model, task=task)
+    else:
+        raise ValueError(f"the teacher must be one of {', '.join(TEACHERS)}, got {kind!r}")
+    return CriticLabeller(backend, cache=cache, batch_size=batch_size)

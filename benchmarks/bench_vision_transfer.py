@@ -1,0 +1,128 @@
+"""How well the compact critic's vision encoder transfers to tasks it never saw, per pretraining variant.
+
+The critic's diagnostics locate its Test loss in vision transfer (the success
+head's balanced accuracy and the linear probe drop from training to test
+tasks). This benchmark measures that stage alone, without touching the test
+tasks: it pretrains the encoder on the training split of a *validation*
+dataset (14 training tasks; the other 2 training tasks form its ``test``
+split, built with ``rlaif dataset --train-tasks ... --test-tasks ...``) and
+scores, per variant,
+
+- the vision head on held-out episodes of the 14 tasks and on the 2 held-out
+  tasks' episodes (success balanced accuracy, progress R^2);
+- the linear Bradley–Terry probe of the critic's diagnostics (frozen pooled
+  features, trajectory 2 minus trajectory 1) on the training pairs, the
+  held-out tasks' pairs and every per-task set.
+
+The named baseline is ``preset`` (the cpu preset's vision pretraining); the
+``ratio`` columns are each variant's held-out-task probe accuracy and success
+balanced accuracy over the baseline's, from the same run.
+
+    python benchmarks/bench_vision_transfer.py --dataset runs/ds_val [--variants preset,steps6000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import rlaif  # noqa: F401,E402
+import torch  # noqa: E402
+from _common import print_table, write_json  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from rlaif.collect import TrajectoryStore  # noqa: E402
+from rlaif.critic.compact import (  # noqa: E402
+    CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_target_weights, vision_targets,
+)
+from rlaif.critic.diagnostics import feature_probe  # noqa: E402
+from rlaif.data.dataset import InstructionDataset  # noqa: E402
+
+VARIANTS = {
+    "preset": {"steps": 1500},
+    "steps6000": {"steps": 6000},
+    "uniform": {"steps": 1500, "weighting": "uniform"},
+    "wide": {"steps": 1500, "channels": 64},
+}
+"""Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels."""
+
+
+def episodes_of(ds: InstructionDataset) -> list[str]:
+    return sorted({e for entry in ds.entries for e in entry["episodes"]})
+
+
+@torch.no_grad()
+def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: int = 512) -> torch.Tensor:
+    """``(N, 2, K, 3, H, W)`` uint8 -> ``(N, 2, K, 1, C)`` pooled features (the probe's input layout)."""
+    flat = frames.flatten(0, 2)
+    out = torch.cat([encoder(flat[i:i + batch]).mean((1, 2)) for i in range(0, len(flat), batch)])
+    return out.reshape(*frames.shape[:3], 1, -1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", required=True, help="a validation dataset (its test split: held-out training tasks)")
+    parser.add_argument("--variants", default="preset,steps6000", help=f"comma-separated, of {sorted(VARIANTS)}")
+    parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--name", default="vision_transfer", help="results/<name>.json")
+    args = parser.parse_args()
+    names = args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown or names[0] != "preset":
+        parser.error(f"variants must start with the baseline 'preset' and be among {sorted(VARIANTS)}; got {names}")
+    meta = json.loads(open(os.path.join(args.dataset, "dataset.json")).read())["config"]
+    splits = ["train", "test", *meta.get("per_task_sets", [])]
+    data = {s: InstructionDataset(args.dataset, s, check_videos=False) for s in splits}
+    store = TrajectoryStore(data["train"].manifest["store"]["root"])
+    torch.manual_seed(args.seed)
+    train_ids = episodes_of(data["train"])
+    frames, targets, owner = vision_targets((store.load(e) for e in train_ids), with_episode=True)
+    g = torch.Generator().manual_seed(args.seed)
+    held = torch.zeros(len(train_ids), dtype=torch.bool)
+    held[torch.randperm(len(train_ids), generator=g)[:int(round(args.holdout * len(train_ids)))]] = True
+    fit = ~held[owner]
+    test_frames, test_targets = vision_targets(store.load(e) for e in episodes_of(data["test"]))
+    pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}")])
+             for s, d in data.items()}
+    rows, records = [], []
+    for name in names:
+        v = VARIANTS[name]
+        encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
+        weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
+        start = time.perf_counter()
+        _, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=v["steps"], seed=args.seed,
+                                  weights=weights)
+        seconds = time.perf_counter() - start
+        heldout = evaluate_vision(encoder, head, frames[~fit], targets[~fit])
+        transfer = evaluate_vision(encoder, head, test_frames, test_targets)
+        feats = {s: pair_features(encoder, f) for s, f in pairs.items()}
+        probe = feature_probe(feats["train"], data["train"].entries,
+                              {s: (feats[s], data[s].entries) for s in splits if s != "train"})
+        record = {"variant": name, **v, "pretrain_seconds": seconds, "heldout_episodes": heldout,
+                  "heldout_tasks": transfer, "probe": probe}
+        records.append(record)
+        print(json.dumps({k: record[k] for k in ("variant", "pretrain_seconds")}), flush=True)
+    base = records[0]
+    for r in records:
+        r["ratio_probe_heldout_tasks"] = r["probe"]["test"]["accuracy"] / base["probe"]["test"]["accuracy"]
+        r["ratio_success_heldout_tasks"] = (r["heldout_tasks"]["success_balanced_accuracy"]
+                                            / base["heldout_tasks"]["success_balanced_accuracy"])
+        rows.append([r["variant"], r["pretrain_seconds"] / 60, r["heldout_episodes"]["success_balanced_accuracy"],
+                     r["heldout_tasks"]["success_balanced_accuracy"], r["heldout_episodes"]["progress_r2"],
+                     r["heldout_tasks"]["progress_r2"], r["probe"]["train"]["accuracy"],
+                     r["probe"]["test"]["accuracy"], r["ratio_probe_heldout_tasks"]])
+    print_table(["variant", "min", "success bal. (held-out ep.)", "success bal. (held-out tasks)",
+                 "progress R2 (ep.)", "progress R2 (tasks)", "probe train", "probe held-out tasks",
+                 "probe ratio vs preset"], rows)
+    write_json(args.name, {"dataset": args.dataset, "train_tasks": meta.get("train_tasks"),
+                           "heldout_tasks": meta.get("test_tasks"), "baseline": "preset", "variants": records})
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,313 @@
+"""Preference reward learning during policy training, as PEBBLE runs it (Lee et al. 2021; B-Pref).
+
+Every ``every`` env steps (from ``first_query`` on, until ``budget`` labels
+are spent) :class:`OnlineFeedback`:
+
+1. draws ``candidate_factor x pairs_per_query`` segment pairs of ``segment``
+   steps from the agent's own replay (:meth:`~rlaif.agents.FrameReplay.sample_segments`);
+2. keeps ``pairs_per_query`` of them by the selection rule of B-Pref:
+   ``uniform``, ``disagreement`` (largest standard deviation of the ensemble
+   members' ``P[segment_1 > segment_0]``) or ``entropy`` (largest binary
+   entropy of the ensemble's mean ``P``);
+3. asks the teacher (a :class:`~rlaif.reward.CriticLabeller`: CriticGPT, the
+   oracle with B-Pref's noise modes, or a remote endpoint) through its label
+   cache, so a pair is never asked twice, also across a SIGKILL and resume;
+4. trains the reward ensemble with :class:`~rlaif.reward.PreferenceLoss` on
+   every label so far, until its training accuracy reaches
+   ``target_accuracy`` or ``max_epochs`` passes (PEBBLE: 97%);
+5. relabels the whole replay with the new reward (:meth:`~rlaif.agents.FrameReplay.relabel`).
+
+Each round's labelled pairs (the segments' frames, the teacher's label and
+the ground truth) are written to ``root/round_XXXX.safetensors``, and the
+round's record (labels used, the teacher's agreement with the ground truth,
+the reward model's agreement on fresh held-out pairs of the replay, seconds
+per label) to ``root/rounds.jsonl``. The ground truth is the noiseless
+oracle rule on the simulator's god's-eye keys, so the replay must store
+:data:`ORACLE_KEYS` (``FrameReplay.extend_batch(batch, extra_keys=ORACLE_KEYS)``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from rlaif.reward.labeller import CriticLabeller, OracleBackend
+from rlaif.reward.loss import PreferenceLoss
+from rlaif.reward.model import RewardModel, load_reward_model, save_reward_model
+from rlaif.utils.io import atomic_dir, atomic_write_text
+
+__all__ = ["ORACLE_KEYS", "SELECTIONS", "FeedbackConfig", "OnlineFeedback", "select_pairs", "train_on_labels"]
+
+ORACLE_KEYS = ("env_reward", "success", ("info", "obj_to_target"), ("info", "grasp_success"),
+               ("info", "near_object"))
+"""Per-step god's-eye entries (read under ``"next"``) the oracle rule needs in each segment."""
+
+SELECTIONS = ("uniform", "disagreement", "entropy")
+
+
+@dataclass
+class FeedbackConfig:
+    """When and how the teacher is asked, and how the reward model is refit (env steps throughout)."""
+
+    first_query: int = 1000
+    """Env steps before the first query (PEBBLE: after its seed / unsupervised phase)."""
+    every: int = 1000
+    """Env steps between queries."""
+    pairs_per_query: int = 32
+    budget: int = 256
+    """Total labels; queries stop when it is spent."""
+    segment: int = 25
+    """Steps per segment."""
+    selection: str = "disagreement"
+    candidate_factor: int = 4
+    """Candidates drawn per kept pair for ``disagreement`` / ``entropy`` (B-Pref's ``large_batch``)."""
+    max_epochs: int = 20
+    target_accuracy: float = 0.97
+    batch_size: int = 32
+    lr: float = 3e-4
+    heldout_pairs: int = 128
+    """Fresh replay pairs per round on which the updated reward model is scored against the ground truth."""
+
+    def __post_init__(self) -> None:
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
+        for k in ("every", "pairs_per_query", "budget", "segment", "candidate_factor", "max_epochs", "batch_size"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"feedback {k} must be >= 1, got {getattr(self, k)}")
+        if self.heldout_pairs < 0:
+            raise ValueError(f"feedback heldout_pairs must be >= 0, got {self.heldout_pairs}")
+        if self.first_query < self.segment:
+            raise ValueError(f"the first query (step {self.first_query}) comes before one segment ({self.segment} "
+                             "steps) can be stored; start feedback later or use shorter segments")
+        if not 0.0 < self.target_accuracy <= 1.0:
+            raise ValueError(f"target_accuracy must lie in (0, 1], got {self.target_accuracy}")
+
+
+def _member_probabilities(model: RewardModel, pairs: TensorDict, chunk: int = 64) -> torch.Tensor:
+    """``P[segment_1 > segment_0]`` per ensemble member, ``[E, N]``."""
+    out = []
+    with torch.no_grad():
+        for i in range(0, pairs.shape[0], chunk):
+            sub = pairs[i:i + chunk]
+            r0 = model.fast_members(sub["segment_0", "pixels"]).squeeze(-1).sum(-1)
+            r1 = model.fast_members(sub["segment_1", "pixels"]).squeeze(-1).sum(-1)
+            out.append(torch.sigmoid(r1 - r0))
+    return torch.cat(out, 1)
+
+
+def select_pairs(model: RewardModel, candidates: TensorDict, n: int, method: str) -> torch.Tensor:
+    """Indices of the ``n`` candidates to ask about (B-Pref's uniform / disagreement / entropy sampling)."""
+    if method not in SELECTIONS:
+        raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {method!r}")
+    n = min(n, candidates.shape[0])
+    if method == "uniform":
+        return torch.arange(n)
+    p = _member_probabilities(model, candidates)
+    if method == "disagreement":
+        score = p.std(0) if p.shape[0] > 1 else torch.zeros(p.shape[1])
+    else:
+        m = p.mean(0).clamp(1e-6, 1 - 1e-6)
+        score = -(m * m.log() + (1 - m) * (1 - m).log())
+    return score.argsort(descending=True)[:n]
+
+
+def train_on_labels(model: RewardModel, optim: torch.optim.Optimizer, pairs: TensorDict, *, max_epochs: int,
+                    target_accuracy: float, batch_size: int, generator: torch.Generator) -> dict:
+    """PEBBLE's reward update: passes over every labelled pair until the training accuracy reaches the target."""
+    loss_fn = PreferenceLoss(model)
+    keep = ~torch.isnan(pairs["preference"])
+    data = pairs[keep]
+    if data.shape[0] == 0:
+        return {"epochs": 0, "loss": float("nan"), "train_accuracy": float("nan")}
+    epochs, loss, acc = 0, float("nan"), float("nan")
+    model.train()
+    for epoch in range(max_epochs):
+        losses, correct, decided = [], 0.0, 0
+        for idx in torch.randperm(data.shape[0], generator=generator).split(batch_size):
+            batch = data[idx]
+            metrics = loss_fn(batch)
+            optim.zero_grad(set_to_none=True)
+            metrics["loss_reward"].backward()
+            optim.step()
+            losses.append(metrics["loss_reward"].item())
+            d = int((batch["preference"] != 0.5).sum())
+            if d and not math.isnan(float(metrics["accuracy"])):
+                correct += float(metrics["accuracy"]) * d
+                decided += d
+        epochs, loss = epoch + 1, sum(losses) / len(losses)
+        acc = correct / decided if decided else float("nan")
+        if decided and acc >= target_accuracy:
+            break
+    model.eval()
+    return {"epochs": epochs, "loss": loss, "train_accuracy": acc}
+
+
+def _truth(pairs: TensorDict) -> torch.Tensor:
+    return CriticLabeller(OracleBackend())(pairs.clone())["preference"]
+
+
+def _agreement(model: RewardModel, pairs: TensorDict, truth: torch.Tensor) -> tuple[float, int]:
+    decided = truth != 0.5
+    if not bool(decided.any()):
+        return float("nan"), 0
+    p = _member_probabilities(model, pairs[decided]).mean(0)
+    return float(((p > 0.5).float() == truth[decided]).float().mean()), int(decided.sum())
+
+
+class OnlineFeedback:
+    """The teacher-in-the-loop reward of a policy run; see the module docstring for the loop.
+
+    Args:
+        config: the schedule, selection and reward-model update (:class:`FeedbackConfig`).
+        labeller: the teacher, with its label cache in the run directory.
+        root: where rounds, the reward model and its optimizer live (``OUT/feedback``).
+
+    Keyword Args:
+        model: the reward ensemble to refine (a fresh one, or an offline ``rlaif train-reward`` model: the
+            paper's warm start).
+        frames: the reward model's input contract, saved with it.
+        seed: seeds the pair draws (per round, so a resumed run draws the same pairs again).
+        env_reward_scale: multiplies the stored ``env_reward`` before the oracle reads it (``1 /
+            action_repeat``: the env sums the dense reward over repeated actions, the rule expects one step's).
+    """
+
+    def __init__(self, config: FeedbackConfig, labeller: CriticLabeller, root: str | Path, *, model: RewardModel,
+                 frames: dict | None = None, seed: int = 0, env_reward_scale: float = 1.0) -> None:
+        self.config, self.labeller, self.root = config, labeller, Path(root)
+        self.env_reward_scale = env_reward_scale
+        self.model, self.frames, self.seed = model.eval(), frames, seed
+        self.optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
+        self.rounds: list[dict] = []
+        self.labelled: TensorDict | None = None
+
+    # ------------------------------------------------------------ schedule
+    @property
+    def labels_used(self) -> int:
+        return sum(r["queried"] for r in self.rounds)
+
+    def due(self, step: int) -> bool:
+        """A query is due at env step ``step`` (the budget is not spent and the round's time has come)."""
+        return (self.labels_used < self.config.budget
+                and step >= self.config.first_query + len(self.rounds) * self.config.every)
+
+    def reward(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The current reward of frames ``[..., 3, H, W]``: ``[..., 1]``."""
+        with torch.no_grad():
+            return self.model.predict(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*pixels.shape[:-3], 1)
+
+    # --------------------------------------------------------------- query
+    def _draw(self, replay, n: int, generator: torch.Generator) -> TensorDict:
+        pairs = replay.sample_segments(n, self.config.segment, generator=generator, extra_keys=ORACLE_KEYS)
+        for seg in ("segment_0", "segment_1"):
+            pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] * self.env_reward_scale
+        return pairs
+
+    def query(self, replay, step: int) -> dict:
+        """One round: draw, select, ask, refit, relabel ``replay``. Returns (and appends to ``rounds.jsonl``)
+        the round's record."""
+        cfg, n_round = self.config, len(self.rounds)
+        n = min(cfg.pairs_per_query, cfg.budget - self.labels_used)
+        gen = torch.Generator().manual_seed(self.seed * 100_003 + n_round)
+        pool = n if cfg.selection == "uniform" else n * cfg.candidate_factor
+        candidates = self._draw(replay, pool, gen)
+        chosen = candidates[select_pairs(self.model, candidates, n, cfg.selection)]
+        calls_before = self.labeller.backend_calls
+        start = time.perf_counter()
+        answered = self.labeller(chosen.clone())
+        seconds = time.perf_counter() - start
+        asked = self.labeller.backend_calls - calls_before
+        truth = _truth(chosen)
+        label = answered["preference"]
+        decided = ~answered["abstained"] & (truth != 0.5)
+        teacher_agreement = float((label[decided] == truth[decided]).float().mean()) if bool(decided.any()) else None
+        new = TensorDict({"segment_0": {"pixels": chosen["segment_0", "pixels"]},
+                          "segment_1": {"pixels": chosen["segment_1", "pixels"]},
+                          "preference": label, "truth": truth}, batch_size=[n])
+        self._save_round(n_round, new)
+        self.labelled = new if self.labelled is None else torch.cat([self.labelled, new])
+        fit = train_on_labels(self.model, self.optim, self.labelled, max_epochs=cfg.max_epochs,
+                              target_accuracy=cfg.target_accuracy, batch_size=cfg.batch_size,
+                              generator=torch.Generator().manual_seed(self.seed * 7 + n_round))
+        relabelled = replay.relabel(lambda rows: self.reward(rows.get(replay.frame_key)))
+        heldout, heldout_pairs = float("nan"), 0
+        if cfg.heldout_pairs:
+            gen_h = torch.Generator().manual_seed(10_000_019 + self.seed * 100_003 + n_round)
+            pairs = self._draw(replay, cfg.heldout_pairs, gen_h)
+            heldout, heldout_pairs = _agreement(self.model, pairs, _truth(pairs))
+        all_decided = ~torch.isnan(self.labelled["preference"]) & (self.labelled["truth"] != 0.5)
+        lab, tru = self.labelled["preference"][all_decided], self.labelled["truth"][all_decided]
+        record = {
+            "round": n_round, "step": step, "queried": n, "labels_total": self.labels_used + n,
+            "teacher_calls": asked, "abstained": int(answered["abstained"].sum()),
+            "teacher_agreement": teacher_agreement, "teacher_decided": int(decided.sum()),
+            "teacher_agreement_all": float((lab == tru).float().mean()) if lab.numel() else None,
+            "seconds_per_label": seconds / asked if asked else 0.0, "selection": cfg.selection,
+            "fit_epochs": fit["epochs"], "fit_loss": fit["loss"], "fit_accuracy": fit["train_accuracy"],
+            "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
+            "label_mean": float(label[~answered["abstained"]].mean()) if bool((~answered["abstained"]).any()) else None,
+        }
+        self.rounds.append(record)
+        with open(self.root / "rounds.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        return record
+
+    # --------------------------------------------------------- persistence
+    def _save_round(self, n_round: int, pairs: TensorDict) -> None:
+        from safetensors.torch import save_file
+
+        self.root.mkdir(parents=True, exist_ok=True)
+        tensors = {"segment_0": pairs["segment_0", "pixels"].contiguous(),
+                   "segment_1": pairs["segment_1", "pixels"].contiguous(),
+                   "preference": pairs["preference"].contiguous(), "truth": pairs["truth"].contiguous()}
+        tmp = self.root / f"round_{n_round:04d}.safetensors.tmp"
+        save_file(tensors, str(tmp))
+        tmp.replace(self.root / f"round_{n_round:04d}.safetensors")
+
+    def state_dir(self) -> Path:
+        return self.root / "state"
+
+    def save(self) -> None:
+        """Write the reward model, its optimizer and the finished rounds (``root/state``, atomically)."""
+        def write(tmp: Path) -> None:
+            save_reward_model(tmp / "reward_model", self.model, extra={"online": asdict(self.config),
+                                                                       "critic": self.labeller.backend.name},
+                              frames=self.frames)
+            torch.save(self.optim.state_dict(), tmp / "optimizer.pt")
+            (tmp / "rounds.json").write_text(json.dumps(self.rounds))
+
+        self.root.mkdir(parents=True, exist_ok=True)
+        atomic_dir(self.state_dir(), write)
+
+    def load(self) -> bool:
+        """Restore what :meth:`save` wrote (and the rounds' labelled pairs); ``False`` if nothing was saved."""
+        from safetensors.torch import load_file
+
+        state = self.state_dir()
+        if not (state / "rounds.json").exists():
+            return False
+        self.model.load_state_dict(load_reward_model(state / "reward_model").state_dict())
+        self.model.eval()
+        self.optim.load_state_dict(torch.load(state / "optimizer.pt", weights_only=True))
+        self.rounds = json.loads((state / "rounds.json").read_text())
+        parts = []
+        for r in range(len(self.rounds)):
+            t = load_file(str(self.root / f"round_{r:04d}.safetensors"))
+            parts.append(TensorDict({"segment_0": {"pixels": t["segment_0"]}, "segment_1": {"pixels": t["segment_1"]},
+                                     "preference": t["preference"], "truth": t["truth"]},
+                                    batch_size=[t["preference"].shape[0]]))
+        self.labelled = torch.cat(parts) if parts else None
+        # rounds.jsonl is a log: keep the rounds this state holds (a kill after a round's line, before its save)
+        atomic_write_text(self.root / "rounds.jsonl", "".join(json.dumps(r) + "\n" for r in self.rounds))
+        return True
+
+    def save_final(self, path: str | Path) -> Path:
+        """The final reward model, usable as ``rlaif train-policy --reward reward_model --reward-model PATH``."""
+        return save_reward_model(path, self.model, extra={"online": asdict(self.config),
+                                                          "critic": self.labeller.backend.name,
+                                                          "labels": self.labels_used}, frames=self.frames)

@@ -1,0 +1,234 @@
+"""Online preference feedback (PEBBLE's loop): segment draws, query selection, rounds, resume after SIGKILL."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rlaif.agents.replay import FrameReplay
+from rlaif.reward import (
+    ORACLE_KEYS, CriticLabeller, FeedbackConfig, OnlineFeedback, OracleBackend, RewardModel, RewardModelConfig,
+    load_reward_model,
+)
+from rlaif.reward.online import select_pairs
+
+
+def _stream(episodes, length, size=32, seed=0):
+    """A collector-like batch ``[T]``: ``episodes`` episodes of ``length`` steps; frame pixel = its step, the red
+    channel its episode; episode ``e``'s dense reward is ``e`` and it succeeds from step 3 when ``e`` is odd."""
+    g = torch.Generator().manual_seed(seed)
+    t_total = episodes * length
+    ep = torch.arange(t_total) // length
+    step = torch.arange(t_total) % length
+
+    def frames(s):
+        px = torch.zeros(t_total, 3, size, size, dtype=torch.uint8)
+        px[:, 0] = ep.view(-1, 1, 1).to(torch.uint8)
+        px[:, 1] = s.view(-1, 1, 1).to(torch.uint8)
+        px[:, 2] = torch.randint(0, 255, (t_total, 1, 1), generator=g).to(torch.uint8)
+        return px
+
+    def col(x):
+        return x.float().view(-1, 1)
+
+    last = step == length - 1
+    nxt = {"pixels": frames(step + 1), "observation": torch.zeros(t_total, 39), "reward": torch.zeros(t_total, 1),
+           "env_reward": col(ep), "success": ((ep % 2 == 1) & (step >= 3)).view(-1, 1),
+           "info": {"obj_to_target": col(1.0 / (1 + ep)), "grasp_success": torch.zeros(t_total, 1),
+                    "near_object": torch.zeros(t_total, 1)},
+           "terminated": torch.zeros(t_total, 1, dtype=torch.bool), "truncated": last.view(-1, 1),
+           "done": last.view(-1, 1)}
+    return TensorDict({"pixels": frames(step), "observation": torch.zeros(t_total, 39), "action": torch.zeros(t_total, 4),
+                       "step_count": step.view(-1, 1), "next": nxt}, batch_size=[t_total])
+
+
+def _replay(episodes=6, length=12, streams=1):
+    rb = FrameReplay(400, streams=streams, frame_key="pixels", obs_keys=("observation",), stack=1, n_step=1)
+    batch = torch.stack([_stream(episodes, length, seed=s) for s in range(streams)]) if streams > 1 \
+        else _stream(episodes, length)
+    rb.extend_batch(batch, extra_keys=ORACLE_KEYS)
+    return rb
+
+
+@pytest.mark.parametrize("streams", [1, 2])
+def test_sample_segments_are_consecutive_steps_of_one_episode(streams):
+    rb = _replay(streams=streams)
+    pairs = rb.sample_segments(64, 5, generator=torch.Generator().manual_seed(0), extra_keys=ORACLE_KEYS)
+    assert pairs.shape == (64,) and pairs["segment_0", "pixels"].shape == (64, 5, 3, 32, 32)
+    for seg in ("segment_0", "segment_1"):
+        px = pairs[seg, "pixels"]
+        episode, step = px[:, :, 0, 0, 0].long(), px[:, :, 1, 0, 0].long()
+        assert (episode == episode[:, :1]).all(), "a segment crosses an episode boundary"
+        assert (step.diff(dim=1) == 1).all() and (step[:, 0] >= 1).all(), "not consecutive transitions"
+        # the god's-eye keys travel with the frames, under "next"
+        torch.testing.assert_close(pairs[seg, "next", "env_reward"].squeeze(-1), episode.float())
+    assert pairs["index"].shape == (64, 2)
+    with pytest.raises(RuntimeError, match="no episode has 13 stored transitions"):
+        rb.sample_segments(4, 13)
+
+
+def test_select_pairs_follows_b_pref_rules():
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=4, hidden=8, ensemble_size=3)).eval()
+    with torch.no_grad():  # spread the members' probabilities well beyond float noise
+        for p in model.trainable_parameters():
+            p.mul_(4.0)
+    cand = _replay().sample_segments(40, 4, generator=torch.Generator().manual_seed(1))
+    assert select_pairs(model, cand, 8, "uniform").tolist() == list(range(8))
+    with torch.no_grad():
+        r0 = model.members(cand["segment_0", "pixels"]).squeeze(-1).sum(-1)
+        r1 = model.members(cand["segment_1", "pixels"]).squeeze(-1).sum(-1)
+    p = torch.sigmoid(r1 - r0)  # (E, N)
+    for method, score in (("disagreement", p.std(0)), ("entropy", -(p.mean(0) - 0.5).abs())):
+        chosen = select_pairs(model, cand, 8, method)
+        rest = torch.ones(40, dtype=torch.bool)
+        rest[chosen] = False
+        assert score[chosen].min() >= score[rest].max() - 1e-4, method
+        assert score.max() - score.min() > 1e-2  # the test separates candidates
+    with pytest.raises(ValueError, match="selection must be one of"):
+        select_pairs(model, cand, 8, "random")
+
+
+def test_rounds_spend_the_budget_refit_relabel_and_restore(tmp_path):
+    torch.manual_seed(0)
+    rb = _replay(episodes=8)
+    config = FeedbackConfig(first_query=10, every=10, pairs_per_query=8, budget=12, segment=5, max_epochs=30,
+                            target_accuracy=1.0, heldout_pairs=32, batch_size=8, lr=3e-3)
+    fb = OnlineFeedback(config, CriticLabeller(OracleBackend(), cache=tmp_path / "labels.jsonl"), tmp_path / "fb",
+                        model=RewardModel(RewardModelConfig(channels=4, hidden=16, ensemble_size=2)), seed=3)
+    assert not fb.due(9) and fb.due(10)
+    first = fb.query(rb, 10)
+    assert not fb.due(19) and fb.due(20)
+    second = fb.query(rb, 20)
+    assert (first["queried"], second["queried"], second["labels_total"]) == (8, 4, 12)  # the budget caps round 2
+    assert not fb.due(10_000)
+    assert first["teacher_agreement"] == 1.0  # the oracle is the ground truth
+    assert len(open(tmp_path / "labels.jsonl").readlines()) == 12
+    # the replay now holds the model's reward of each stored frame
+    rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
+    want = torch.where(rows["first"], torch.zeros(len(rb), 1), fb.reward(rows["pixels"]))
+    torch.testing.assert_close(rows["reward"], want)
+    # the refit learnt the labels: later episodes (more reward, or success) get more reward
+    fb.save()
+    restored = OnlineFeedback(config, CriticLabeller(OracleBackend(), cache=tmp_path / "labels.jsonl"),
+                              tmp_path / "fb", model=RewardModel(RewardModelConfig(channels=4, hidden=16,
+                                                                                   ensemble_size=2)), seed=3)
+    assert restored.load() and restored.labels_used == 12 and restored.labelled.shape == (12,)
+    torch.testing.assert_close(restored.reward(rows["pixels"]), fb.reward(rows["pixels"]))
+    assert [json.loads(x)["round"] for x in open(tmp_path / "fb" / "rounds.jsonl")] == [0, 1]
+    assert load_reward_model(tmp_path / "fb" / "state" / "reward_model").config.ensemble_size == 2
+
+
+def test_feedback_config_refuses_bad_schedules():
+    with pytest.raises(ValueError, match="comes before one segment"):
+        FeedbackConfig(first_query=10, segment=25)
+    with pytest.raises(ValueError, match="selection must be one of"):
+        FeedbackConfig(selection="greedy")
+    with pytest.raises(ValueError, match="budget must be >= 1"):
+        FeedbackConfig(budget=0)
+
+
+# ------------------------------------------------------- the recipe, with a remote teacher killed mid-query
+class _Teacher(BaseHTTPRequestHandler):
+    """An OpenAI-compatible endpoint: 'Answer: 2' to the first ``answer_limit`` requests, then it hangs."""
+
+    requests = 0
+    answer_limit = 10 ** 9
+    lock = threading.Lock()
+
+    def do_POST(self):  # noqa: N802
+        self.rfile.read(int(self.headers["Content-Length"]))
+        with _Teacher.lock:
+            _Teacher.requests += 1
+            n = _Teacher.requests
+        if n > _Teacher.answer_limit:
+            time.sleep(120)  # the process is killed while it waits
+            return
+        body = json.dumps({"choices": [{"message": {"content": "Trajectory 2 gets closer. Answer: 2"}}]}).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture()
+def teacher():
+    server = ThreadingHTTPServer(("127.0.0.1", 0), _Teacher)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    _Teacher.requests, _Teacher.answer_limit = 0, 10 ** 9
+    yield f"http://127.0.0.1:{server.server_address[1]}/v1"
+    server.shutdown()
+
+
+ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "online", "--teacher", "remote", "--remote-model", "t",
+          "--frames", "800", "--seed-frames", "200", "--feedback-every", "200", "--feedback-pairs", "8",
+          "--feedback-budget", "24", "--segment", "20", "--teacher-batch", "4", "--heldout-pairs", "16",
+          "--action-repeat", "4", "--eval-every", "400", "--image-size", "32", "--hidden-dim", "32",
+          "--batch-size", "16", "--eval-episodes", "1", "--no-progress", "--no-eval-video"]
+
+
+def _cmd(out, endpoint):
+    return [sys.executable, "-m", "recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE]
+
+
+def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teacher):
+    out = tmp_path / "run"
+    # rounds at env steps 50, 100, 150 (8 pairs each, asked 4 at a time); the teacher hangs on request 13:
+    # round 0 done (8), round 1's first batch answered and cached (4), its second batch in flight
+    _Teacher.answer_limit = 12
+    proc = subprocess.Popen(_cmd(out, teacher), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            env={**os.environ, "OPENAI_API_KEY": ""})
+    deadline = time.time() + 240
+    while _Teacher.requests < 16 and time.time() < deadline:  # the whole second batch is waiting
+        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        time.sleep(0.2)
+    time.sleep(0.5)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    cached = [json.loads(x) for x in open(out / "feedback" / "labels.jsonl")]
+    assert len(cached) == 12
+    asked_before = _Teacher.requests
+    _Teacher.answer_limit = 10 ** 9
+    done = subprocess.run(_cmd(out, teacher), capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OPENAI_API_KEY": ""})
+    assert done.returncode == 0, done.stderr[-3000:]
+    # after the resume the teacher is asked only about the 12 labels it had not answered: 4 of round 1, 8 of round 2
+    assert _Teacher.requests - asked_before == 12
+    lines = [json.loads(x) for x in open(out / "feedback" / "labels.jsonl")]
+    assert len(lines) == 24 and len({x["hash"] for x in lines}) == 24
+    metrics = json.loads((out / "metrics.json").read_text())
+    rounds = metrics["feedback"]["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1, 2] and metrics["feedback"]["labels"] == 24
+    assert [r["teacher_calls"] for r in rounds] == [8, 4, 8]  # the resumed round 1 took 4 answers from the cache
+    assert all(r["label_mean"] == 1.0 for r in rounds)  # every label is the teacher's 'Answer: 2'
+    assert metrics["resumes"] == 1 and metrics["frames"] == 800
+    load_reward_model(out / "reward_model")  # the final reward, reusable with --reward reward_model
+    scalars = out / "logs" / "train_policy" / "scalars" / "feedback"
+    assert (scalars / "heldout_agreement.csv").exists() and (scalars / "seconds_per_label.csv").exists()
+
+
+def test_online_arguments_are_checked_before_any_work(tmp_path):
+    from recipes.train_policy import TrainPolicyConfig
+
+    with pytest.raises(ValueError, match="--teacher criticgpt needs --critic-run"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", teacher="criticgpt")
+    with pytest.raises(ValueError, match="teacher must be one of"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", teacher="human")
+    with pytest.raises(ValueError, match="comes before one segment"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", feedback_start=20, segment=25)
+    with pytest.raises(ValueError, match="--teacher remote needs --endpoint"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", teacher="remote")
+    assert not (tmp_path / "a").exists()
