@@ -53,7 +53,8 @@ class CompareRewardsConfig:
     out: str = cfg("runs/compare", "output directory")
     tasks: tuple[str, ...] = cfg(("reach",), "Meta-World tasks")
     seeds: tuple[int, ...] = cfg((0, 1, 2), "policy seeds")
-    rewards: tuple[str, ...] = cfg(("sparse", "env", "reward_model", "liv"), "reward types (reward_model: one row per --reward-models entry)")
+    rewards: tuple[str, ...] = cfg(("sparse", "env", "reward_model", "liv"), "reward types (reward_model: one row per "
+                                   "--reward-models entry; online: one row per --online-teachers entry)")
     reward_models: tuple[str, ...] = cfg((), "name=DIR reward-model directories ({task} is replaced); empty: train an oracle one")
     liv: Optional[str] = cfg(None, "LIV reward directory ({task} replaced); default: train a compact LIV per task")
     preset: str = cfg("cpu", "cpu (SAC on state, minutes per run) | paper (DrQ-v2 on pixels, train-policy's paper "
@@ -70,6 +71,14 @@ class CompareRewardsConfig:
     reward_episodes: int = cfg(24, "episodes collected to train the oracle reward model / LIV")
     reward_epochs: int = cfg(6, "epochs of the oracle reward model")
     liv_steps: int = cfg(300, "training steps of the compact LIV")
+    online_teachers: tuple[str, ...] = cfg(("criticgpt", "oracle"), "online: teachers, one row each (criticgpt-online "
+                                                                    "needs --critic-run)")
+    critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
+    critic_verdict: str = cfg("binary", "online, criticgpt: generate | scored | binary")
+    feedback_every: int = cfg(1000, "online: frames between queries")
+    feedback_pairs: int = cfg(32, "online: pairs per query")
+    feedback_budget: int = cfg(256, "online: labels per run")
+    segment: int = cfg(25, "online: env steps per segment")
     device: str = cfg("auto", "auto | cpu | cuda (policy networks)")
     threads: int = cfg(1, "torch CPU threads")
     progress: bool = cfg(True, "progress bars")
@@ -78,9 +87,20 @@ class CompareRewardsConfig:
         apply_preset(self, PRESETS)
         for t in self.tasks:
             get_task(t)
-        bad = [r for r in self.rewards if r not in REWARDS]
+        bad = [r for r in self.rewards if r not in (*REWARDS, "online")]
         if bad:
-            raise ValueError(f"unknown rewards {bad}; valid: {', '.join(REWARDS)}")
+            raise ValueError(f"unknown rewards {bad}; valid: {', '.join(REWARDS)}, online")
+        if "online" in self.rewards:
+            from rlaif.reward import TEACHERS
+
+            wrong = [t for t in self.online_teachers if t not in TEACHERS]
+            if wrong or not self.online_teachers:
+                raise ValueError(f"--online-teachers must name teachers among {', '.join(TEACHERS)}; got "
+                                 f"{list(self.online_teachers)}")
+            if "criticgpt" in self.online_teachers and not (self.critic_run and
+                                                             (Path(self.critic_run) / "critic.json").exists()):
+                raise ValueError(f"the criticgpt-online row needs --critic-run DIR (a `rlaif finetune` run with "
+                                 f"critic.json); got {self.critic_run!r}")
         for entry in self.reward_models:
             if "=" not in entry:
                 raise ValueError(f"--reward-models entries are name=DIR, got {entry!r}")
@@ -151,6 +171,14 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                 rows.append((f"reward_model ({name})", {"reward": r, "reward_model": path}))
         elif r == "liv":
             rows.append(("liv (compact)", {"reward": r, "liv": _liv(config, out, task)}))
+        elif r == "online":
+            schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
+                        "feedback_budget": config.feedback_budget, "segment": config.segment}
+            for teacher in config.online_teachers:
+                extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict} \
+                    if teacher == "criticgpt" else {}
+                rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online",
+                             {"reward": r, "teacher": teacher, **schedule, **extra}))
         else:
             rows.append((r, {"reward": r}))
     return rows
@@ -160,6 +188,15 @@ def _slug(label: str) -> str:
     return label.replace(" ", "_").replace("(", "").replace(")", "")
 
 
+def canonical_reward(label: str) -> str:
+    """The row's name in ``results.json``'s ``runs``: env, sparse, liv, NAME-offline (a ``--reward-models``
+    entry; the critic's is ``critic-offline``), critic-online, oracle-online."""
+    if label.startswith("reward_model ("):
+        name = label[len("reward_model ("):-1]
+        return f"{'critic' if name == 'criticgpt' else name}-offline"
+    return "liv" if label.startswith("liv") else label
+
+
 def run(config: CompareRewardsConfig) -> dict:
     from recipes.train_policy import run as train_policy
     from rlaif.eval import mean_and_stderr, plot_frames_strip, plot_success_curves
@@ -167,6 +204,7 @@ def run(config: CompareRewardsConfig) -> dict:
     out = start_run(config)
     curves: dict[str, dict[str, list]] = {}
     table: list[dict] = []
+    runs: list[dict] = []
     for task in config.tasks:
         curves[task] = {}
         strips = {}
@@ -189,6 +227,9 @@ def run(config: CompareRewardsConfig) -> dict:
                 finals.append(metrics["final_success_rate"])
                 returns.append(metrics["evals"][-1]["env_return"])
                 seed_curves.append([(e["frame"], e["success_rate"]) for e in metrics["evals"]])
+                runs.append({"task": task, "reward": canonical_reward(label), "seed": seed,
+                             "final_success": metrics["final_success_rate"], "frames": metrics["frames"],
+                             "curve": seed_curves[-1], "feedback": metrics.get("feedback", {}).get("rounds")})
                 frames_file = run_dir / "final_frames.npz"
                 if label not in strips and frames_file.exists():
                     strips[label] = np.load(frames_file)["frames"]
@@ -203,7 +244,7 @@ def run(config: CompareRewardsConfig) -> dict:
                               title=f"{task}: last evaluation episode (seed {config.seeds[0]})")
     plot_success_curves(curves, out / "success_curves.png",
                         title=f"{config.agent}, {config.frames} frames, mean ± s.e. over {len(config.seeds)} seeds")
-    payload = {"config": dataclasses.asdict(config), "results": table, "curves": curves}
+    payload = {"config": dataclasses.asdict(config), "results": table, "runs": runs, "curves": curves}
     (out / "results.json").write_text(json.dumps(payload, indent=2))
     with open(out / "results.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=[k for k in table[0] if k != "final_success_per_seed"])

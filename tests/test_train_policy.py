@@ -162,19 +162,27 @@ def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
     rm = _reward_model(tmp_path / "rm")
     liv = _liv(tmp_path / "liv")
     out = tmp_path / "cmp"
-    args = ["--tasks", "reach", "--seeds", "0,1", "--rewards", "env,reward_model,liv", "--reward-models",
+    args = ["--tasks", "reach", "--seeds", "0,1", "--rewards", "env,reward_model,liv,online", "--reward-models",
             f"oracle={rm}", "--liv", liv, "--frames", "200", "--seed-frames", "100", "--eval-every", "200",
-            "--eval-episodes", "1", "--image-size", "32", "--hidden-dim", "16", "--batch-size", "8", "--no-progress"]
+            "--eval-episodes", "1", "--image-size", "32", "--hidden-dim", "16", "--batch-size", "8", "--no-progress",
+            "--online-teachers", "oracle", "--feedback-every", "50", "--feedback-pairs", "4", "--feedback-budget", "8",
+            "--segment", "10"]
     _run("compare-rewards", out, *args, timeout=300)
     result = json.loads((out / "results.json").read_text())
     rows = {r["reward"]: r for r in result["results"]}
-    assert set(rows) == {"env", "reward_model (oracle)", "liv (compact)"}
+    assert set(rows) == {"env", "reward_model (oracle)", "liv (compact)", "oracle-online"}
+    # one row per run, in the schema, with the canonical reward names
+    assert sorted((r["reward"], r["seed"]) for r in result["runs"]) == sorted(
+        (name, seed) for name in ("env", "oracle-offline", "liv", "oracle-online") for seed in (0, 1))
+    online = [r for r in result["runs"] if r["reward"] == "oracle-online"]
+    # 100 env steps in batches of 50: one round at step 50; none at the last step (nothing would learn from it)
+    assert all([x["queried"] for x in r["feedback"]] == [4] and r["frames"] == 200 for r in online)
     for r in rows.values():
         assert r["seeds"] == 2 and len(r["final_success_per_seed"]) == 2
         assert abs(r["final_success_mean"] - np.mean(r["final_success_per_seed"])) < 1e-9
     table = (out / "results.md").read_text()
     assert "| reach | reward_model (oracle) |" in table
-    assert len(list(csv.DictReader(open(out / "results.csv")))) == 3
+    assert len(list(csv.DictReader(open(out / "results.csv")))) == 4
     assert_image(out / "success_curves.png")
     assert_image(out / "frames_strip_reach.png", (30, 90))
     run_metrics = out / "runs" / "reach" / "env" / "seed1" / "metrics.json"
