@@ -48,6 +48,8 @@ VARIANTS = {
     "steps6000": {"steps": 6000},
     "uniform": {"steps": 1500, "weighting": "uniform"},
     "wide": {"steps": 1500, "channels": 64},
+    "steps500": {"steps": 500},
+    "random": {"steps": 0},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels."""
 
@@ -71,7 +73,10 @@ def main() -> None:
     parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="vision_transfer", help="results/<name>.json")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     names = args.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown or names[0] != "preset":
@@ -96,11 +101,15 @@ def main() -> None:
         encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
         weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
         start = time.perf_counter()
-        _, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=v["steps"], seed=args.seed,
-                                  weights=weights)
+        if v["steps"]:
+            _, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=v["steps"], seed=args.seed,
+                                      weights=weights)
+            heldout = evaluate_vision(encoder, head, frames[~fit], targets[~fit])
+            transfer = evaluate_vision(encoder, head, test_frames, test_targets)
+        else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful
+            encoder.eval()
+            heldout = transfer = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
         seconds = time.perf_counter() - start
-        heldout = evaluate_vision(encoder, head, frames[~fit], targets[~fit])
-        transfer = evaluate_vision(encoder, head, test_frames, test_targets)
         feats = {s: pair_features(encoder, f) for s, f in pairs.items()}
         probe = feature_probe(feats["train"], data["train"].entries,
                               {s: (feats[s], data[s].entries) for s in splits if s != "train"})

@@ -74,11 +74,13 @@ class CompareRewardsConfig:
     online_teachers: tuple[str, ...] = cfg(("criticgpt", "oracle"), "online: teachers, one row each (criticgpt-online "
                                                                     "needs --critic-run)")
     critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
-    critic_verdict: str = cfg("binary", "online, criticgpt: generate | scored | binary")
+    critic_verdict: str = cfg("scored", "online, criticgpt: generate | scored | binary")
+    critic_swap: bool = cfg(True, "online, criticgpt: judge each pair in both orders (cancels position bias)")
     feedback_every: int = cfg(1000, "online: frames between queries")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
     segment: int = cfg(25, "online: env steps per segment")
+    segment_stride: int = cfg(1, "online: env steps per segment frame")
     device: str = cfg("auto", "auto | cpu | cuda (policy networks)")
     threads: int = cfg(1, "torch CPU threads")
     progress: bool = cfg(True, "progress bars")
@@ -173,10 +175,11 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
             rows.append(("liv (compact)", {"reward": r, "liv": _liv(config, out, task)}))
         elif r == "online":
             schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
-                        "feedback_budget": config.feedback_budget, "segment": config.segment}
+                        "feedback_budget": config.feedback_budget, "segment": config.segment,
+                        "segment_stride": config.segment_stride}
             for teacher in config.online_teachers:
-                extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict} \
-                    if teacher == "criticgpt" else {}
+                extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
+                         "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
                 rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online",
                              {"reward": r, "teacher": teacher, **schedule, **extra}))
         else:

@@ -124,6 +124,7 @@ class TrainPolicyConfig:
     feedback_pairs: int = cfg(32, "online: pairs asked per query")
     feedback_budget: int = cfg(256, "online: total labels")
     segment: int = cfg(25, "online: env steps per segment (PEBBLE: 50)")
+    segment_stride: int = cfg(1, "online: env steps per segment frame the teacher and reward model see")
     selection: str = cfg("disagreement", "online: query selection: uniform | disagreement | entropy (B-Pref)")
     reward_epochs: int = cfg(20, "online: most passes over the labels per update (stops at --reward-accuracy)")
     reward_accuracy: float = cfg(0.97, "online: training accuracy that ends an update (PEBBLE: 0.97)")
@@ -202,6 +203,7 @@ class TrainPolicyConfig:
         start = self.feedback_start if self.feedback_start is not None else self.seed_frames
         return FeedbackConfig(first_query=start // ar, every=max(1, self.feedback_every // ar),
                               pairs_per_query=self.feedback_pairs, budget=self.feedback_budget, segment=self.segment,
+                              frame_stride=self.segment_stride,
                               selection=self.selection, max_epochs=self.reward_epochs,
                               target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs)
 
@@ -258,7 +260,7 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
                             remote_model=config.remote_model, batch_size=config.teacher_batch)
     torch.manual_seed(config.seed)
     model = load_reward_model(config.reward_model) if config.reward_model else RewardModel(RewardModelConfig(16, 128, 3))
-    frames = {"image_size": config.image_size, "camera": config.camera, "frame_stride": 1}
+    frames = {"image_size": config.image_size, "camera": config.camera, "frame_stride": config.segment_stride}
     feedback = OnlineFeedback(config.feedback_config(), labeller, out / "feedback", model=model, frames=frames,
                               seed=config.seed, env_reward_scale=1.0 / config.action_repeat)
     if feedback.load():

@@ -196,6 +196,10 @@ def run(config: TrainRewardConfig) -> dict:
     kept = ~labelled["abstained"]
     decided = kept & (train_truth != 0.5)
     label_agreement = float((labelled["preference"][decided] == train_truth[decided]).float().mean())
+    # the critic's "comparable" counts as a miss above; among the pairs both call decided it agrees this often
+    both = decided & (labelled["preference"] != 0.5)
+    agreement_both = float((labelled["preference"][both] == train_truth[both]).float().mean()) if bool(both.any()) \
+        else float("nan")
     if not bool(kept.any()):
         raise SystemExit(f"the critic ({labelled['critic']}) abstained on all {len(kept)} training pairs: nothing to "
                          "train on. Check it with `rlaif evaluate-critic`, or read its verdicts by likelihood with "
@@ -243,6 +247,10 @@ def run(config: TrainRewardConfig) -> dict:
         "train_pairs": config.train_pairs,
         "abstained": int(labelled["abstained"].sum()),
         "label_agreement_with_ground_truth": label_agreement,
+        "label_agreement_where_both_decide": agreement_both,
+        "label_ties_on_decided_pairs": int((decided & (labelled["preference"] == 0.5)).sum()),
+        "decided_pairs": int(decided.sum()),
+        "val_episodes": len(val_eps),
         "final_val_agreement": history[-1]["val_agreement"] if history else None,
         "reward_quality": {k: {m: v[m] for m in ("auc_success", "pairwise_agreement")} for k, v in quality.items()},
         "history": history,

@@ -71,6 +71,17 @@ def test_sample_segments_are_consecutive_steps_of_one_episode(streams):
         # the god's-eye keys travel with the frames, under "next"
         torch.testing.assert_close(pairs[seg, "next", "env_reward"].squeeze(-1), episode.float())
     assert pairs["index"].shape == (64, 2)
+    # every 3rd step's frame; success at any of its 3 steps (episode e succeeds from step 3 when e is odd)
+    strided = rb.sample_segments(64, 6, generator=torch.Generator().manual_seed(1), extra_keys=ORACLE_KEYS,
+                                 stride=3, reduce={"success": "max", "env_reward": "mean"})
+    px = strided["segment_0", "pixels"]
+    episode, step = px[:, :, 0, 0, 0].long(), px[:, :, 1, 0, 0].long()
+    assert px.shape[1] == 2 and (step.diff(dim=1) == 3).all()
+    # frame j is reached by step `step` (pixel = step + 1 of the transition): its window is steps step-3 .. step-1
+    want = ((episode % 2 == 1) & (step - 1 >= 3)).float()
+    torch.testing.assert_close(strided["segment_0", "next", "success"].squeeze(-1).float(), want)
+    with pytest.raises(ValueError, match="multiple of the stride"):
+        rb.sample_segments(4, 5, stride=2)
     with pytest.raises(RuntimeError, match="no episode has 13 stored transitions"):
         rb.sample_segments(4, 13)
 

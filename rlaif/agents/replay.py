@@ -244,46 +244,57 @@ class FrameReplay:
         return ok.nonzero().squeeze(1) + lo
 
     def sample_segments(self, num_pairs: int, length: int, generator: torch.Generator | None = None,
-                        extra_keys: Sequence[NestedKey] = ()) -> TensorDict:
+                        extra_keys: Sequence[NestedKey] = (), *, stride: int = 1,
+                        reduce: dict | None = None) -> TensorDict:
         """``num_pairs`` pairs of ``length``-step segments of the stored episodes (PEBBLE's query candidates).
 
-        Returns ``[N]`` with ``segment_0`` / ``segment_1`` (each ``[N, length]``:
-        the frames reached by the segment's transitions at ``frame_key``, and
-        ``extra_keys`` as stored by :meth:`extend_batch` under ``"next"``, the
-        layout :class:`~rlaif.reward.CriticLabeller` and
+        Returns ``[N]`` with ``segment_0`` / ``segment_1`` (each ``[N, length // stride]``:
+        the frame reached at the end of every ``stride`` steps at ``frame_key``,
+        and ``extra_keys`` as stored by :meth:`extend_batch`, under ``"next"``,
+        the layout :class:`~rlaif.reward.CriticLabeller` and
         :class:`~rlaif.reward.PreferenceLoss` read) and ``index`` ``[N, 2]``
-        (each segment's first global row id). The two segments of a pair are
-        drawn independently (they may come from the same episode, as in PEBBLE).
+        (each segment's first global row id). With ``stride > 1`` an extra key
+        is reduced over each frame's ``stride`` steps by ``reduce[key]``:
+        ``"max"``, ``"mean"`` or ``"last"`` (the default), as the trajectory
+        store keeps god's-eye keys at its frame rate. The two segments of a pair
+        are drawn independently (they may come from the same episode, as in PEBBLE).
         """
         if self.frame_key is None:
             raise ValueError("sample_segments needs frames: build the FrameReplay with a frame_key")
+        if stride < 1 or length % stride:
+            raise ValueError(f"the segment length {length} must be a positive multiple of the stride {stride}")
+        reduce = dict(reduce or {})
         starts = [self._segment_starts(s, length) for s in range(self.streams)]
         sizes = torch.tensor([float(len(x)) for x in starts], dtype=torch.float64)
         if float(sizes.sum()) == 0:
             raise RuntimeError(f"FrameReplay.sample_segments: no episode has {length} stored transitions yet "
                                f"({len(self)} rows); query later or use shorter segments")
-        keys = [self.frame_key, *extra_keys]
-        offsets = torch.arange(length)
+        frames_at = torch.arange(stride - 1, length, stride)
+        n_frames = len(frames_at)
         segs = []
         for _ in range(2):
             which = torch.multinomial(sizes, num_pairs, replacement=True, generator=generator)
-            out = TensorDict(batch_size=[num_pairs, length])
+            out = TensorDict(batch_size=[num_pairs, n_frames])
             index = torch.zeros(num_pairs, dtype=torch.long)
             for s in range(self.streams):
                 pick = (which == s).nonzero().squeeze(1)
                 if not pick.numel():
                     continue
                 src = starts[s][torch.randint(len(starts[s]), (pick.numel(),), generator=generator)]
-                rows = self._get(s, (src.unsqueeze(1) + offsets).reshape(-1), keys).reshape(pick.numel(), length)
-                for k in extra_keys:
-                    v, nk = rows.get(k), ("next", *((k,) if isinstance(k, str) else k))
-                    if nk not in out.keys(True):
-                        out.set(nk, torch.zeros(num_pairs, length, *v.shape[2:], dtype=v.dtype))
-                    out.get(nk)[pick] = v
-                frames = rows.get(self.frame_key)
-                if self.frame_key not in out.keys():
-                    out.set(self.frame_key, torch.zeros(num_pairs, length, *frames.shape[2:], dtype=frames.dtype))
-                out.get(self.frame_key)[pick] = frames
+                frames = self._get(s, (src.unsqueeze(1) + frames_at).reshape(-1), [self.frame_key])
+                parts = {self.frame_key: frames.get(self.frame_key).reshape(pick.numel(), n_frames,
+                                                                            *frames.get(self.frame_key).shape[1:])}
+                if extra_keys:
+                    rows = self._get(s, (src.unsqueeze(1) + torch.arange(length)).reshape(-1), list(extra_keys))
+                    for k in extra_keys:
+                        v = rows.get(k).reshape(pick.numel(), n_frames, stride, *rows.get(k).shape[1:])
+                        how = reduce.get(k, "last")
+                        v = v.amax(2) if how == "max" else v.float().mean(2) if how == "mean" else v[:, :, -1]
+                        parts[("next", *((k,) if isinstance(k, str) else k))] = v
+                for k, v in parts.items():
+                    if k not in out.keys(True):
+                        out.set(k, torch.zeros(num_pairs, n_frames, *v.shape[2:], dtype=v.dtype))
+                    out.get(k)[pick] = v
                 index[pick] = src + s * (1 << 40)
             segs.append((out, index))
         return TensorDict({"segment_0": segs[0][0], "segment_1": segs[1][0],

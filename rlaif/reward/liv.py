@@ -154,17 +154,14 @@ def save_liv(path, reward: LIVReward, extra: dict | None = None):
     import json
     from pathlib import Path
 
-    from safetensors.torch import save_file
+    from rlaif.utils.io import atomic_save_tensors, atomic_write_text
 
     path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
     linear = reward.encoder.net[-1]
     meta = {"dim": linear.out_features, "channels": reward.encoder.net[0].out_channels,
             "in_key": reward.in_keys[0], "out_key": reward.out_keys[0], **(extra or {})}
-    tmp = path / "liv.safetensors.tmp"
-    save_file({k: v.detach().contiguous() for k, v in reward.state_dict().items()}, str(tmp))
-    tmp.replace(path / "liv.safetensors")
-    (path / "liv.json").write_text(json.dumps(meta, indent=2))
+    atomic_save_tensors(path / "liv.safetensors", reward.state_dict())
+    atomic_write_text(path / "liv.json", json.dumps(meta, indent=2))
     return path
 
 

@@ -184,18 +184,14 @@ def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None =
     ``frames``: the input contract, the frames it was trained on (``image_size``, ``camera``, ``frame_stride``);
     :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse other frames.
     """
-    from safetensors.torch import save_file
+    from rlaif.utils.io import atomic_save_tensors, atomic_write_text
 
     path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    tmp = path / "model.safetensors.tmp"
-    save_file(state, str(tmp))
-    tmp.replace(path / "model.safetensors")
+    atomic_save_tensors(path / "model.safetensors", model.state_dict())
     meta = {"config": asdict(model.config), "in_key": model.in_key, "out_key": model.out_key, **(extra or {})}
     if frames is not None:
         meta["frames"] = frames
-    (path / "model.json").write_text(json.dumps(meta, indent=2))
+    atomic_write_text(path / "model.json", json.dumps(meta, indent=2))
     return path
 
 

@@ -40,13 +40,16 @@ from tensordict import TensorDict
 from rlaif.reward.labeller import CriticLabeller, OracleBackend
 from rlaif.reward.loss import PreferenceLoss
 from rlaif.reward.model import RewardModel, load_reward_model, save_reward_model
-from rlaif.utils.io import atomic_dir, atomic_write_text
+from rlaif.utils.io import atomic_dir, atomic_save_tensors, atomic_write_text
 
 __all__ = ["ORACLE_KEYS", "SELECTIONS", "FeedbackConfig", "OnlineFeedback", "select_pairs", "train_on_labels"]
 
 ORACLE_KEYS = ("env_reward", "success", ("info", "obj_to_target"), ("info", "grasp_success"),
                ("info", "near_object"))
 """Per-step god's-eye entries (read under ``"next"``) the oracle rule needs in each segment."""
+
+ORACLE_REDUCE = {"success": "max", "env_reward": "mean"}
+"""How a segment frame's steps are summarised (success at any of them, their mean reward, the rest: the last)."""
 
 SELECTIONS = ("uniform", "disagreement", "entropy")
 
@@ -64,6 +67,9 @@ class FeedbackConfig:
     """Total labels; queries stop when it is spent."""
     segment: int = 25
     """Steps per segment."""
+    frame_stride: int = 1
+    """Steps per segment frame: the teacher and the reward model see ``segment // frame_stride`` frames (the
+    god's-eye keys are reduced over each frame's steps, as the trajectory store keeps them)."""
     selection: str = "disagreement"
     candidate_factor: int = 4
     """Candidates drawn per kept pair for ``disagreement`` / ``entropy`` (B-Pref's ``large_batch``)."""
@@ -77,9 +83,13 @@ class FeedbackConfig:
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {', '.join(SELECTIONS)}, got {self.selection!r}")
-        for k in ("every", "pairs_per_query", "budget", "segment", "candidate_factor", "max_epochs", "batch_size"):
+        for k in ("every", "pairs_per_query", "budget", "segment", "frame_stride", "candidate_factor", "max_epochs",
+                  "batch_size"):
             if getattr(self, k) < 1:
                 raise ValueError(f"feedback {k} must be >= 1, got {getattr(self, k)}")
+        if self.segment % self.frame_stride:
+            raise ValueError(f"the segment ({self.segment} steps) must be a multiple of frame_stride "
+                             f"({self.frame_stride})")
         if self.heldout_pairs < 0:
             raise ValueError(f"feedback heldout_pairs must be >= 0, got {self.heldout_pairs}")
         if self.first_query < self.segment:
@@ -203,7 +213,8 @@ class OnlineFeedback:
 
     # --------------------------------------------------------------- query
     def _draw(self, replay, n: int, generator: torch.Generator) -> TensorDict:
-        pairs = replay.sample_segments(n, self.config.segment, generator=generator, extra_keys=ORACLE_KEYS)
+        pairs = replay.sample_segments(n, self.config.segment, generator=generator, extra_keys=ORACLE_KEYS,
+                                       stride=self.config.frame_stride, reduce=ORACLE_REDUCE)
         for seg in ("segment_0", "segment_1"):
             pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] * self.env_reward_scale
         return pairs
@@ -259,15 +270,10 @@ class OnlineFeedback:
 
     # --------------------------------------------------------- persistence
     def _save_round(self, n_round: int, pairs: TensorDict) -> None:
-        from safetensors.torch import save_file
-
-        self.root.mkdir(parents=True, exist_ok=True)
         tensors = {"segment_0": pairs["segment_0", "pixels"].contiguous(),
                    "segment_1": pairs["segment_1", "pixels"].contiguous(),
                    "preference": pairs["preference"].contiguous(), "truth": pairs["truth"].contiguous()}
-        tmp = self.root / f"round_{n_round:04d}.safetensors.tmp"
-        save_file(tensors, str(tmp))
-        tmp.replace(self.root / f"round_{n_round:04d}.safetensors")
+        atomic_save_tensors(self.root / f"round_{n_round:04d}.safetensors", tensors)
 
     def state_dir(self) -> Path:
         return self.root / "state"

@@ -11,7 +11,7 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "atomic_dir"]
+__all__ = ["atomic_write_text", "atomic_write_bytes", "atomic_save_tensors", "atomic_dir"]
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -30,6 +30,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """:func:`atomic_write_bytes` of ``text`` in UTF-8."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_save_tensors(path: str | os.PathLike, tensors: dict) -> Path:
+    """Save a ``{name: tensor}`` dict as safetensors at ``path``, atomically (no pickle on the way back)."""
+    from safetensors.torch import save
+
+    return atomic_write_bytes(path, save({k: v.detach().contiguous() for k, v in tensors.items()}))
 
 
 def atomic_dir(target: str | os.PathLike, write: Callable[[Path], None]) -> Path:
