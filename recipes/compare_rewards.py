@@ -21,7 +21,6 @@ frame of seed 0's last evaluation episode per reward).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -136,11 +135,8 @@ def _liv(config: CompareRewardsConfig, out: Path, task: str) -> str:
         if not (Path(path) / "liv.json").exists():
             raise SystemExit(f"--liv {path}: no LIV reward there (liv.json missing)")
         return path
-    import random
-
     from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
-    from rlaif.reward.liv import LIVReward, save_liv, train_liv
-    from rlaif.reward.pairs import frames_with_info
+    from rlaif.reward.liv import train_task_liv
 
     target = out / "liv" / task
     if (target / "liv.json").exists():
@@ -151,17 +147,7 @@ def _liv(config: CompareRewardsConfig, out: Path, task: str) -> str:
         specs = plan_episodes([task], config.reward_episodes, (0.0, 0.25, 0.5, 0.75, 1.0), 0)
         collect_episodes(str(store_root), specs, settings=RecordingSettings("corner2", config.image_size, 5, 1),
                          workers=1, progress=config.progress)
-    store = TrajectoryStore(store_root)
-    ids = sorted(m.episode_id for m in store.metas() if m.task == get_task(task).name)
-    random.Random(0).shuffle(ids)
-    episodes = [frames_with_info(store.load(i)) for i in ids]
-    goal = get_task(task).goal
-    encoder, text = train_liv(episodes, [goal] * len(episodes), steps=config.liv_steps, seed=0)
-    frames = {"image_size": store.settings["image_size"][0], "camera": store.settings["camera"],
-              "frame_stride": store.settings["frame_stride"]}
-    save_liv(target, LIVReward.from_text(encoder, text, goal), extra={"task": task, "goal_text": goal,
-                                                                     "episodes": len(episodes), "frames": frames})
-    return str(target)
+    return str(train_task_liv(TrajectoryStore(store_root), task, target, steps=config.liv_steps, seed=0))
 
 
 def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str, dict]]:
@@ -202,67 +188,49 @@ def canonical_reward(label: str) -> str:
 
 def run(config: CompareRewardsConfig) -> dict:
     from recipes.train_policy import run as train_policy
-    from rlaif.eval import mean_and_stderr, plot_frames_strip, plot_success_curves
+    from rlaif.eval import plot_frames_strip, plot_success_curves
+    from rlaif.eval.comparison import comparison_table, write_comparison
 
     out = start_run(config)
     curves: dict[str, dict[str, list]] = {}
-    table: list[dict] = []
     runs: list[dict] = []
     for task in config.tasks:
         curves[task] = {}
         strips = {}
         for label, overrides in _rows(config, out, task):
-            finals, returns, seed_curves = [], [], []
+            curves[task][label] = []
             for seed in config.seeds:
                 run_dir = out / "runs" / task / _slug(label) / f"seed{seed}"
                 metrics_path = run_dir / "metrics.json"
                 if not metrics_path.exists():
-                    policy_config = TrainPolicyConfig(
+                    train_policy(TrainPolicyConfig(
                         out=str(run_dir), task=task, agent=config.agent, preset=config.preset, seed=seed,
                         frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
                         eval_episodes=config.eval_episodes, image_size=config.image_size,
                         hidden_dim=config.hidden_dim, batch_size=config.batch_size,
                         action_repeat=config.action_repeat, device=config.device, threads=config.threads,
-                        progress=config.progress,
-                        **overrides)
-                    train_policy(policy_config)
+                        progress=config.progress, **overrides))
                 metrics = json.loads(metrics_path.read_text())
-                finals.append(metrics["final_success_rate"])
-                returns.append(metrics["evals"][-1]["env_return"])
-                seed_curves.append([(e["frame"], e["success_rate"]) for e in metrics["evals"]])
-                runs.append({"task": task, "reward": canonical_reward(label), "seed": seed,
+                curve = [(e["frame"], e["success_rate"]) for e in metrics["evals"]]
+                curves[task][label].append(curve)
+                runs.append({"task": task, "reward": canonical_reward(label), "label": label, "seed": seed,
                              "final_success": metrics["final_success_rate"], "frames": metrics["frames"],
-                             "curve": seed_curves[-1], "feedback": metrics.get("feedback", {}).get("rounds")})
+                             "final_env_return": metrics["evals"][-1]["env_return"], "curve": curve,
+                             "feedback": metrics.get("feedback", {}).get("rounds")})
                 frames_file = run_dir / "final_frames.npz"
                 if label not in strips and frames_file.exists():
                     strips[label] = np.load(frames_file)["frames"]
-            curves[task][label] = seed_curves
-            m, se = mean_and_stderr(finals)
-            rm, rse = mean_and_stderr(returns)
-            table.append({"task": task, "reward": label, "seeds": len(finals), "final_success_mean": m,
-                          "final_success_stderr": se, "final_env_return_mean": rm, "final_env_return_stderr": rse,
-                          "final_success_per_seed": finals})
         if strips:
             plot_frames_strip(strips, out / f"frames_strip_{task}.png",
                               title=f"{task}: last evaluation episode (seed {config.seeds[0]})")
     plot_success_curves(curves, out / "success_curves.png",
                         title=f"{config.agent}, {config.frames} frames, mean ± s.e. over {len(config.seeds)} seeds")
-    payload = {"config": dataclasses.asdict(config), "results": table, "runs": runs, "curves": curves}
-    (out / "results.json").write_text(json.dumps(payload, indent=2))
-    with open(out / "results.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=[k for k in table[0] if k != "final_success_per_seed"])
-        writer.writeheader()
-        for row in table:
-            writer.writerow({k: v for k, v in row.items() if k != "final_success_per_seed"})
-    lines = [f"Final success rate (mean ± s.e. over {len(config.seeds)} seeds; {config.eval_episodes} deterministic "
-             f"episodes each) after {config.frames} frames, agent {config.agent}.", "",
-             "| task | reward | final success | final env return |", "|---|---|---|---|"]
-    for row in table:
-        lines.append(f"| {row['task']} | {row['reward']} | {row['final_success_mean']:.2f} ± "
-                     f"{row['final_success_stderr']:.2f} | {row['final_env_return_mean']:.1f} ± "
-                     f"{row['final_env_return_stderr']:.1f} |")
-    (out / "results.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    payload = {"config": dataclasses.asdict(config), "results": comparison_table(runs), "runs": runs,
+               "curves": curves}
+    text = write_comparison(out, payload, f"Final success rate (mean ± s.e. over {len(config.seeds)} seeds; "
+                                          f"{config.eval_episodes} deterministic episodes each) after "
+                                          f"{config.frames} frames, agent {config.agent}.")
+    print(text)
     return payload
 
 

@@ -53,6 +53,7 @@ from rlaif.agents import (
 )
 from rlaif.envs import get_task
 from rlaif.eval import evaluate_policy, record_episode
+from rlaif.utils.logging import LOGGERS, make_logger
 
 PRESETS: dict[str, dict] = {
     # DrQ-v2's Meta-World configuration (facebookresearch/drqv2 cfgs, the seed paper's 300K).
@@ -152,8 +153,8 @@ class TrainPolicyConfig:
                                  "`rlaif compare-rewards` trains and saves one)")
             if not (Path(self.liv) / "liv.json").exists():
                 raise ValueError(f"--liv {self.liv}: no liv.json there")
-        if self.logger not in ("csv", "tensorboard", "wandb"):
-            raise ValueError(f"logger must be csv, tensorboard or wandb, got {self.logger!r}")
+        if self.logger not in LOGGERS:
+            raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {self.logger!r}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         apply_preset(self, PRESETS)
@@ -268,24 +269,6 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
     return feedback
 
 
-def make_logger(config: TrainPolicyConfig, out: Path):
-    from torchrl.record.loggers import CSVLogger
-
-    if config.logger == "csv":
-        return CSVLogger(exp_name="train_policy", log_dir=str(out / "logs"))
-    try:
-        if config.logger == "tensorboard":
-            from torchrl.record.loggers import TensorboardLogger
-
-            return TensorboardLogger(exp_name="train_policy", log_dir=str(out / "logs"))
-        from torchrl.record.loggers import WandbLogger
-
-        return WandbLogger(exp_name=f"train_policy-{config.task}-{config.reward}-{config.seed}", offline=True,
-                           save_dir=str(out / "logs"))
-    except ImportError as exc:
-        raise SystemExit(f"--logger {config.logger} needs its package ({exc}); install it or use --logger csv")
-
-
 # ---------------------------------------------------------------------- run
 def run(config: TrainPolicyConfig) -> dict:
     torch.set_num_threads(config.threads)
@@ -307,7 +290,8 @@ def run(config: TrainPolicyConfig) -> dict:
         counters["resumes"] += 1
         agent.set_step(counters["steps"])
         print(f"resumed from {latest} at frame {counters['steps'] * config.action_repeat}")
-    logger = make_logger(config, out)
+    logger = make_logger(config.logger, out / "logs", "train_policy",
+                         run_name=f"train_policy-{config.task}-{config.reward}-{config.seed}")
     feedback = make_feedback(config, out) if config.reward == "online" else None
     extend_kwargs = {}
     if feedback is not None:

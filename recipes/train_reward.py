@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import random
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -31,12 +30,15 @@ from tqdm.auto import tqdm
 from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
-from rlaif.utils.io import atomic_dir
-from rlaif.reward import PreferenceLoss, RewardModel, RewardModelConfig, load_reward_model, save_reward_model
+from rlaif.reward import RewardModel, RewardModelConfig, save_reward_model
 from rlaif.reward.labeller import CriticLabeller, OracleBackend, make_teacher
 from rlaif.reward.liv import LIVReward, save_liv, train_liv
 from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
 from rlaif.reward.quality import reward_quality, write_reward_quality
+from rlaif.reward.training import (
+    agreement, label_agreement, preference_epoch, resume_reward_checkpoint, save_reward_checkpoint,
+)
+from rlaif.utils.logging import make_logger
 
 
 @dataclass
@@ -117,39 +119,6 @@ def _labeller(config: TrainRewardConfig, out: Path) -> CriticLabeller:
                         endpoint=config.endpoint, remote_model=config.remote_model)
 
 
-@torch.no_grad()
-def agreement(model: RewardModel, pairs, truth: torch.Tensor) -> float:
-    """Share of decided ground-truth pairs whose order the model's segment returns get right."""
-    decided = truth != 0.5
-    if not bool(decided.any()):
-        return float("nan")
-    r0 = model.members(pairs["segment_0", "pixels"]).mean(0).squeeze(-1).sum(-1)
-    r1 = model.members(pairs["segment_1", "pixels"]).mean(0).squeeze(-1).sum(-1)
-    return float(((r1 > r0).float() == truth)[decided].float().mean())
-
-
-def _save_checkpoint(root: Path, epoch: int, model: RewardModel, optim, history: list[dict]) -> None:
-    """Write ``root/epoch_XXXX`` whole (into a temporary directory, then one rename) and drop older ones,
-    so a kill at any point leaves the last complete checkpoint readable."""
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / f"epoch_{epoch:04d}"
-
-    def write(tmp: Path) -> None:
-        save_reward_model(tmp, model)
-        torch.save(optim.state_dict(), tmp / "optimizer.pt")
-        (tmp / "state.json").write_text(json.dumps({"epoch": epoch, "history": history}))
-
-    atomic_dir(final, write)
-    for old in root.glob("epoch_????"):
-        if old != final:
-            shutil.rmtree(old, ignore_errors=True)
-
-
-def _latest_checkpoint(root: Path) -> Path | None:
-    done = sorted(p for p in root.glob("epoch_????") if (p / "state.json").exists())
-    return done[-1] if done else None
-
-
 def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, val_eps, val_pairs, out: Path) -> dict:
     """Figure 5 on the validation episodes: the env's dense reward, sparse success, LIV, and this model."""
     def model_reward(frames):
@@ -182,8 +151,6 @@ def frames_contract(config) -> dict:
 
 
 def run(config: TrainRewardConfig) -> dict:
-    from torchrl.record.loggers import CSVLogger
-
     out = start_run(config)
     train_eps, val_eps = _episodes(config, out)
     train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))
@@ -194,50 +161,30 @@ def run(config: TrainRewardConfig) -> dict:
     train_truth = truth(train.clone())["preference"]
     labelled = _labeller(config, out)(train)
     kept = ~labelled["abstained"]
-    decided = kept & (train_truth != 0.5)
-    label_agreement = float((labelled["preference"][decided] == train_truth[decided]).float().mean())
-    # the critic's "comparable" counts as a miss above; among the pairs both call decided it agrees this often
-    both = decided & (labelled["preference"] != 0.5)
-    agreement_both = float((labelled["preference"][both] == train_truth[both]).float().mean()) if bool(both.any()) \
-        else float("nan")
     if not bool(kept.any()):
         raise SystemExit(f"the critic ({labelled['critic']}) abstained on all {len(kept)} training pairs: nothing to "
                          "train on. Check it with `rlaif evaluate-critic`, or read its verdicts by likelihood with "
                          "--critic-verdict scored")
+    labels = label_agreement(labelled["preference"], labelled["abstained"], train_truth)
     data = labelled.select(("segment_0", "pixels"), ("segment_1", "pixels"), "preference")[kept]
 
     torch.manual_seed(config.seed)
     model = RewardModel(RewardModelConfig(config.channels, config.hidden, config.ensemble_size))
-    loss_fn = PreferenceLoss(model)
     optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
     ckpt = out / "checkpoint"
-    history: list[dict] = []
-    start_epoch = 0
-    latest = _latest_checkpoint(ckpt)
-    if latest is not None:
-        state = json.loads((latest / "state.json").read_text())
-        model.load_state_dict(load_reward_model(latest).state_dict())
-        optim.load_state_dict(torch.load(latest / "optimizer.pt", weights_only=True))
-        start_epoch, history = state["epoch"] + 1, state["history"]
-    logger = CSVLogger(exp_name="train_reward", log_dir=str(out / "logs"))
+    start_epoch, history = resume_reward_checkpoint(ckpt, model, optim)
+    logger = make_logger("csv", out / "logs", "train_reward")
     for epoch in tqdm(range(start_epoch, config.epochs), desc="train-reward", unit="epoch",
                       initial=start_epoch, total=config.epochs, disable=not config.progress):
-        gen = torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        losses, accs = [], []
-        for idx in torch.randperm(data.shape[0], generator=gen).split(config.batch_size):
-            metrics = loss_fn(data[idx])
-            optim.zero_grad()
-            metrics["loss_reward"].backward()
-            optim.step()
-            losses.append(metrics["loss_reward"].item())
-            accs.append(float(metrics["accuracy"]))
-        row = {"epoch": epoch, "loss": sum(losses) / len(losses), "train_label_accuracy": sum(accs) / len(accs),
+        fit = preference_epoch(model, optim, data, batch_size=config.batch_size,
+                               generator=torch.Generator().manual_seed(config.seed * 1000 + epoch))
+        row = {"epoch": epoch, "loss": fit["loss"], "train_label_accuracy": fit["accuracy"],
                "val_agreement": agreement(model, val, val_truth)}
         history.append(row)
         for k, v in row.items():
             if k != "epoch":
                 logger.log_scalar(k, v, step=epoch)
-        _save_checkpoint(ckpt, epoch, model, optim, history)
+        save_reward_checkpoint(ckpt, epoch, model, optim, history)
     save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]},
                       frames=frames_contract(config))
     quality = _reward_quality(config, model, train_eps, val_eps, val, out)
@@ -246,10 +193,10 @@ def run(config: TrainRewardConfig) -> dict:
         "critic": labelled["critic"],
         "train_pairs": config.train_pairs,
         "abstained": int(labelled["abstained"].sum()),
-        "label_agreement_with_ground_truth": label_agreement,
-        "label_agreement_where_both_decide": agreement_both,
-        "label_ties_on_decided_pairs": int((decided & (labelled["preference"] == 0.5)).sum()),
-        "decided_pairs": int(decided.sum()),
+        "label_agreement_with_ground_truth": labels["agreement"],
+        "label_agreement_where_both_decide": labels["agreement_where_both_decide"],
+        "label_ties_on_decided_pairs": labels["ties_on_decided"],
+        "decided_pairs": labels["decided"],
         "val_episodes": len(val_eps),
         "final_val_agreement": history[-1]["val_agreement"] if history else None,
         "reward_quality": {k: {m: v[m] for m in ("auc_success", "pairwise_agreement")} for k, v in quality.items()},

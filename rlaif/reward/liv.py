@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-__all__ = ["LIVEncoder", "TextEncoder", "liv_loss", "train_liv", "LIVReward", "save_liv", "load_liv"]
+__all__ = ["LIVEncoder", "TextEncoder", "liv_loss", "train_liv", "LIVReward", "save_liv", "load_liv", "train_task_liv"]
 
 
 class LIVEncoder(nn.Module):
@@ -187,3 +187,24 @@ def load_liv(path) -> LIVReward:
     reward.load_state_dict(state)
     reward.frames = meta.get("frames")
     return reward.eval()
+
+
+def train_task_liv(store, task: str, path, *, steps: int = 300, seed: int = 0):
+    """Train a compact LIV on every stored episode of ``task`` (a :class:`~rlaif.collect.TrajectoryStore`) with
+    the task's text goal, and save it at ``path`` with its frames contract (the store's recording settings)."""
+    import random
+
+    from rlaif.envs import get_task
+    from rlaif.reward.pairs import frames_with_info
+
+    ids = sorted(m.episode_id for m in store.metas() if m.task == get_task(task).name)
+    if len(ids) < 2:
+        raise ValueError(f"the store at {store.root} has {len(ids)} episodes of {task!r}; LIV needs at least 2")
+    random.Random(seed).shuffle(ids)
+    episodes = [frames_with_info(store.load(i)) for i in ids]
+    goal = get_task(task).goal
+    encoder, text = train_liv(episodes, [goal] * len(episodes), steps=steps, seed=seed)
+    frames = {"image_size": store.settings["image_size"][0], "camera": store.settings["camera"],
+              "frame_stride": store.settings["frame_stride"]}
+    return save_liv(path, LIVReward.from_text(encoder, text, goal),
+                    extra={"task": task, "goal_text": goal, "episodes": len(episodes), "frames": frames})

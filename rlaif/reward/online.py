@@ -38,8 +38,8 @@ import torch
 from tensordict import TensorDict
 
 from rlaif.reward.labeller import CriticLabeller, OracleBackend
-from rlaif.reward.loss import PreferenceLoss
 from rlaif.reward.model import RewardModel, load_reward_model, save_reward_model
+from rlaif.reward.training import agreement, label_agreement, preference_epoch
 from rlaif.utils.io import atomic_dir, atomic_save_tensors, atomic_write_text
 
 __all__ = ["ORACLE_KEYS", "SELECTIONS", "FeedbackConfig", "OnlineFeedback", "select_pairs", "train_on_labels"]
@@ -130,44 +130,17 @@ def select_pairs(model: RewardModel, candidates: TensorDict, n: int, method: str
 def train_on_labels(model: RewardModel, optim: torch.optim.Optimizer, pairs: TensorDict, *, max_epochs: int,
                     target_accuracy: float, batch_size: int, generator: torch.Generator) -> dict:
     """PEBBLE's reward update: passes over every labelled pair until the training accuracy reaches the target."""
-    loss_fn = PreferenceLoss(model)
-    keep = ~torch.isnan(pairs["preference"])
-    data = pairs[keep]
-    if data.shape[0] == 0:
+    if not bool((~torch.isnan(pairs["preference"])).any()):
         return {"epochs": 0, "loss": float("nan"), "train_accuracy": float("nan")}
-    epochs, loss, acc = 0, float("nan"), float("nan")
-    model.train()
     for epoch in range(max_epochs):
-        losses, correct, decided = [], 0.0, 0
-        for idx in torch.randperm(data.shape[0], generator=generator).split(batch_size):
-            batch = data[idx]
-            metrics = loss_fn(batch)
-            optim.zero_grad(set_to_none=True)
-            metrics["loss_reward"].backward()
-            optim.step()
-            losses.append(metrics["loss_reward"].item())
-            d = int((batch["preference"] != 0.5).sum())
-            if d and not math.isnan(float(metrics["accuracy"])):
-                correct += float(metrics["accuracy"]) * d
-                decided += d
-        epochs, loss = epoch + 1, sum(losses) / len(losses)
-        acc = correct / decided if decided else float("nan")
-        if decided and acc >= target_accuracy:
+        fit = preference_epoch(model, optim, pairs, batch_size=batch_size, generator=generator)
+        if not math.isnan(fit["accuracy"]) and fit["accuracy"] >= target_accuracy:
             break
-    model.eval()
-    return {"epochs": epochs, "loss": loss, "train_accuracy": acc}
+    return {"epochs": epoch + 1, "loss": fit["loss"], "train_accuracy": fit["accuracy"]}
 
 
 def _truth(pairs: TensorDict) -> torch.Tensor:
     return CriticLabeller(OracleBackend())(pairs.clone())["preference"]
-
-
-def _agreement(model: RewardModel, pairs: TensorDict, truth: torch.Tensor) -> tuple[float, int]:
-    decided = truth != 0.5
-    if not bool(decided.any()):
-        return float("nan"), 0
-    p = _member_probabilities(model, pairs[decided]).mean(0)
-    return float(((p > 0.5).float() == truth[decided]).float().mean()), int(decided.sum())
 
 
 class OnlineFeedback:
@@ -235,8 +208,7 @@ class OnlineFeedback:
         asked = self.labeller.backend_calls - calls_before
         truth = _truth(chosen)
         label = answered["preference"]
-        decided = ~answered["abstained"] & (truth != 0.5)
-        teacher_agreement = float((label[decided] == truth[decided]).float().mean()) if bool(decided.any()) else None
+        teacher = label_agreement(label, answered["abstained"], truth)
         new = TensorDict({"segment_0": {"pixels": chosen["segment_0", "pixels"]},
                           "segment_1": {"pixels": chosen["segment_1", "pixels"]},
                           "preference": label, "truth": truth}, batch_size=[n])
@@ -250,14 +222,17 @@ class OnlineFeedback:
         if cfg.heldout_pairs:
             gen_h = torch.Generator().manual_seed(10_000_019 + self.seed * 100_003 + n_round)
             pairs = self._draw(replay, cfg.heldout_pairs, gen_h)
-            heldout, heldout_pairs = _agreement(self.model, pairs, _truth(pairs))
-        all_decided = ~torch.isnan(self.labelled["preference"]) & (self.labelled["truth"] != 0.5)
-        lab, tru = self.labelled["preference"][all_decided], self.labelled["truth"][all_decided]
+            truth_h = _truth(pairs)
+            heldout, heldout_pairs = agreement(self.model, pairs, truth_h), int((truth_h != 0.5).sum())
+        so_far = label_agreement(self.labelled["preference"], torch.isnan(self.labelled["preference"]),
+                                 self.labelled["truth"])
         record = {
             "round": n_round, "step": step, "queried": n, "labels_total": self.labels_used + n,
             "teacher_calls": asked, "abstained": int(answered["abstained"].sum()),
-            "teacher_agreement": teacher_agreement, "teacher_decided": int(decided.sum()),
-            "teacher_agreement_all": float((lab == tru).float().mean()) if lab.numel() else None,
+            "teacher_agreement": teacher["agreement"], "teacher_decided": teacher["decided"],
+            "teacher_agreement_where_both_decide": teacher["agreement_where_both_decide"],
+            "teacher_ties_on_decided": teacher["ties_on_decided"],
+            "teacher_agreement_all_labels": so_far["agreement"],
             "seconds_per_label": seconds / asked if asked else 0.0, "selection": cfg.selection,
             "fit_epochs": fit["epochs"], "fit_loss": fit["loss"], "fit_accuracy": fit["train_accuracy"],
             "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
