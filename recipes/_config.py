@@ -91,6 +91,19 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+class InputError(FileNotFoundError):
+    """An input a recipe needs is missing; ``rlaif`` prints it as a usage error, without a traceback."""
+
+
+def require_dir(flag: str, path: str | None, marker: str, hint: str) -> None:
+    """Refuse, before any work, a directory argument that lacks the file its producer writes last.
+
+    Called at the top of a recipe's ``run`` (not in its config: the pipeline builds every stage's config
+    before the earlier stages have written their outputs)."""
+    if path is not None and not (Path(path) / marker).exists():
+        raise InputError(f"{flag} {path}: no {marker} there; {hint}")
+
+
 def start_run(config: Any) -> Path:
     """Create ``config.out`` and save the effective config there as ``config.json``."""
     out = Path(config.out)

@@ -10,7 +10,7 @@ import importlib
 import sys
 from typing import Sequence
 
-from recipes._config import parse_config
+from recipes._config import InputError, parse_config
 
 COMMANDS = {
     "collect": ("recipes.collect", "record graded-quality Meta-World episodes into a trajectory store"),
@@ -46,7 +46,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     positional = getattr(module, "POSITIONAL", None)  # e.g. `rlaif report RUN_DIR`
     if positional and rest and not rest[0].startswith("-"):
         rest = [f"--{positional}", *rest]
-    module.run(parse_config(module.CONFIG, rest, prog=f"rlaif {command}"))
+    config = parse_config(module.CONFIG, rest, prog=f"rlaif {command}")
+    try:
+        module.run(config)
+    except InputError as exc:
+        print(f"rlaif {command}: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import rlaif  # noqa: F401  (selects the headless GL backend before torchrl imports mujoco)
 from recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
-from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS
+from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS, get_task
 from rlaif.utils import contact_sheet, write_video, write_png
 
 TASK_SETS = {"train": TRAIN_TASKS, "test": TEST_TASKS, "all": ALL_TASKS}
@@ -45,6 +45,8 @@ class CollectConfig:
     def __post_init__(self) -> None:
         if len(self.tasks) == 1 and self.tasks[0] in TASK_SETS:
             self.tasks = tuple(TASK_SETS[self.tasks[0]])
+        for task in self.tasks:
+            get_task(task)  # an unknown name is refused here, with the closest valid ones
 
 
 def run(config: CollectConfig) -> dict:

@@ -23,7 +23,7 @@ from typing import Optional
 import rlaif  # noqa: F401
 import torch
 
-from recipes._config import cfg, start_run
+from recipes._config import cfg, require_dir, start_run
 from recipes.finetune import FRACTIONS
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
 from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, score, write_table1
@@ -117,6 +117,9 @@ def write_diagnostics(config: EvaluateCriticConfig, out: Path, rows, datasets: d
 
 
 def run(config: EvaluateCriticConfig) -> dict:
+    require_dir("--dataset", config.dataset, "dataset.json", "build it with `rlaif dataset`")
+    for r in config.runs:
+        require_dir("--runs", r, "critic.json", "pass `rlaif finetune` output directories")
     out = start_run(config)
     if config.threads:
         torch.set_num_threads(config.threads)

@@ -35,7 +35,7 @@ import torch.distributed as dist
 from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
 
-from recipes._config import cfg, config_to_dict
+from recipes._config import cfg, config_to_dict, require_dir
 from rlaif.critic import CompactConfig, CriticGPT
 from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
@@ -162,6 +162,10 @@ def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None) -> CriticS
 
 # ---------------------------------------------------------------------- run
 def run(config: FinetuneConfig) -> dict:
+    require_dir("--dataset", config.dataset, "dataset.json", "build it with `rlaif dataset` (or let an interrupted "
+                                                             "build finish)")
+    require_dir("--backbone-dir", config.backbone_dir, "backbone.json", "pass the RUN/backbone directory of an "
+                                                                        "earlier compact `rlaif finetune`")
     rank, world = _dist(config.device)
     if world > 1 and config.device == "cuda":
         config.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"

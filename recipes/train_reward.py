@@ -27,7 +27,7 @@ import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import torch
 from tqdm.auto import tqdm
 
-from recipes._config import cfg, start_run
+from recipes._config import cfg, require_dir, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
 from rlaif.reward import RewardModel, RewardModelConfig, save_reward_model
@@ -151,6 +151,10 @@ def frames_contract(config) -> dict:
 
 
 def run(config: TrainRewardConfig) -> dict:
+    require_dir("--store", config.store, "store.json", "pass a trajectory store (`rlaif collect --out OUT` writes "
+                                                       "OUT/store), or leave --store out to collect here")
+    if config.critic == "criticgpt":
+        require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
     out = start_run(config)
     train_eps, val_eps = _episodes(config, out)
     train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))

@@ -41,3 +41,24 @@ def test_unknown_file_fields_are_refused(tmp_path, capsys):
     with pytest.raises(SystemExit):
         parse_config(_Config, ["--config", str(path)])
     assert "unknown fields" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["finetune", "--dataset", "{tmp}/none"], "--dataset {tmp}/none: no dataset.json there"),
+    (["evaluate-critic", "--runs", "{tmp}/none", "--dataset", "{tmp}/ds"], "--dataset {tmp}/ds: no dataset.json"),
+    (["train-reward", "--store", "{tmp}/none"], "--store {tmp}/none: no store.json there"),
+    (["train-reward", "--critic", "criticgpt", "--critic-run", "{tmp}/none"], "--critic-run {tmp}/none: no critic.json"),
+    (["collect", "--tasks", "reac"], "unknown Meta-World task 'reac'. Closest valid names: reach"),
+])
+def test_missing_inputs_are_refused_before_any_work(tmp_path, capsys, argv, message):
+    from recipes.cli import main
+
+    out = tmp_path / "out"
+    argv = [a.format(tmp=tmp_path) for a in argv] + ["--out", str(out)]
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # errors found while parsing exit through argparse
+        code = exc.code
+    assert code == 2
+    assert message.format(tmp=tmp_path) in capsys.readouterr().err
+    assert not out.exists()  # nothing was started
