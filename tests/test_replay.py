@@ -1,5 +1,6 @@
 """FrameReplay: frames stored once, stacks and n-step returns rebuilt at sample time, relabelling, checkpoints."""
 
+import json
 import math
 
 import pytest
@@ -144,6 +145,32 @@ def test_dumps_loads_roundtrip(tmp_path):
     assert rb3.written == [13]
     with pytest.raises(ValueError, match="capacity"):
         FrameReplay(50, stack=3, n_step=3, scratch_dir=tmp_path / "d").loads(tmp_path / "ckpt")
+
+
+def test_a_wrapped_ring_resumes_exactly_and_loads_without_pickle(tmp_path):
+    """A dump of a ring that has wrapped keeps every row's position: writes after the load land where they
+    would have, and samples equal the uninterrupted buffer's. The dump holds safetensors and JSON only."""
+    make = lambda d: FrameReplay(24, stack=2, n_step=2, gamma=GAMMA, obs_keys=("observation",),  # noqa: E731
+                                 scratch_dir=tmp_path / d)
+    rb = make("a")
+    rb.extend_batch(collector_batch([9, 8, 7], [False, True, False]))  # 27 rows: wrapped past capacity 24
+    rb.dumps(tmp_path / "ckpt")
+    assert {p.suffix for p in (tmp_path / "ckpt").iterdir()} == {".safetensors", ".json"}
+    rb2 = make("b")
+    rb2.loads(tmp_path / "ckpt")
+    more = collector_batch([6], [False], start_episode=3)
+    rb.extend_batch(more)
+    rb2.extend_batch(more)
+    assert rb2.written == rb.written == [34]
+    g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    assert (rb.sample(64, generator=g()) == rb2.sample(64, generator=g())).all()
+    rows = lambda r: r.buffers[0].storage.get(torch.arange(24))  # noqa: E731
+    assert (rows(rb) == rows(rb2)).all()
+    # a dump in TorchRL's pickle-based format is refused, not unpickled
+    meta = json.loads((tmp_path / "ckpt" / "replay.json").read_text())
+    (tmp_path / "ckpt" / "replay.json").write_text(json.dumps({k: v for k, v in meta.items() if k != "format"}))
+    with pytest.raises(ValueError, match="not loaded"):
+        make("c").loads(tmp_path / "ckpt")
 
 
 def test_bytes_per_transition_vs_stacked_layout(tmp_path):

@@ -341,23 +341,49 @@ class FrameReplay:
 
     # ---------------------------------------------------------- checkpoints
     def dumps(self, path: str | Path) -> None:
-        """Write the whole buffer under ``path`` (memmap copies + counters)."""
+        """Write the whole buffer under ``path``: each stream's rows as ``stream_S.safetensors`` (in storage
+        order) and ``replay.json`` (counters). No pickle: TorchRL's own ``ReplayBuffer.dumps`` writes a
+        ``prefetch.pkl`` that its ``loads`` unpickles, which would let a tampered run directory run code."""
+        from rlaif.utils.io import atomic_save_tensors, atomic_write_text
+
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         for s, rb in enumerate(self.buffers):
-            if self.written[s]:
-                rb.dumps(path / f"stream_{s}")
-        (path / "replay.json").write_text(json.dumps({"written": self.written, "capacity": self.capacity,
-                                                      "streams": self.streams}))
+            n = min(self.written[s], self.stream_capacity)
+            if n:
+                rows = rb.storage.get(torch.arange(n))
+                atomic_save_tensors(path / f"stream_{s}.safetensors",
+                                    {"/".join((k,) if isinstance(k, str) else k): v
+                                     for k, v in rows.items(include_nested=True, leaves_only=True)})
+        atomic_write_text(path / "replay.json", json.dumps({"written": self.written, "capacity": self.capacity,
+                                                            "streams": self.streams, "format": "safetensors"}))
 
     def loads(self, path: str | Path) -> None:
-        """Restore what :meth:`dumps` wrote (same capacity and streams)."""
+        """Restore what :meth:`dumps` wrote (same capacity and streams); the stored rows keep their ring
+        positions, so row ids and later writes continue exactly."""
+        from safetensors.torch import load_file
+
         path = Path(path)
         meta = json.loads((path / "replay.json").read_text())
+        if meta.get("format") != "safetensors":
+            raise ValueError(f"{path}: a replay dump of an older rlaif (TorchRL's pickle-based format), which is "
+                             "not loaded; start the run afresh")
         if meta["capacity"] != self.capacity or meta["streams"] != self.streams:
             raise ValueError(f"{path}: replay of capacity {meta['capacity']} x {meta['streams']} streams, "
                              f"this one {self.capacity} x {self.streams}")
         for s, rb in enumerate(self.buffers):
-            if meta["written"][s]:
-                rb.loads(path / f"stream_{s}")
-        self.written = list(meta["written"])
+            written = int(meta["written"][s])
+            if not written:
+                continue
+            try:
+                flat = load_file(str(path / f"stream_{s}.safetensors"))
+            except Exception as exc:  # safetensors' SafetensorError: truncated, or not a safetensors file
+                raise ValueError(f"{path / f'stream_{s}.safetensors'} is unreadable ({exc})") from None
+            n = next(iter(flat.values())).shape[0]
+            rows = TensorDict(batch_size=[n])
+            for k, v in flat.items():
+                rows.set(tuple(k.split("/")), v)
+            rb.empty()
+            rb.extend(rows)  # storage positions 0 .. n-1, as they were
+            rb.writer.load_state_dict({"_cursor": written % self.stream_capacity, "_write_count": written})
+        self.written = [int(w) for w in meta["written"]]
