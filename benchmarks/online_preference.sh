@@ -30,5 +30,5 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --liv "$OUT/reward/{task}/liv" --online-teachers criticgpt,oracle --critic-run "$CRITIC" --segment 125 \
   --segment-stride 5 --feedback-every 1000 --feedback-pairs 32 --feedback-budget 256 --no-progress
 mkdir -p benchmarks/results/online_preference
-cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/frames_strip_*.png \
+cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/feedback_rounds.png "$OUT"/frames_strip_*.png \
   benchmarks/results/online_preference/

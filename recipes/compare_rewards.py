@@ -30,7 +30,7 @@ from typing import Optional
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 
-from recipes._config import apply_preset, cfg, start_run
+from recipes._config import apply_preset, cfg, require_dir, start_run
 from recipes.train_policy import TrainPolicyConfig
 from rlaif.agents import REWARDS
 from rlaif.envs import get_task
@@ -98,10 +98,8 @@ class CompareRewardsConfig:
             if wrong or not self.online_teachers:
                 raise ValueError(f"--online-teachers must name teachers among {', '.join(TEACHERS)}; got "
                                  f"{list(self.online_teachers)}")
-            if "criticgpt" in self.online_teachers and not (self.critic_run and
-                                                             (Path(self.critic_run) / "critic.json").exists()):
-                raise ValueError(f"the criticgpt-online row needs --critic-run DIR (a `rlaif finetune` run with "
-                                 f"critic.json); got {self.critic_run!r}")
+            if "criticgpt" in self.online_teachers and not self.critic_run:
+                raise ValueError("the critic-online row needs --critic-run DIR (a `rlaif finetune` run)")
         for entry in self.reward_models:
             if "=" not in entry:
                 raise ValueError(f"--reward-models entries are name=DIR, got {entry!r}")
@@ -188,9 +186,11 @@ def canonical_reward(label: str) -> str:
 
 def run(config: CompareRewardsConfig) -> dict:
     from recipes.train_policy import run as train_policy
-    from rlaif.eval import plot_frames_strip, plot_success_curves
+    from rlaif.eval import plot_feedback_rounds, plot_frames_strip, plot_success_curves
     from rlaif.eval.comparison import comparison_table, write_comparison
 
+    if "online" in config.rewards and "criticgpt" in config.online_teachers:
+        require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
     out = start_run(config)
     curves: dict[str, dict[str, list]] = {}
     runs: list[dict] = []
@@ -223,6 +223,9 @@ def run(config: CompareRewardsConfig) -> dict:
         if strips:
             plot_frames_strip(strips, out / f"frames_strip_{task}.png",
                               title=f"{task}: last evaluation episode (seed {config.seeds[0]})")
+    online = [r for r in runs if r["feedback"]]
+    if online:
+        plot_feedback_rounds(online, out / "feedback_rounds.png", title="online feedback, per round")
     plot_success_curves(curves, out / "success_curves.png",
                         title=f"{config.agent}, {config.frames} frames, mean ± s.e. over {len(config.seeds)} seeds")
     payload = {"config": dataclasses.asdict(config), "results": comparison_table(runs), "runs": runs,

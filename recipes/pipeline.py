@@ -12,8 +12,8 @@ stage               what it does                                           write
 ``evaluate-critic`` Table 1 (``rlaif evaluate-critic``)                    ``RUN/table1``
 ``train-reward``    label segment pairs with the critic, train the reward  ``RUN/reward/TASK``
                     model, Figure 5 (``rlaif train-reward``)
-``compare-rewards`` policies with sparse / LIV / critic reward, Figures    ``RUN/policy``
-                    3-4 (``rlaif compare-rewards``)
+``compare-rewards`` policies with sparse / LIV / critic reward (offline    ``RUN/policy``
+                    and online), Figures 3-4 (``rlaif compare-rewards``)
 ``report``          one HTML + markdown report (``rlaif report``)          ``RUN/report``
 ==================  =====================================================  ===============
 
@@ -72,7 +72,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("train-reward", "recipes.train_reward", "reward", ("dataset", "finetune"),
           ("{task}/reward_model/model.json", "{task}/liv/liv.json", "{task}/reward_quality.json"),
           "label segment pairs with the critic, train the reward model (PEBBLE loss), Figure 5"),
-    Stage("compare-rewards", "recipes.compare_rewards", "policy", ("train-reward",),
+    Stage("compare-rewards", "recipes.compare_rewards", "policy", ("finetune", "train-reward"),
           ("results.json", "success_curves.png"), "train policies with sparse / LIV / critic reward, Figures 3-4"),
     Stage("report", "recipes.report", "report", ("dataset", "evaluate-critic", "train-reward", "compare-rewards"),
           ("report.html", "report.md"), "write the HTML + markdown report"),
@@ -96,7 +96,12 @@ PRESETS: dict[str, dict[str, Any]] = {
                          # the compact critic prefers the second trajectory shown: judge both orders (measured:
                          # held-out pair agreement of the reward model 0.11 without, 0.77 with)
                          "critic_swap": True},
-        "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5},
+        # + the reward learnt online from the critic's labels on the agent's own segments (125 env steps, the
+        # critic's 250 Meta-World steps, seen as 25 frames; 8 rounds of 32 pairs)
+        "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5,
+                            "rewards": ("sparse", "liv", "reward_model", "online"), "online_teachers": ("criticgpt",),
+                            "segment": 125, "segment_stride": 5, "feedback_every": 1000, "feedback_pairs": 32,
+                            "feedback_budget": 256},
         "report": {},
     },
     "paper": {
@@ -192,7 +197,7 @@ _OWNED = {
     "finetune": {"out", "dataset", "seed", "llava_dir"},
     "evaluate-critic": {"out", "runs", "dataset", "llava_dir"},
     "train-reward": {"out", "task", "seed", "critic", "critic_run"},
-    "compare-rewards": {"out", "tasks", "seeds", "reward_models", "liv"},
+    "compare-rewards": {"out", "tasks", "seeds", "reward_models", "liv", "critic_run"},
     "report": {"run", "out"},
 }
 
@@ -229,7 +234,7 @@ def stage_configs(config: PipelineConfig, run_dir: Path, stage: Stage) -> list[A
         reward_dir = Path(d("train-reward"))
         return [cls(out=d("compare-rewards"), tasks=tuple(config.tasks), seeds=tuple(config.seeds),
                     reward_models=(f"criticgpt={reward_dir}/{{task}}/reward_model",),
-                    liv=f"{reward_dir}/{{task}}/liv", **base)]
+                    liv=f"{reward_dir}/{{task}}/liv", critic_run=d("finetune"), **base)]
     if stage.name == "report":
         return [cls(run=str(run_dir), out=d("report"), **base)]
     raise AssertionError(stage.name)

@@ -176,6 +176,17 @@ def _policy(doc: ReportDocument, run_dir: Path) -> None:
     doc.table(["task", "reward", "final success", "final env return"], rows, "Final evaluation")
     if (run_dir / "policy" / "success_curves.png").exists():
         doc.image(run_dir / "policy" / "success_curves.png", "Success rate during training, per reward")
+    online = [r for r in results.get("runs", []) if r.get("feedback")]
+    if online:
+        rows = [[r["task"], r["reward"], r["seed"], f["round"], f["labels_total"],
+                 "–" if f.get("teacher_agreement_where_both_decide") is None
+                 else f"{f['teacher_agreement_where_both_decide']:.2f}",
+                 f"{f['heldout_agreement']:.2f}", f"{f['seconds_per_label']:.2f}"] for r in online for f in r["feedback"]]
+        doc.table(["task", "reward", "seed", "round", "labels", "teacher vs truth (both decided)",
+                   "reward model vs truth (held-out replay pairs)", "teacher s/label"], rows,
+                  "Online feedback: the teacher's labels on the agent's own segments, round by round")
+    if (run_dir / "policy" / "feedback_rounds.png").exists():
+        doc.image(run_dir / "policy" / "feedback_rounds.png", "Online feedback: label and reward quality per round")
     for strip in sorted((run_dir / "policy").glob("frames_strip_*.png")):
         doc.image(strip, f"Initial, intermediate and final frames of an evaluation episode: {strip.stem[13:]}")
 

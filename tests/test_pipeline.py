@@ -162,6 +162,18 @@ def test_overrides_parse_into_typed_fields():
     assert PipelineConfig(preset="smoke").tasks == ("reach",)
 
 
+def test_cpu_preset_wires_the_online_critic_row(tmp_path):
+    """The cpu preset's policy stage learns a reward online from the pipeline's own critic, before that critic
+    exists (configs are built at planning time, inputs are checked when a stage runs)."""
+    from recipes.pipeline import _BY_NAME, stage_configs
+
+    config = PipelineConfig(preset="cpu", out=str(tmp_path / "run"))
+    [cmp] = stage_configs(config, tmp_path / "run", _BY_NAME["compare-rewards"])
+    assert "online" in cmp.rewards and cmp.online_teachers == ("criticgpt",)
+    assert cmp.critic_run == str(tmp_path / "run" / "critic") and cmp.segment % cmp.segment_stride == 0
+    assert "finetune" in _BY_NAME["compare-rewards"].inputs  # a new critic makes the policy stage stale
+
+
 def test_tree_digest_tracks_content_not_logs(tmp_path):
     (tmp_path / "a").mkdir()
     (tmp_path / "a" / "x.json").write_text("1")

@@ -177,6 +177,7 @@ def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
     online = [r for r in result["runs"] if r["reward"] == "oracle-online"]
     # 100 env steps in batches of 50: one round at step 50; none at the last step (nothing would learn from it)
     assert all([x["queried"] for x in r["feedback"]] == [4] and r["frames"] == 200 for r in online)
+    assert_image(out / "feedback_rounds.png")
     for r in rows.values():
         assert r["seeds"] == 2 and len(r["final_success_per_seed"]) == 2
         assert abs(r["final_success_mean"] - np.mean(r["final_success_per_seed"])) < 1e-9

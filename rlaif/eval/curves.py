@@ -8,7 +8,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["mean_and_stderr", "aggregate_curves", "plot_success_curves", "plot_frames_strip"]
+__all__ = ["mean_and_stderr", "aggregate_curves", "plot_success_curves", "plot_frames_strip", "plot_feedback_rounds"]
 
 Curve = Sequence[tuple[float, float]]
 """``(frame, success_rate)`` points of one run."""
@@ -104,6 +104,34 @@ def plot_frames_strip(strips: Mapping[str, np.ndarray], path: str | Path, *,
                 ax.set_title(captions[c], fontsize=9)
             if c == 0:
                 ax.set_ylabel(label, fontsize=8)
+    return _save(fig, path, title, dpi=110)
+
+
+def plot_feedback_rounds(runs: Sequence[Mapping], path: str | Path, *, title: str | None = None) -> Path:
+    """Online feedback per round, one line per run (``{task, reward, seed, feedback: [rounds]}``): the
+    teacher's agreement with the ground truth where both decide, and the reward model's agreement on fresh
+    held-out replay pairs, against the labels used so far."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharey=True)
+    for run in runs:
+        rounds = run.get("feedback") or []
+        x = [r["labels_total"] for r in rounds]
+        label = f"{run['task']} {run['reward']} s{run['seed']}"
+        for ax, key in zip(axes, ("teacher_agreement_where_both_decide", "heldout_agreement")):
+            y = [float("nan") if r.get(key) is None else r[key] for r in rounds]
+            ax.plot(x, y, marker="o", ms=3, label=label)
+    for ax, name in zip(axes, ("teacher labels vs ground truth (both decided)",
+                               "reward model vs ground truth (held-out replay pairs)")):
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("labels used")
+        ax.axhline(0.5, color="grey", lw=0.8, ls="--")
+        ax.set_ylim(0, 1)
+    axes[0].set_ylabel("agreement")
+    axes[1].legend(fontsize=7)
     return _save(fig, path, title, dpi=110)
 
 
