@@ -87,7 +87,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "dataset": {"preset": "cpu"},
         # the design the README's ablation table selected on held-out episodes of training tasks: an LM
         # pretrained on frame transcripts, one token per frame, stage 1 aligned to the transcript's embeddings
-        "finetune": {"vision_steps": 1500, "lm_steps": 400, "mm_steps": 500, "epochs": 4.0, "tokens_per_frame": 1,
+        # vision pretraining stopped at 500 steps: selected on held-out training tasks (README, V7 / V8: binary 0.78
+        # vs 0.63 on button-press-topdown + push, at a cost on the 14 training tasks' own episodes)
+        "finetune": {"vision_steps": 500, "lm_steps": 400, "mm_steps": 500, "epochs": 4.0, "tokens_per_frame": 1,
                      "lm_transcript": True, "mm_align": 1.0},
         # every non-tie pair of every column but Train (400 of its ~3,600)
         "evaluate-critic": {"fractions": (1.0,), "max_pairs": None, "train_max_pairs": 400},
