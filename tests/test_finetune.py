@@ -194,7 +194,8 @@ def test_bad_input_fails_early(dataset, tmp_path):
     proc = _finetune(tmp_path / "x", dataset, "--backbone", "llava", check=False)
     assert proc.returncode != 0 and "--llava-dir" in proc.stderr
     proc = _finetune(tmp_path / "y", tmp_path / "nowhere", check=False)
-    assert proc.returncode != 0 and "not a finished dataset" in proc.stderr
+    assert proc.returncode == 2 and f"--dataset {tmp_path / 'nowhere'}: no dataset.json there" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "y").exists()
 
 
 def test_criticgpt_backend_labels_pairs_through_the_labeller(reference, dataset, tmp_path):
