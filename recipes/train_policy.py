@@ -306,7 +306,7 @@ def run(config: TrainPolicyConfig) -> dict:
         feedback.save()
         frame = counters["steps"] * config.action_repeat
         for k, v in record.items():
-            if isinstance(v, (int, float)) and v is not None and k not in ("round", "step"):
+            if isinstance(v, (int, float)) and k not in ("round", "step"):
                 logger.log_scalar(f"feedback/{k}", v, step=frame)
         print(f"feedback round {record['round']} at frame {frame}: {record['labels_total']} labels, teacher "
               f"agreement {record['teacher_agreement']}, reward held-out agreement {record['heldout_agreement']:.3f}")
