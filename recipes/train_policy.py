@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -44,15 +43,12 @@ from typing import Optional
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from recipes._config import apply_preset, cfg, start_run
 from rlaif.agents import (
-    AGENTS, REWARDS, PolicyEnvConfig, PolicyEnvFactory, latest_checkpoint, load_checkpoint, make_agent,
-    make_policy_collector, make_policy_env, make_policy_replay, save_checkpoint,
+    AGENTS, REWARDS, LoopConfig, PolicyEnvConfig, make_agent, make_policy_env, make_policy_replay, train_policy_loop,
 )
 from rlaif.envs import get_task
-from rlaif.eval import evaluate_policy, record_episode
 from rlaif.utils.logging import LOGGERS, make_logger
 
 PRESETS: dict[str, dict] = {
@@ -282,127 +278,17 @@ def run(config: TrainPolicyConfig) -> dict:
     probe.close()
     agent = agent_for(config, action_spec, device)
     replay = replay_for(config, out / "replay_scratch")
-    ckpt_root = out / "checkpoint"
-    counters = {"steps": 0, "updates": 0, "episodes_started": 0, "resumes": 0, "evals": [], "next_eval": 0}
-    latest = latest_checkpoint(ckpt_root)
-    if latest is not None:
-        counters = load_checkpoint(latest, agent, replay)
-        counters["resumes"] += 1
-        agent.set_step(counters["steps"])
-        print(f"resumed from {latest} at frame {counters['steps'] * config.action_repeat}")
     logger = make_logger(config.logger, out / "logs", "train_policy",
                          run_name=f"train_policy-{config.task}-{config.reward}-{config.seed}")
     feedback = make_feedback(config, out) if config.reward == "online" else None
-    extend_kwargs = {}
-    if feedback is not None:
-        from rlaif.reward import ORACLE_KEYS
-
-        extend_kwargs = {"extra_keys": ORACLE_KEYS}  # the ground truth of each segment, for the logs
-
-    def ask_teacher() -> None:
-        """One feedback round, checkpointed first: a kill during it resumes here and asks nothing twice."""
-        save_checkpoint(ckpt_root, agent, replay, counters)
-        record = feedback.query(replay, counters["steps"])
-        feedback.save()
-        frame = counters["steps"] * config.action_repeat
-        for k, v in record.items():
-            if isinstance(v, (int, float)) and k not in ("round", "step"):
-                logger.log_scalar(f"feedback/{k}", v, step=frame)
-        print(f"feedback round {record['round']} at frame {frame}: {record['labels_total']} labels, teacher "
-              f"agreement {record['teacher_agreement']}, reward held-out agreement {record['heldout_agreement']:.3f}")
-
-    # A state-based agent is evaluated without rendering: success and the env's dense return need no pixels,
-    # so the training reward's return is only reported when it is cheap (env / sparse) or drqv2 renders anyway.
-    eval_pixels = config.agent == "drqv2"
-    eval_reward = eval_pixels or not config.pixels_needed
-    eval_env = make_policy_env(envs, seed=config.seed + 10_000, pixels=eval_pixels, reward=eval_reward)
-    total = config.total_steps
-    seed_steps = config.seed_frames // config.action_repeat
-    eval_every_steps = max(1, config.eval_every // config.action_repeat)
-    steps_left = total - counters["steps"]
-    gen = torch.Generator().manual_seed(config.seed * 7919 + counters["steps"])
-
-    def do_eval(final: bool = False) -> None:
-        frame = counters["steps"] * config.action_repeat
-        record = config.eval_video and (config.agent == "drqv2" or final)
-        metrics, video = evaluate_policy(agent.policy, eval_env, config.eval_episodes, record=record)
-        if not eval_reward:
-            metrics["return"] = None
-        if record and video is None:  # state-based agent: render one episode for the video / frames strip
-            render_env = make_policy_env(envs, seed=config.seed + 20_000, pixels=True, reward=False)
-            video = record_episode(agent.policy, render_env)
-            render_env.close()
-        metrics["frame"] = frame
-        counters["evals"].append(metrics)
-        for k in ("success_rate", "return", "env_return"):
-            if metrics[k] is not None:
-                logger.log_scalar(f"eval/{k}", metrics[k], step=frame)
-        if video is not None:
-            from rlaif.utils.video import write_video
-
-            write_video(out / "videos" / f"eval_{frame:07d}.mp4", video, fps=15)
-            logger.log_video("eval/video", torch.from_numpy(video).unsqueeze(0), step=frame)
-            if final:
-                t = video.shape[0]
-                np.savez_compressed(out / "final_frames.npz", frames=video[[0, t // 2, t - 1]],
-                                    steps=np.array([0, t // 2, t - 1]), success=metrics["success_rate"])
-
-    if counters["steps"] == 0 and not counters["evals"]:
-        do_eval()
-        counters["next_eval"] = eval_every_steps
-    if feedback is not None and len(replay):
-        replay.relabel(lambda rows: feedback.reward(rows.get("pixels")))  # the saved reward model's labels
-        if feedback.due(counters["steps"]):
-            ask_teacher()  # a run killed during a round takes it up again before collecting
-    if steps_left > 0:
-        seed = config.seed + 100_003 * counters["resumes"]
-        factories = [PolicyEnvFactory(envs, seed + 1000 * i) for i in range(config.workers)]
-        collector = make_policy_collector(factories, agent.policy, frames_per_batch=config.frames_per_batch,
-                                          total_frames=steps_left, random_frames=max(0, seed_steps - counters["steps"]),
-                                          policy_device=device)
-        bar = tqdm(total=total * config.action_repeat, initial=counters["steps"] * config.action_repeat,
-                   desc=f"train-policy {config.agent}/{config.reward}", unit="frame", disable=not config.progress)
-        t0, f0 = time.perf_counter(), counters["steps"]
-        last = {}
-        for batch in collector:
-            batch = batch.to("cpu")
-            steps = batch.numel()
-            counters["steps"] += steps
-            counters["episodes_started"] += int((batch["step_count"] == 0).sum())
-            if feedback is not None:
-                batch.set(("next", "reward"), feedback.reward(batch.get(("next", "pixels"))))
-            replay.extend_batch(batch, **extend_kwargs)
-            agent.set_step(counters["steps"])
-            if counters["steps"] >= seed_steps:
-                for _ in range(max(1, steps // config.update_every)):
-                    sample = replay.sample(config.batch_size, generator=gen).to(device)
-                    last = agent.update(sample)
-                    counters["updates"] += 1
-                if config.workers > 1:
-                    collector.update_policy_weights_()
-            frame = counters["steps"] * config.action_repeat
-            bar.update(steps * config.action_repeat)
-            fps = (counters["steps"] - f0) * config.action_repeat / max(time.perf_counter() - t0, 1e-9)
-            bar.set_postfix(fps=f"{fps:.0f}", sr=counters["evals"][-1]["success_rate"] if counters["evals"] else 0)
-            logger.log_scalar("train/fps", fps, step=frame)
-            logger.log_scalar("train/reward", float(batch["next", "reward"].mean()), step=frame)
-            for k, v in last.items():
-                logger.log_scalar(f"train/{k}", v, step=frame)
-            if feedback is not None and feedback.due(counters["steps"]) and counters["steps"] < total:
-                ask_teacher()
-            if counters["steps"] >= counters["next_eval"] or counters["steps"] >= total:
-                if counters["steps"] < total:
-                    do_eval()
-                counters["next_eval"] += eval_every_steps
-                counters["fps"] = fps
-                save_checkpoint(ckpt_root, agent, replay, counters)
-            if counters["steps"] >= total:
-                break
-        collector.shutdown()
-        bar.close()
-    if not counters["evals"] or counters["evals"][-1]["frame"] != total * config.action_repeat:
-        do_eval(final=True)
-    eval_env.close()
+    loop = LoopConfig(total_steps=config.total_steps, seed_steps=config.seed_frames // config.action_repeat,
+                      eval_every_steps=max(1, config.eval_every // config.action_repeat),
+                      update_every=config.update_every, batch_size=config.batch_size, workers=config.workers,
+                      frames_per_batch=config.frames_per_batch, eval_episodes=config.eval_episodes,
+                      eval_video=config.eval_video, action_repeat=config.action_repeat, seed=config.seed,
+                      progress=config.progress, label=f"{config.agent}/{config.reward}")
+    counters = train_policy_loop(envs, agent, replay, out, loop, logger=logger, feedback=feedback, device=device,
+                                 eval_pixels=config.agent == "drqv2")
     result = {
         "task": config.task, "agent": config.agent, "reward": config.reward, "seed": config.seed,
         "frames": counters["steps"] * config.action_repeat, "updates": counters["updates"],

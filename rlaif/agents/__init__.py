@@ -18,12 +18,14 @@ from rlaif.agents.training import (
     AGENTS, REWARDS, DrQV2Agent, PolicyEnvConfig, PolicyEnvFactory, make_agent, make_policy_collector, make_policy_env,
     make_policy_replay, make_reward_transform,
 )
+from rlaif.agents.loop import LoopConfig, train_policy_loop
 
 __all__ = [
     "AGENTS",
     "REWARDS",
     "CheckpointError",
     "DrQV2Agent",
+    "LoopConfig",
     "PolicyEnvConfig",
     "PolicyEnvFactory",
     "latest_checkpoint",
@@ -34,6 +36,7 @@ __all__ = [
     "make_policy_replay",
     "make_reward_transform",
     "save_checkpoint",
+    "train_policy_loop",
     "Actor",
     "Critic",
     "DrQV2Loss",
