@@ -40,8 +40,10 @@ from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_target_weights, vision_targets,
 )
+from rlaif.critic.backbone import extra_vision_episodes  # noqa: E402
 from rlaif.critic.diagnostics import feature_probe  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
+from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
 
 VARIANTS = {
     "preset": {"steps": 1500},
@@ -50,8 +52,16 @@ VARIANTS = {
     "wide": {"steps": 1500, "channels": 64},
     "steps500": {"steps": 500},
     "random": {"steps": 0},
+    "colour": {"steps": 1500, "colour": 0.5},
+    "colour500": {"steps": 500, "colour": 0.5},
+    "aux": {"steps": 1500, "extra": True},
+    "aux500": {"steps": 500, "extra": True},
+    "aux3000": {"steps": 3000, "extra": True},
+    "aux-colour": {"steps": 1500, "extra": True, "colour": 0.5},
+    "aux3000-colour": {"steps": 3000, "extra": True, "colour": 0.5},
 }
-"""Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels."""
+"""Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
+augmentation strength, and ``extra``: the frames of ``--extra-stores`` join the pretraining."""
 
 
 def episodes_of(ds: InstructionDataset) -> list[str]:
@@ -71,6 +81,8 @@ def main() -> None:
     parser.add_argument("--dataset", required=True, help="a validation dataset (its test split: held-out training tasks)")
     parser.add_argument("--variants", default="preset,steps6000", help=f"comma-separated, of {sorted(VARIANTS)}")
     parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out")
+    parser.add_argument("--extra-stores", default="", help="comma-separated trajectory stores of other tasks, "
+                        "for the variants with extra=True (the finetune flag --vision-extra-stores)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="vision_transfer", help="results/<name>.json")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -92,8 +104,15 @@ def main() -> None:
     held = torch.zeros(len(train_ids), dtype=torch.bool)
     held[torch.randperm(len(train_ids), generator=g)[:int(round(args.holdout * len(train_ids)))]] = True
     fit = ~held[owner]
+    extra = [r for r in args.extra_stores.split(",") if r]
+    if any(VARIANTS[n].get("extra") for n in names):
+        if not extra:
+            parser.error("the variants with extra=True need --extra-stores")
+        refuse = set(TEST_TASKS) | set(meta.get("test_tasks", []))
+        extra_frames, extra_targets = vision_targets(extra_vision_episodes(extra, store.settings, refuse))
+        print(json.dumps({"extra_frames": len(extra_frames)}), flush=True)
     test_frames, test_targets = vision_targets(store.load(e) for e in episodes_of(data["test"]))
-    pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}")])
+    pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
              for s, d in data.items()}
     rows, records = [], []
     for name in names:
@@ -102,8 +121,11 @@ def main() -> None:
         weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
         start = time.perf_counter()
         if v["steps"]:
-            _, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=v["steps"], seed=args.seed,
-                                      weights=weights)
+            x, y = frames[fit], targets[fit]
+            if v.get("extra"):
+                x, y = torch.cat([x, extra_frames]), torch.cat([y, extra_targets])
+            _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed, weights=weights,
+                                      colour=v.get("colour", 0.0), progress=False)
             heldout = evaluate_vision(encoder, head, frames[~fit], targets[~fit])
             transfer = evaluate_vision(encoder, head, test_frames, test_targets)
         else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful

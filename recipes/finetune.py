@@ -35,9 +35,9 @@ import torch.distributed as dist
 from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
 
-from recipes._config import cfg, config_to_dict, require_dir
+from recipes._config import InputError, cfg, config_to_dict, require_dir
 from rlaif.critic import CompactConfig, CriticGPT
-from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone
+from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone, check_extra_vision_stores, vision_refused_tasks
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
 from rlaif.critic.data import encode_split, epoch_batches, split_text, take
 from rlaif.data.dataset import InstructionDataset
@@ -85,6 +85,11 @@ class FinetuneConfig:
                                         "'uniform' (every target alike, the earlier recipe)")
     vision_holdout: float = cfg(0.1, "compact: share of the training episodes held out of vision pretraining "
                                      "for its held-out check")
+    vision_colour: float = cfg(0.0, "compact: strength of the random colour augmentation of the vision "
+                                    "pretraining (permuted channels, gains; 0 = shifts only)")
+    vision_extra_stores: tuple[str, ...] = cfg((), "compact: more trajectory stores (`rlaif collect`, same "
+                                                   "camera/size/stride) whose frames join the vision pretraining "
+                                                   "only; a store holding a test task is refused")
     vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
     lm_dim: int = cfg(128, "compact: LM width")
     lm_layers: int = cfg(4, "compact: LM layers")
@@ -104,6 +109,8 @@ class FinetuneConfig:
             raise ValueError("backbone 'llava' needs --llava-dir DIR (a local llava-hf LLaVA-1.5 checkpoint)")
         if self.vision_weighting not in ("rule", "uniform"):
             raise ValueError(f"vision_weighting must be 'rule' or 'uniform', got {self.vision_weighting!r}")
+        if self.vision_colour < 0:
+            raise ValueError(f"vision_colour must be >= 0, got {self.vision_colour}")
         if not 0.0 <= self.vision_holdout < 1.0:
             raise ValueError(f"vision_holdout must be in [0, 1), got {self.vision_holdout}")
         if self.batch_size < 1 or self.micro_batch < 1 or self.epochs <= 0:
@@ -160,12 +167,26 @@ def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None) -> CriticS
 
 
 
+def _check_extra_stores(config: FinetuneConfig) -> None:
+    """``--vision-extra-stores`` must be recorded like the dataset's store and hold no test task (before any work)."""
+    from rlaif.collect import TrajectoryStore
+
+    train = InstructionDataset(config.dataset, "train", check_videos=False)
+    settings = TrajectoryStore(train.manifest["store"]["root"]).settings
+    try:
+        check_extra_vision_stores(config.vision_extra_stores, settings, vision_refused_tasks(train))
+    except ValueError as exc:
+        raise InputError(f"--vision-extra-stores: {exc}") from exc
+
+
 # ---------------------------------------------------------------------- run
 def run(config: FinetuneConfig) -> dict:
     require_dir("--dataset", config.dataset, "dataset.json", "build it with `rlaif dataset` (or let an interrupted "
                                                              "build finish)")
     require_dir("--backbone-dir", config.backbone_dir, "backbone.json", "pass the RUN/backbone directory of an "
                                                                         "earlier compact `rlaif finetune`")
+    if config.vision_extra_stores and config.backbone == "compact" and not config.backbone_dir:
+        _check_extra_stores(config)
     rank, world = _dist(config.device)
     if world > 1 and config.device == "cuda":
         config.device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"

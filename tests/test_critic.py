@@ -315,3 +315,19 @@ def test_frame_transcript_is_laid_out_like_the_video_tokens():
     assert VIDEO_TOKEN not in lm_pretraining_text([entry])[0]
     with pytest.raises(ValueError, match="no 'shown'"):
         frame_transcript({"id": "old"})
+
+
+def test_random_colour_permutes_channels_per_image_and_is_seeded():
+    from rlaif.utils.image import random_colour
+
+    x = torch.zeros(64, 3, 4, 4, dtype=torch.uint8)
+    x[:, 0] = 200  # a red image
+    assert random_colour(x, 0.0) is x
+    a = random_colour(x, 0.3, torch.Generator().manual_seed(0))
+    b = random_colour(x, 0.3, torch.Generator().manual_seed(0))
+    assert a.dtype == torch.uint8 and a.shape == x.shape and torch.equal(a, b)
+    brightest = a.float().mean((2, 3)).argmax(1)  # where the red went, per image
+    assert set(brightest.tolist()) == {0, 1, 2}
+    assert int((a.float().mean((2, 3)).max(1).values - 200).abs().max()) <= 200 * 0.3 + 255 * 0.3 / 4 + 1
+    with pytest.raises(ValueError, match="RGB"):
+        random_colour(torch.zeros(1, 4, 2, 2, dtype=torch.uint8), 0.5)

@@ -292,3 +292,34 @@ def test_truncated_adapters_name_the_file_and_the_fix(reference, tmp_path):
     f.write_bytes(f.read_bytes()[:100])
     with pytest.raises(ValueError, match=r"trainable.safetensors is not a readable safetensors file.*rlaif finetune"):
         load_run_critic(ckpt)
+
+
+def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference, dataset, tmp_path):
+    from rlaif.collect import TrajectoryStore
+    from rlaif.critic.compact import vision_targets
+
+    settings = RecordingSettings(image_size=32, frame_stride=10)
+    other = tmp_path / "other"
+    collect_episodes(str(other), plan_episodes(("door-open",), 2, (0.0, 1.0), seed=1), settings=settings,
+                     progress=False)
+    out = tmp_path / "aux"
+    _finetune(out, dataset, "--epochs", "0.5", "--vision-extra-stores", str(other), "--vision-colour", "0.5")
+    store = TrajectoryStore(other)
+    n_extra = len(vision_targets(store.load(e) for e in store.episode_ids())[0])
+    base = json.loads((reference / "backbone" / "backbone.json").read_text())
+    got = json.loads((out / "backbone" / "backbone.json").read_text())
+    assert n_extra > 0 and got["vision_frames"] == base["vision_frames"] + n_extra
+    assert got["recipe"]["vision_colour"] == 0.5 and got["recipe"]["vision_extra_stores"] == [str(other)]
+    assert got["vision_heldout"]["episodes"] == base["vision_heldout"]["episodes"]  # held out of the dataset only
+
+    # the dataset's test task (reach) in an extra store, or another recording, is refused before any work
+    bad = tmp_path / "bad"
+    collect_episodes(str(bad), plan_episodes(("reach",), 1, (1.0,), seed=2), settings=settings, progress=False)
+    proc = _finetune(tmp_path / "refused", dataset, "--vision-extra-stores", str(bad), check=False)
+    assert proc.returncode == 2 and "holds test tasks ['reach']" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "refused").exists()
+    wide = tmp_path / "wide"
+    collect_episodes(str(wide), plan_episodes(("door-open",), 1, (1.0,), seed=3),
+                     settings=RecordingSettings(image_size=48, frame_stride=10), progress=False)
+    proc = _finetune(tmp_path / "refused2", dataset, "--vision-extra-stores", str(wide), check=False)
+    assert proc.returncode == 2 and "other settings" in proc.stderr and "image_size" in proc.stderr

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import torch
 
@@ -17,7 +18,8 @@ from rlaif.critic.data import encode_split
 from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
 from rlaif.utils.io import atomic_dir
 
-__all__ = ["BackboneRecipe", "build_compact_backbone"]
+__all__ = ["BackboneRecipe", "build_compact_backbone", "check_extra_vision_stores", "extra_vision_episodes",
+           "vision_refused_tasks"]
 
 
 @dataclass
@@ -30,11 +32,56 @@ class BackboneRecipe:
     vision_steps: int = 1500
     vision_weighting: str = "rule"
     vision_holdout: float = 0.1
+    vision_colour: float = 0.0
+    vision_extra_stores: tuple[str, ...] = ()
     tokens_per_frame: int = 1
     lm_transcript: bool = True
     mm_steps: int = 500
     mm_align: float = 1.0
     mm_train_lm: bool = False
+
+
+def check_extra_vision_stores(roots, settings: dict, refuse: Iterable[str]) -> list[tuple[object, list]]:
+    """Open the trajectory stores ``roots`` and check, before any work, that they were recorded like the
+    dataset's store (``settings``: camera, image size, frame stride) and hold none of the tasks in ``refuse``
+    (the dataset's test tasks and the registry's). Returns ``(store, episode metas)`` per root; raises
+    ``ValueError`` saying what is wrong and what to do."""
+    from rlaif.collect import TrajectoryStore
+
+    refuse, out = set(refuse), []
+    for root in roots:
+        try:
+            store = TrajectoryStore(root)
+        except FileNotFoundError as exc:
+            raise ValueError(f"extra vision store {root}: {exc}; record it with `rlaif collect`") from exc
+        if store.settings != settings:
+            diff = {k: (settings.get(k), store.settings.get(k)) for k in sorted(set(settings) | set(store.settings))
+                    if settings.get(k) != store.settings.get(k)}
+            raise ValueError(f"extra vision store {root} was recorded with other settings than the dataset's "
+                             f"store (dataset, extra): {diff}; record it with the same camera, image size and "
+                             "frame stride")
+        metas = store.metas()
+        bad = sorted({m.task for m in metas} & refuse)
+        if bad:
+            raise ValueError(f"extra vision store {root} holds test tasks {bad}: the critic is scored on them, "
+                             "so its vision encoder must not see them; record the extra store without them")
+        out.append((store, metas))
+    return out
+
+
+def extra_vision_episodes(roots, settings: dict, refuse: Iterable[str]) -> list:
+    """Every episode of the stores ``roots``, checked by :func:`check_extra_vision_stores`: frames for the
+    vision pretraining only (no pairs, no text). The encoder may see other tasks, the way CLIP saw other
+    images; never the tasks the critic is scored on."""
+    return [store.load(m.episode_id) for store, metas in check_extra_vision_stores(roots, settings, refuse)
+            for m in metas]
+
+
+def vision_refused_tasks(train) -> set[str]:
+    """Tasks no extra vision store may hold: the registry's test tasks and the dataset's test split."""
+    from rlaif.envs.tasks import TEST_TASKS
+
+    return set(TEST_TASKS) | set(train.manifest["config"].get("test_tasks", []))
 
 
 def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, progress: bool = True) -> Path:
@@ -60,10 +107,16 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     held = torch.zeros(len(episode_ids), dtype=torch.bool)
     held[torch.randperm(len(episode_ids), generator=g)[:n_held]] = True
     fit = ~held[owner]
+    if recipe.vision_extra_stores:
+        extra_frames, extra_targets = vision_targets(
+            extra_vision_episodes(recipe.vision_extra_stores, store.settings, vision_refused_tasks(train)))
+        frames, targets = torch.cat([frames, extra_frames]), torch.cat([targets, extra_targets])
+        fit = torch.cat([fit, torch.ones(len(extra_frames), dtype=torch.bool)])
     encoder = CompactVisionEncoder(channels=sizes.vision_channels, dim=sizes.vision_dim)
     weights = vision_target_weights() if recipe.vision_weighting == "rule" else torch.ones(targets.shape[1])
     vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=recipe.vision_steps,
-                                          seed=recipe.seed, weights=weights, progress=progress)
+                                          seed=recipe.seed, weights=weights, colour=recipe.vision_colour,
+                                          progress=progress)
     vision_check = evaluate_vision(encoder, head, frames[~fit], targets[~fit]) if n_held else {}
     # Stage 1 (LLaVA's pretraining): the projector learns to read both trajectories' video tokens on captions.
     projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,

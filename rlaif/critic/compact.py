@@ -40,7 +40,7 @@ from rlaif.critic.lora import LoRAConfig
 from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
 from rlaif.critic.splice import IGNORE_INDEX, ChatFormat, pad_right
 from rlaif.data.templates import VIDEO_TOKEN
-from rlaif.utils.image import RandomShiftsAug
+from rlaif.utils.image import RandomShiftsAug, random_colour
 
 __all__ = [
     "CompactConfig",
@@ -224,12 +224,14 @@ def evaluate_vision(encoder: CompactVisionEncoder, head: VisionHead, frames: tor
 
 def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets: torch.Tensor, *,
                     steps: int = 1500, batch_size: int = 64, lr: float = 2e-3, seed: int = 0,
-                    weights: torch.Tensor | None = None, progress: bool = True) -> tuple[list[float], VisionHead]:
+                    weights: torch.Tensor | None = None, colour: float = 0.0,
+                    progress: bool = True) -> tuple[list[float], VisionHead]:
     """Fit ``encoder`` + a linear head to standardised ``targets`` (weighted MSE); returns the loss curve and head.
 
     ``weights`` over the targets (default :func:`vision_target_weights`). Light
     augmentation (random shifts of up to 4 pixels) keeps the features from
-    memorising exact frames.
+    memorising exact frames; ``colour > 0`` adds :func:`~rlaif.utils.image.random_colour`
+    of that strength (permuted channels, gains), so that a task's colours stop being a cue for its success.
     """
     g = torch.Generator().manual_seed(seed)
     weights = vision_target_weights() if weights is None else weights
@@ -248,6 +250,7 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     for _ in tqdm(range(steps), desc="pretrain vision", disable=not progress):
         idx = torch.randint(len(frames), (batch_size,), generator=g)
         x = shifts(frames[idx], torch.randint(0, 9, (batch_size, 1, 1, 2), generator=g))
+        x = random_colour(x, colour, g)
         pred = head(encoder(x).mean((1, 2)))
         loss = (((pred - z[idx]) ** 2).mean(0) * weights).sum()
         opt.zero_grad(set_to_none=True)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["CLIP_MEAN", "CLIP_STD", "RandomShiftsAug"]
+__all__ = ["CLIP_MEAN", "CLIP_STD", "RandomShiftsAug", "random_colour"]
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 """CLIP's per-channel image mean (RGB, 0-1 scale): LLaVA-1.5's tower and the official LIV encoder."""
@@ -58,3 +58,28 @@ class RandomShiftsAug(nn.Module):
         base_grid = torch.cat([arange, arange.transpose(1, 0)], dim=2).unsqueeze(0).repeat(n, 1, 1, 1)
         grid = base_grid + shift.to(x.dtype) * (2.0 / (h + 2 * self.pad))
         return F.grid_sample(x, grid, padding_mode="zeros", align_corners=False)
+
+
+def random_colour(x: torch.Tensor, strength: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random appearance of uint8 images ``(N, 3, H, W)``, each image its own: the RGB channels permuted, then
+    a per-channel gain in ``[1 - strength, 1 + strength]`` and a brightness offset of up to ``strength / 4``
+    of the range. Colour then says little about which task (or object) a frame shows, while geometry, the
+    arm and what moved are kept. ``strength=0`` returns ``x`` unchanged.
+
+    Examples:
+        >>> x = torch.full((2, 3, 4, 4), 100, dtype=torch.uint8)
+        >>> random_colour(x, 0.5, torch.Generator().manual_seed(0)).dtype
+        torch.uint8
+    """
+    if strength < 0:
+        raise ValueError(f"strength must be >= 0, got {strength}")
+    if strength == 0:
+        return x
+    n, c = x.shape[:2]
+    if c != 3:
+        raise ValueError(f"random_colour needs RGB images (N, 3, H, W), got {tuple(x.shape)}")
+    perm = torch.argsort(torch.rand(n, 3, generator=generator), dim=1)  # (N, 3) a permutation per image
+    y = torch.gather(x, 1, perm[:, :, None, None].expand_as(x).to(x.device)).float()
+    gain = 1.0 + strength * (2.0 * torch.rand(n, 3, 1, 1, generator=generator) - 1.0)
+    offset = 255.0 * strength / 4.0 * (2.0 * torch.rand(n, 1, 1, 1, generator=generator) - 1.0)
+    return (y * gain.to(y.device) + offset.to(y.device)).clamp_(0, 255).to(torch.uint8)
