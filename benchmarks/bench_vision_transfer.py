@@ -14,7 +14,9 @@ scores, per variant,
   features, trajectory 2 minus trajectory 1) on the training pairs, the
   held-out tasks' pairs and every per-task set.
 
-The named baseline is ``preset`` (the cpu preset's vision pretraining); the
+The named baseline is ``preset`` (the cpu preset's vision pretraining: 500 steps
+since session 5; the committed ``vision_transfer_steps.json`` / ``_objective.json``
+predate that and name the 1500-step recipe ``preset``, each record says its steps); the
 ``ratio`` columns are each variant's held-out-task probe accuracy and success
 balanced accuracy over the baseline's, from the same run.
 
@@ -46,19 +48,18 @@ from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
 
 VARIANTS = {
-    "preset": {"steps": 1500},
+    "preset": {"steps": 500},
+    "steps1500": {"steps": 1500},
     "steps6000": {"steps": 6000},
     "uniform": {"steps": 1500, "weighting": "uniform"},
     "wide": {"steps": 1500, "channels": 64},
-    "steps500": {"steps": 500},
     "random": {"steps": 0},
-    "colour": {"steps": 1500, "colour": 0.5},
-    "colour500": {"steps": 500, "colour": 0.5},
-    "aux": {"steps": 1500, "extra": True},
-    "aux500": {"steps": 500, "extra": True},
+    "colour": {"steps": 500, "colour": 0.5},
+    "colour1500": {"steps": 1500, "colour": 0.5},
+    "aux": {"steps": 500, "extra": True},
+    "aux1500": {"steps": 1500, "extra": True},
     "aux3000": {"steps": 3000, "extra": True},
-    "aux-colour": {"steps": 1500, "extra": True, "colour": 0.5},
-    "aux3000-colour": {"steps": 3000, "extra": True, "colour": 0.5},
+    "aux1500-colour": {"steps": 1500, "extra": True, "colour": 0.5},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, and ``extra``: the frames of ``--extra-stores`` join the pretraining."""
@@ -86,6 +87,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="vision_transfer", help="results/<name>.json")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--work", default="runs/bench_vision", help="per-variant records (WORK/NAME.jsonl): a "
+                        "rerun after a kill skips the variants already measured")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -115,8 +118,24 @@ def main() -> None:
     pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
              for s, d in data.items()}
     rows, records = [], []
+    work = os.path.join(args.work, f"{args.name}.jsonl")
+    os.makedirs(args.work, exist_ok=True)
+    key = {"dataset": os.path.abspath(args.dataset), "extra_stores": [os.path.abspath(r) for r in extra],
+           "seed": args.seed, "holdout": args.holdout}
+    done = {}
+    if os.path.exists(work):
+        for line in open(work):
+            try:
+                r = json.loads(line)
+            except ValueError:  # a line cut by a kill
+                continue
+            if r.get("key") == key:
+                done[r["variant"]] = r
     for name in names:
         v = VARIANTS[name]
+        if name in done and all(done[name].get(k) == x for k, x in v.items()):
+            records.append(done[name])
+            continue
         encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
         weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
         start = time.perf_counter()
@@ -133,11 +152,16 @@ def main() -> None:
             heldout = transfer = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
         seconds = time.perf_counter() - start
         feats = {s: pair_features(encoder, f) for s, f in pairs.items()}
-        probe = feature_probe(feats["train"], data["train"].entries,
-                              {s: (feats[s], data[s].entries) for s in splits if s != "train"})
+        evals = {s: (feats[s], data[s].entries) for s in splits if s != "train"}
+        for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own
+            ids = [i for i, e in enumerate(data["test"].entries) if e["task"] == task]
+            evals[f"test:{task}"] = (feats["test"][ids], [data["test"].entries[i] for i in ids])
+        probe = feature_probe(feats["train"], data["train"].entries, evals)
         record = {"variant": name, **v, "pretrain_seconds": seconds, "heldout_episodes": heldout,
-                  "heldout_tasks": transfer, "probe": probe}
+                  "heldout_tasks": transfer, "probe": probe, "key": key}
         records.append(record)
+        with open(work, "a") as f:
+            f.write(json.dumps(record) + "\n")
         print(json.dumps({k: record[k] for k in ("variant", "pretrain_seconds")}), flush=True)
     base = records[0]
     for r in records:

@@ -24,7 +24,7 @@ import rlaif  # noqa: F401
 import torch
 
 from recipes._config import cfg, require_dir, start_run
-from recipes.finetune import FRACTIONS
+from rlaif.critic.training import FRACTIONS
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
 from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, score, write_table1
 from rlaif.data.dataset import InstructionDataset

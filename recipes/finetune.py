@@ -19,12 +19,10 @@ so N processes compute the same update as one.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
 import sys
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
@@ -32,17 +30,14 @@ from typing import Optional
 import rlaif  # noqa: F401  (headless GL backend first)
 import torch
 import torch.distributed as dist
-from tqdm.auto import tqdm
-from transformers import get_cosine_schedule_with_warmup
 
 from recipes._config import InputError, cfg, config_to_dict, require_dir
-from rlaif.critic import CompactConfig, CriticGPT
+from rlaif.critic import CompactConfig
 from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone, check_extra_vision_stores, vision_refused_tasks
-from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable, save_trainable
-from rlaif.critic.data import encode_split, epoch_batches, split_text, take
+from rlaif.critic.checkpoint import CriticSpec, build_critic
+from rlaif.critic.training import FRACTIONS, FinetuneSchedule, finetune_critic
 from rlaif.data.dataset import InstructionDataset
 
-FRACTIONS = (0.125, 0.25, 0.5, 1.0)
 _FREE = ("progress", "threads", "device", "save_every")  # fields a resumed run may change
 
 
@@ -145,19 +140,6 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     return build_compact_backbone(train, path, recipe, progress=config.progress)
 
 
-def _make_optimizer(critic: CriticGPT, config: FinetuneConfig, total_steps: int):
-    lora = [p for n, p in critic.named_parameters() if p.requires_grad and ".lora_" in n]
-    proj = [p for n, p in critic.named_parameters() if p.requires_grad and ".lora_" not in n]
-    opt = torch.optim.AdamW([{"params": lora, "lr": config.lr}, {"params": proj, "lr": config.projector_lr}],
-                            weight_decay=config.weight_decay)
-    warmup = max(1, int(round(config.warmup_ratio * total_steps)))
-    return opt, get_cosine_schedule_with_warmup(opt, warmup, total_steps)
-
-
-def fraction_steps(total_steps: int) -> dict[float, int]:
-    return {f: max(1, int(round(f * total_steps))) for f in FRACTIONS}
-
-
 def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None) -> CriticSpec:
     path = config.llava_dir if config.backbone == "llava" else str(config.backbone_dir or out / "backbone")
     return CriticSpec(backbone=config.backbone, path=str(Path(path).resolve()), tokens_per_frame=config.tokens_per_frame,
@@ -219,107 +201,16 @@ def run(config: FinetuneConfig) -> dict:
     if rank == 0:
         print(f"critic {critic.name}: {critic.parameter_report()}", file=sys.stderr)
 
-    features = encode_split(critic, train, progress=config.progress and rank == 0)
     standardize = config.standardize_features if config.standardize_features is not None else (
         config.backbone == "compact")
-    if standardize:
-        critic.projector.set_feature_stats(features)
-    prompts, answers = split_text(train)
-    steps_per_epoch = len(train) // config.batch_size
-    if steps_per_epoch == 0:
-        raise ValueError(f"the training split has {len(train)} samples, fewer than one batch of {config.batch_size}")
-    total_steps = max(1, int(round(config.epochs * steps_per_epoch)))
-    milestones = fraction_steps(total_steps)
-    opt, sched = _make_optimizer(critic, config, total_steps)
-    model = critic
-    if world > 1:
-        model = torch.nn.parallel.DistributedDataParallel(critic)
-
-    step = 0
-    state_dir = out / "state"
-    if (state_dir / "meta.json").exists():
-        meta = load_trainable(critic, state_dir)
-        opt.load_state_dict(torch.load(state_dir / "optim.pt", weights_only=True))
-        sched.load_state_dict(torch.load(state_dir / "sched.pt", weights_only=True))
-        step = int(meta["step"])
-        if rank == 0 and (out / "loss.jsonl").exists():  # drop log lines of steps the kill undid
-            kept = []
-            for line in (out / "loss.jsonl").read_text().splitlines():
-                try:
-                    if json.loads(line)["step"] <= step:
-                        kept.append(line)
-                except (ValueError, KeyError):  # a line cut by the kill
-                    pass
-            (out / "loss.jsonl").write_text("".join(k + "\n" for k in kept))
-        if rank == 0:
-            print(f"resuming from step {step}/{total_steps}", file=sys.stderr)
-
-    logger = None
+    schedule = FinetuneSchedule(epochs=config.epochs, batch_size=config.batch_size, micro_batch=config.micro_batch,
+                                lr=config.lr, projector_lr=config.projector_lr, warmup_ratio=config.warmup_ratio,
+                                weight_decay=config.weight_decay, seed=config.seed, save_every=config.save_every,
+                                standardize_features=standardize, device=config.device, progress=config.progress)
+    result = finetune_critic(critic, train, out, schedule, rank=rank, world=world, name=critic.name)
+    result.update(parameters=critic.parameter_report(),
+                  checkpoints={f"{f:g}": str(out / "checkpoints" / f"frac_{f:g}") for f in FRACTIONS})
     if rank == 0:
-        from torchrl.record.loggers import CSVLogger
-
-        logger = CSVLogger(exp_name="finetune", log_dir=str(out / "logs"))
-    bar = tqdm(total=total_steps, initial=step, desc="finetune", disable=not (config.progress and rank == 0))
-    history_path = out / "loss.jsonl"
-    t0 = time.time()
-    per_rank = config.batch_size // world
-    plan: tuple[int, list[list[int]]] = (-1, [])  # (epoch, this rank's batches of it)
-    while step < total_steps:
-        epoch, within = divmod(step, steps_per_epoch)
-        if plan[0] != epoch:
-            plan = (epoch, epoch_batches(len(train), config.batch_size, seed=config.seed, epoch=epoch, rank=rank,
-                                         world=world, drop_last=True))
-        batch = plan[1][within]
-        assert len(batch) == per_rank
-        # Answer tokens of the whole global batch, so every micro-batch's sum is scaled the same everywhere.
-        enc = critic.tokenize(take(prompts, batch), take(answers, batch))
-        count = (enc["labels"] != -100).sum().float().to(config.device)
-        if world > 1:
-            dist.all_reduce(count)
-        opt.zero_grad(set_to_none=True)
-        total = torch.zeros((), device=config.device)
-        # Dropout noise from (seed, step, rank) alone: a resumed run draws exactly what an uninterrupted one did.
-        torch.manual_seed(config.seed * 1_000_003 + step * world + rank)
-        micro = [list(range(s, min(s + config.micro_batch, per_rank))) for s in range(0, per_rank, config.micro_batch)]
-        for i, m in enumerate(micro):
-            ctx = model.no_sync() if (world > 1 and i < len(micro) - 1) else contextlib.nullcontext()
-            with ctx:
-                loss_sum, _ = model(enc["input_ids"][m].to(config.device), enc["attention_mask"][m].to(config.device),
-                                    enc["labels"][m].to(config.device), features[[batch[j] for j in m]].to(config.device))
-                (loss_sum * world / count).backward()  # DDP averages over ranks: * world gives the global mean
-            total += loss_sum.detach()
-        if world > 1:
-            dist.all_reduce(total)
-        loss = float((total / count).cpu())
-        torch.nn.utils.clip_grad_norm_([p for p in critic.parameters() if p.requires_grad], 1.0)
-        opt.step()
-        sched.step()
-        step += 1
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss:.3f}")
-        if rank == 0:
-            logger.log_scalar("loss", loss, step=step)
-            logger.log_scalar("lr", sched.get_last_lr()[0], step=step)
-            with history_path.open("a") as f:
-                f.write(json.dumps({"step": step, "loss": loss}) + "\n")
-            meta = {"step": step, "total_steps": total_steps, "epoch": step / steps_per_epoch, "loss": loss,
-                    "batch_size": config.batch_size, "backbone": config.backbone, "critic": critic.name}
-            for frac, s in milestones.items():
-                if s == step:
-                    save_trainable(out / "checkpoints" / f"frac_{frac:g}", critic, {**meta, "fraction": frac})
-            if step % config.save_every == 0 or step == total_steps:
-                def extra(tmp: Path) -> None:
-                    torch.save(opt.state_dict(), tmp / "optim.pt")
-                    torch.save(sched.state_dict(), tmp / "sched.pt")
-
-                save_trainable(state_dir, critic, meta, extra)
-    bar.close()
-    result = {"total_steps": total_steps, "steps_per_epoch": steps_per_epoch, "world_size": world,
-              "seconds_this_process": time.time() - t0, "parameters": critic.parameter_report(),
-              "checkpoints": {f"{f:g}": str(out / "checkpoints" / f"frac_{f:g}") for f in FRACTIONS}}
-    if rank == 0:
-        lines = [json.loads(x) for x in history_path.read_text().splitlines()] if history_path.exists() else []
-        result["final_loss"] = lines[-1]["loss"] if lines else None
         (out / "metrics.json").write_text(json.dumps(result, indent=2))
     if world > 1:
         dist.barrier()
