@@ -75,6 +75,7 @@ class CompareRewardsConfig:
     critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
     critic_verdict: str = cfg("scored", "online, criticgpt: generate | scored | binary")
     critic_swap: bool = cfg(True, "online, criticgpt: judge each pair in both orders (cancels position bias)")
+    oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0: PEBBLE's scripted teacher)")
     feedback_every: int = cfg(1000, "online: frames between queries")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
@@ -164,6 +165,8 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
                          "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
+                if teacher == "oracle":
+                    extra["oracle_margin"] = config.oracle_margin
                 rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online",
                              {"reward": r, "teacher": teacher, **schedule, **extra}))
         else:

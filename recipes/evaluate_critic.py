@@ -24,9 +24,9 @@ import rlaif  # noqa: F401
 import torch
 
 from recipes._config import cfg, require_dir, start_run
-from rlaif.critic.training import FRACTIONS
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
-from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, score, write_table1
+from rlaif.critic.training import FRACTIONS
+from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, per_task_scores, score, write_table1
 from rlaif.data.dataset import InstructionDataset
 from rlaif.utils import atomic_write_text
 
@@ -160,6 +160,7 @@ def run(config: EvaluateCriticConfig) -> dict:
             if name == "CriticGPT":
                 final_records[split] = records
     paths = write_table1(out, table)
+    atomic_write_text(out / "per_task.json", json.dumps(per_task_scores(datasets, final_records), indent=2))
     if config.diagnostics:
         write_diagnostics(config, out, rows, datasets, final_records)
     bpaths = write_table1(out, binary, "table1_binary")

@@ -116,6 +116,9 @@ class TrainPolicyConfig:
     mistake_rate: float = cfg(0.0, "online, oracle: B-Pref mistake probability")
     skip_threshold: float = cfg(0.0, "online, oracle: abstain when both segments fail below this progress")
     myopic_fraction: float = cfg(1.0, "online, oracle: judge only this last fraction of each segment")
+    oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0.1: the dataset's rule, which calls "
+                                    "most early-training segments comparable; 0: every differing pair decided, "
+                                    "as PEBBLE's scripted teacher)")
     feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames)")
     feedback_every: int = cfg(2000, "online: frames between queries")
     feedback_pairs: int = cfg(32, "online: pairs asked per query")
@@ -251,7 +254,8 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
     from rlaif.reward import OnlineFeedback, RewardModel, RewardModelConfig, load_reward_model, make_teacher
     labeller = make_teacher(config.teacher, task=config.task, cache=out / "feedback" / "labels.jsonl",
                             seed=config.seed, mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
-                            myopic_fraction=config.myopic_fraction, critic_run=config.critic_run,
+                            myopic_fraction=config.myopic_fraction, oracle_margin=config.oracle_margin,
+                            critic_run=config.critic_run,
                             critic_checkpoint=config.critic_checkpoint, critic_verdict=config.critic_verdict,
                             critic_swap=config.critic_swap, endpoint=config.endpoint,
                             remote_model=config.remote_model, batch_size=config.teacher_batch)

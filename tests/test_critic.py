@@ -331,3 +331,28 @@ def test_random_colour_permutes_channels_per_image_and_is_seeded():
     assert int((a.float().mean((2, 3)).max(1).values - 200).abs().max()) <= 200 * 0.3 + 255 * 0.3 / 4 + 1
     with pytest.raises(ValueError, match="RGB"):
         random_colour(torch.zeros(1, 4, 2, 2, dtype=torch.uint8), 0.5)
+
+
+def test_pretrain_vision_centres_targets_per_task_and_reverses_the_task_gradient():
+    from rlaif.critic.compact import CompactVisionEncoder, _GradReverse, pretrain_vision
+
+    x = torch.ones(3, requires_grad=True)
+    (_GradReverse.apply(x, 0.5) * torch.tensor([1.0, 2.0, 3.0])).sum().backward()
+    assert torch.allclose(x.grad, torch.tensor([-0.5, -1.0, -1.5]))  # identity forward, reversed gradient
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 255, (16, 3, 16, 16), dtype=torch.uint8, generator=g)
+    targets = torch.randn(16, 2, generator=g)
+    groups = torch.tensor([0] * 8 + [1] * 8)
+    targets[8:] += 10.0  # task 1's mean is far away: centring removes it
+    enc = CompactVisionEncoder(channels=8, dim=16)
+    losses, _ = pretrain_vision(enc, frames, targets, steps=3, batch_size=4, weights=torch.ones(2), groups=groups,
+                                centre_groups=True, adversary=1.0, progress=False)
+    assert len(losses) == 3 and all(l == l for l in losses)
+    # centred targets have a loss of order 1 per dimension from the start; uncentred ones carry the gap
+    plain, _ = pretrain_vision(CompactVisionEncoder(channels=8, dim=16), frames, targets, steps=1, batch_size=16,
+                               weights=torch.ones(2), progress=False)
+    centred, _ = pretrain_vision(CompactVisionEncoder(channels=8, dim=16), frames, targets, steps=1, batch_size=16,
+                                 weights=torch.ones(2), groups=groups, centre_groups=True, progress=False)
+    assert centred[0] < plain[0]
+    with pytest.raises(ValueError, match="groups"):
+        pretrain_vision(enc, frames, targets, steps=1, weights=torch.ones(2), adversary=1.0, progress=False)

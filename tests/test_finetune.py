@@ -158,6 +158,7 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
         own = diag["verdict_source"][split]["after_own_analysis"]
         assert own["correct"] == binary["CriticGPT"][split]["correct"]
     assert "Frame oracle" in (out / "diagnostics.md").read_text()
+    assert json.loads((out / "per_task.json").read_text()) == {}  # one task per split here: nothing to split
     again = subprocess.run(cmd, capture_output=True, text=True)  # cached replies: same table, no generation
     assert again.returncode == 0 and json.loads((out / "table1.json").read_text()) == table
     assert json.loads((out / "diagnostics.json").read_text()) == diag
@@ -323,3 +324,20 @@ def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference,
                      settings=RecordingSettings(image_size=48, frame_stride=10), progress=False)
     proc = _finetune(tmp_path / "refused2", dataset, "--vision-extra-stores", str(wide), check=False)
     assert proc.returncode == 2 and "other settings" in proc.stderr and "image_size" in proc.stderr
+
+
+def test_per_task_accuracy_splits_a_column_by_task():
+    from types import SimpleNamespace
+
+    from rlaif.critic.evaluate import per_task_scores
+
+    entries = [{"task": "a"}, {"task": "a"}, {"task": "b"}, {"task": "b"}, {"task": "b"}]
+    truth = [1, 2, 1, 2, 1]
+    said = [1, 2, 2, 2, 2]  # a: 2 of 2 right; b: 1 of 3
+    records = [{"index": i, "truth": t, "verdict": s, "binary_verdict": s} for i, (t, s) in enumerate(zip(truth, said))]
+    got = per_task_scores({"test": SimpleNamespace(entries=entries), "one": SimpleNamespace(entries=entries[:2])},
+                          {"test": records, "one": records[:2]})
+    assert set(got) == {"test"}  # a split of one task has nothing to split
+    assert got["test"]["a"]["binary"]["correct"] == 2 and got["test"]["a"]["binary"]["pairs"] == 2
+    assert got["test"]["b"]["binary"]["accuracy"] == pytest.approx(1 / 3)
+    assert got["test"]["b"]["generation"]["correct"] == 1

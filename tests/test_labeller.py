@@ -147,3 +147,14 @@ def test_remote_backend_bad_configuration():
         RemoteBackend("localhost:8000", "m")
     with pytest.raises(ValueError, match="needs the task"):
         CriticLabeller(RemoteBackend("http://127.0.0.1:9/v1", "m"))(_pairs(n=1))
+
+
+def test_oracle_margin_zero_decides_the_pairs_the_dataset_rule_calls_comparable():
+    from rlaif.reward import make_teacher
+
+    # both fail, progress 0.05 vs 0.06 (late reward / 10): within the rule's 0.1 margin
+    close = TensorDict({"segment_0": _segment(3, 10, None, 0.5), "segment_1": _segment(3, 10, None, 0.6, 1)}, [3])
+    rule = make_teacher("oracle", task="reach")(close.clone())  # the labeller writes into its input
+    pebble = make_teacher("oracle", task="reach", oracle_margin=0.0)(close.clone())
+    assert rule["preference"].tolist() == [0.5] * 3
+    assert pebble["preference"].tolist() == [1.0] * 3 and "progress_margin=0.0" in pebble["critic"]

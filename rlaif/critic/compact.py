@@ -26,11 +26,13 @@ LM's projections plus the trained projector (:mod:`recipes.finetune`).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import torch
+import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm.auto import tqdm
@@ -222,9 +224,23 @@ def evaluate_vision(encoder: CompactVisionEncoder, head: VisionHead, frames: tor
     return out
 
 
+class _GradReverse(torch.autograd.Function):
+    """Identity forward, gradient times ``-scale`` backward (DANN's gradient reversal layer)."""
+
+    @staticmethod
+    def forward(ctx, x, scale: float):
+        ctx.scale = scale
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return -ctx.scale * grad, None
+
+
 def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets: torch.Tensor, *,
                     steps: int = 1500, batch_size: int = 64, lr: float = 2e-3, seed: int = 0,
                     weights: torch.Tensor | None = None, colour: float = 0.0,
+                    groups: torch.Tensor | None = None, centre_groups: bool = False, adversary: float = 0.0,
                     progress: bool = True) -> tuple[list[float], VisionHead]:
     """Fit ``encoder`` + a linear head to standardised ``targets`` (weighted MSE); returns the loss curve and head.
 
@@ -232,6 +248,16 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     augmentation (random shifts of up to 4 pixels) keeps the features from
     memorising exact frames; ``colour > 0`` adds :func:`~rlaif.utils.image.random_colour`
     of that strength (permuted channels, gains), so that a task's colours stop being a cue for its success.
+
+    ``groups`` (one integer per frame, its task) enables two ways of keeping task identity out of the
+    features, for transfer to unseen tasks (a pair verdict compares two trajectories of one task, so only
+    differences within a task matter):
+
+    * ``centre_groups``: the targets are centred per task, so the share of the loss that recognising the
+      task would explain (its mean success and progress) is gone;
+    * ``adversary > 0``: a task classifier on the pooled features, trained through a gradient reversal
+      (DANN, Ganin et al. 2016) of that weight, ramped in as in DANN, pushes the encoder to features from
+      which the task cannot be read.
     """
     g = torch.Generator().manual_seed(seed)
     weights = vision_target_weights() if weights is None else weights
@@ -242,19 +268,34 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     head.mean.copy_(targets.mean(0))
     head.std.copy_(targets.std(0).clamp(min=1e-3))
     z = (targets - head.mean) / head.std
-    opt = torch.optim.AdamW(list(encoder.parameters()) + list(head.parameters()), lr=lr, weight_decay=1e-4)
+    params = list(encoder.parameters()) + list(head.parameters())
+    if (centre_groups or adversary) and (groups is None or groups.shape != (len(frames),)):
+        raise ValueError("centre_groups and adversary need groups: one task index per frame")
+    if centre_groups:
+        n = int(groups.max()) + 1
+        sums = torch.zeros(n, z.shape[1]).index_add_(0, groups, z)
+        z = z - (sums / torch.bincount(groups, minlength=n).clamp(min=1)[:, None])[groups]
+    task_head = None
+    if adversary:
+        task_head = nn.Linear(encoder.hidden_size, int(groups.max()) + 1)
+        params += list(task_head.parameters())
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     losses = []
     shifts = RandomShiftsAug(4)  # DrQ's augmentation (each frame its own shift), seeded through ``g``
     encoder.train()
-    for _ in tqdm(range(steps), desc="pretrain vision", disable=not progress):
+    for step in tqdm(range(steps), desc="pretrain vision", disable=not progress):
         idx = torch.randint(len(frames), (batch_size,), generator=g)
         x = shifts(frames[idx], torch.randint(0, 9, (batch_size, 1, 1, 2), generator=g))
         x = random_colour(x, colour, g)
-        pred = head(encoder(x).mean((1, 2)))
-        loss = (((pred - z[idx]) ** 2).mean(0) * weights).sum()
+        pooled = encoder(x).mean((1, 2))
+        loss = (((head(pooled) - z[idx]) ** 2).mean(0) * weights).sum()
+        total = loss
+        if task_head is not None:  # the classifier learns the task; the reversed gradient unlearns it
+            ramp = 2.0 / (1.0 + math.exp(-10.0 * step / max(1, steps))) - 1.0
+            total = loss + F.cross_entropy(task_head(_GradReverse.apply(pooled, adversary * ramp)), groups[idx])
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        total.backward()
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))

@@ -31,7 +31,8 @@ from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.templates import ANSWER_PREFIX, parse_verdict
 
-__all__ = ["TABLE1_COLUMNS", "SplitScore", "wilson_interval", "pick_pairs", "judge_split", "binary_prefix", "score", "table1_markdown",
+__all__ = ["TABLE1_COLUMNS", "SplitScore", "wilson_interval", "pick_pairs", "judge_split", "binary_prefix", "score", "per_task_scores",
+           "table1_markdown",
            "write_table1"]
 
 TABLE1_COLUMNS = {
@@ -145,6 +146,24 @@ def score(split: str, records: Sequence[dict], *, binary: bool = False) -> Split
         said_tie=sum(r["verdict"] == 0 for r in records),
     )
 
+
+
+def per_task_scores(datasets: dict, records: dict) -> dict:
+    """Accuracy per task (binary verdict and free generation) in every split with several tasks: ``{split:
+    {task: {"binary": ..., "generation": ...}}}`` from ``records`` (per split, :func:`judge_split`'s), so a
+    column's mean is not read as each task's."""
+    out = {}
+    for split, recs in records.items():
+        entries = datasets[split].entries
+        tasks = sorted({entries[r["index"]]["task"] for r in recs})
+        if len(tasks) < 2:
+            continue
+        out[split] = {}
+        for task in tasks:
+            sub = [r for r in recs if entries[r["index"]]["task"] == task]
+            out[split][task] = {"binary": score(f"{split}:{task}", sub, binary=True).to_dict(),
+                                "generation": score(f"{split}:{task}", sub).to_dict()}
+    return out
 
 def table1_markdown(rows: dict[str, dict[str, SplitScore]], columns: dict[str, str] = TABLE1_COLUMNS) -> str:
     """The paper's layout: one row per model, one column per split; accuracy (abstention rate in brackets)."""

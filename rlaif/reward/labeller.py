@@ -337,14 +337,19 @@ def make_teacher(kind: str, *, task: str, cache: str | os.PathLike | None = None
                  mistake_rate: float = 0.0, skip_threshold: float = 0.0, myopic_fraction: float = 1.0,
                  critic_run: str | None = None, critic_checkpoint: str = "frac_1", critic_device: str = "cpu",
                  critic_verdict: str = "generate", critic_swap: bool = False, endpoint: str | None = None,
-                 remote_model: str | None = None, batch_size: int = 64) -> CriticLabeller:
+                 remote_model: str | None = None, batch_size: int = 64,
+                 oracle_margin: float | None = None) -> CriticLabeller:
     """The :class:`CriticLabeller` of a recipe's ``--critic`` / ``--teacher`` choice, with its label cache.
 
-    ``oracle``: :class:`OracleBackend` with B-Pref's noise modes; ``criticgpt``: a ``rlaif finetune`` run
+    ``oracle``: :class:`OracleBackend` with B-Pref's noise modes and, with ``oracle_margin``, the rule's tie
+    margins (both; ``None`` keeps the dataset's rule, 0 decides every pair that differs at all, as PEBBLE's
+    scripted teacher); ``criticgpt``: a ``rlaif finetune`` run
     (:class:`~rlaif.critic.backend.CriticGPTBackend`, batched); ``remote``: an OpenAI-compatible endpoint.
     """
     if kind == "oracle":
-        backend = OracleBackend(mistake_rate=mistake_rate, skip_threshold=skip_threshold,
+        rule = PreferenceRule() if oracle_margin is None else PreferenceRule(time_margin=oracle_margin,
+                                                                             progress_margin=oracle_margin)
+        backend = OracleBackend(rule=rule, mistake_rate=mistake_rate, skip_threshold=skip_threshold,
                                 myopic_fraction=myopic_fraction, seed=seed)
     elif kind == "criticgpt":
         if not critic_run:
