@@ -42,7 +42,7 @@ from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_target_weights, vision_targets,
 )
-from rlaif.critic.backbone import extra_vision_episodes  # noqa: E402
+from rlaif.critic.backbone import check_extra_vision_stores, extra_vision_episodes  # noqa: E402
 from rlaif.critic.diagnostics import feature_probe  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
@@ -60,9 +60,16 @@ VARIANTS = {
     "aux1500": {"steps": 1500, "extra": True},
     "aux3000": {"steps": 3000, "extra": True},
     "aux1500-colour": {"steps": 1500, "extra": True, "colour": 0.5},
+    "centred": {"steps": 500, "centre": True},
+    "centred1500": {"steps": 1500, "centre": True},
+    "adv": {"steps": 500, "adversary": 1.0},
+    "adv1500": {"steps": 1500, "adversary": 1.0},
+    "centred-adv1500": {"steps": 1500, "centre": True, "adversary": 1.0},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
-augmentation strength, and ``extra``: the frames of ``--extra-stores`` join the pretraining."""
+augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining, ``centre``: targets
+centred per task, ``adversary``: the weight of a gradient-reversed task classifier (the success head's
+figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare)."""
 
 
 def episodes_of(ds: InstructionDataset) -> list[str]:
@@ -107,12 +114,21 @@ def main() -> None:
     held = torch.zeros(len(train_ids), dtype=torch.bool)
     held[torch.randperm(len(train_ids), generator=g)[:int(round(args.holdout * len(train_ids)))]] = True
     fit = ~held[owner]
+    train_tasks = [store.meta(e).task for e in train_ids]
+    task_index: dict[str, int] = {}
+    for t in train_tasks:
+        task_index.setdefault(t, len(task_index))
+    groups = torch.tensor([task_index[train_tasks[o]] for o in owner.tolist()])  # each frame's task
     extra = [r for r in args.extra_stores.split(",") if r]
     if any(VARIANTS[n].get("extra") for n in names):
         if not extra:
             parser.error("the variants with extra=True need --extra-stores")
         refuse = set(TEST_TASKS) | set(meta.get("test_tasks", []))
-        extra_frames, extra_targets = vision_targets(extra_vision_episodes(extra, store.settings, refuse))
+        extra_episodes = extra_vision_episodes(extra, store.settings, refuse)
+        extra_frames, extra_targets, extra_owner = vision_targets(extra_episodes, with_episode=True)
+        extra_tasks = [m.task for _, metas in check_extra_vision_stores(extra, store.settings, refuse) for m in metas]
+        for t in extra_tasks:
+            task_index.setdefault(t, len(task_index))
         print(json.dumps({"extra_frames": len(extra_frames)}), flush=True)
     test_frames, test_targets = vision_targets(store.load(e) for e in episodes_of(data["test"]))
     pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
@@ -140,11 +156,13 @@ def main() -> None:
         weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
         start = time.perf_counter()
         if v["steps"]:
-            x, y = frames[fit], targets[fit]
+            x, y, grp = frames[fit], targets[fit], groups[fit]
             if v.get("extra"):
-                x, y = torch.cat([x, extra_frames]), torch.cat([y, extra_targets])
+                extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
+                x, y, grp = torch.cat([x, extra_frames]), torch.cat([y, extra_targets]), torch.cat([grp, extra_groups])
             _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed, weights=weights,
-                                      colour=v.get("colour", 0.0), progress=False)
+                                      colour=v.get("colour", 0.0), groups=grp, centre_groups=v.get("centre", False),
+                                      adversary=v.get("adversary", 0.0), progress=False)
             heldout = evaluate_vision(encoder, head, frames[~fit], targets[~fit])
             transfer = evaluate_vision(encoder, head, test_frames, test_targets)
         else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful
