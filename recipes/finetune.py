@@ -85,6 +85,10 @@ class FinetuneConfig:
     vision_extra_stores: tuple[str, ...] = cfg((), "compact: more trajectory stores (`rlaif collect`, same "
                                                    "camera/size/stride) whose frames join the vision pretraining "
                                                    "only; a store holding a test task is refused")
+    vision_centre: bool = cfg(False, "compact: centre the vision targets per task (only within-task differences "
+                                     "are fitted; a pair verdict compares two trajectories of one task)")
+    vision_adversary: float = cfg(0.0, "compact: weight of a gradient-reversed task classifier on the vision "
+                                       "features (DANN: features from which the task cannot be read)")
     vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
     lm_dim: int = cfg(128, "compact: LM width")
     lm_layers: int = cfg(4, "compact: LM layers")

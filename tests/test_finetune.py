@@ -304,13 +304,15 @@ def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference,
     collect_episodes(str(other), plan_episodes(("door-open",), 2, (0.0, 1.0), seed=1), settings=settings,
                      progress=False)
     out = tmp_path / "aux"
-    _finetune(out, dataset, "--epochs", "0.5", "--vision-extra-stores", str(other), "--vision-colour", "0.5")
+    _finetune(out, dataset, "--epochs", "0.5", "--vision-extra-stores", str(other), "--vision-colour", "0.5",
+              "--vision-centre", "--vision-adversary", "0.5")
     store = TrajectoryStore(other)
     n_extra = len(vision_targets(store.load(e) for e in store.episode_ids())[0])
     base = json.loads((reference / "backbone" / "backbone.json").read_text())
     got = json.loads((out / "backbone" / "backbone.json").read_text())
     assert n_extra > 0 and got["vision_frames"] == base["vision_frames"] + n_extra
     assert got["recipe"]["vision_colour"] == 0.5 and got["recipe"]["vision_extra_stores"] == [str(other)]
+    assert got["recipe"]["vision_centre"] is True and got["recipe"]["vision_adversary"] == 0.5
     assert got["vision_heldout"]["episodes"] == base["vision_heldout"]["episodes"]  # held out of the dataset only
 
     # the dataset's test task (reach) in an extra store, or another recording, is refused before any work

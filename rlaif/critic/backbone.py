@@ -34,6 +34,8 @@ class BackboneRecipe:
     vision_holdout: float = 0.1
     vision_colour: float = 0.0
     vision_extra_stores: tuple[str, ...] = ()
+    vision_centre: bool = False
+    vision_adversary: float = 0.0
     tokens_per_frame: int = 1
     lm_transcript: bool = True
     mm_steps: int = 500
@@ -107,16 +109,24 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     held = torch.zeros(len(episode_ids), dtype=torch.bool)
     held[torch.randperm(len(episode_ids), generator=g)[:n_held]] = True
     fit = ~held[owner]
+    tasks = [store.meta(e).task for e in episode_ids]
+    owner_task = [tasks[o] for o in owner.tolist()]
     if recipe.vision_extra_stores:
-        extra_frames, extra_targets = vision_targets(
-            extra_vision_episodes(recipe.vision_extra_stores, store.settings, vision_refused_tasks(train)))
+        checked = check_extra_vision_stores(recipe.vision_extra_stores, store.settings, vision_refused_tasks(train))
+        extra_tasks = [m.task for _, metas in checked for m in metas]
+        extra_frames, extra_targets, extra_owner = vision_targets(
+            (st.load(m.episode_id) for st, metas in checked for m in metas), with_episode=True)
         frames, targets = torch.cat([frames, extra_frames]), torch.cat([targets, extra_targets])
         fit = torch.cat([fit, torch.ones(len(extra_frames), dtype=torch.bool)])
+        owner_task += [extra_tasks[o] for o in extra_owner.tolist()]
+    index = {t: i for i, t in enumerate(sorted(set(owner_task)))}
+    groups = torch.tensor([index[t] for t in owner_task])  # each frame's task
     encoder = CompactVisionEncoder(channels=sizes.vision_channels, dim=sizes.vision_dim)
     weights = vision_target_weights() if recipe.vision_weighting == "rule" else torch.ones(targets.shape[1])
     vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=recipe.vision_steps,
                                           seed=recipe.seed, weights=weights, colour=recipe.vision_colour,
-                                          progress=progress)
+                                          groups=groups[fit], centre_groups=recipe.vision_centre,
+                                          adversary=recipe.vision_adversary, progress=progress)
     vision_check = evaluate_vision(encoder, head, frames[~fit], targets[~fit]) if n_held else {}
     # Stage 1 (LLaVA's pretraining): the projector learns to read both trajectories' video tokens on captions.
     projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
