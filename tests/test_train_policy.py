@@ -67,10 +67,21 @@ def test_sac_with_reward_model_smoke(tmp_path):
     assert m["replay_rows"] == 100 + m["episodes_started"]
     frames = np.load(out / "final_frames.npz")["frames"]
     assert frames.shape == (3, 3, 32, 32) and frames.dtype == np.uint8
-    assert (out / "videos" / "eval_0000400.mp4").stat().st_size > 0
+    import cv2
+
+    cap = cv2.VideoCapture(str(out / "videos" / "eval_0000400.mp4"))  # the final evaluation episode, decoded
+    decoded = []
+    ok, frame = cap.read()
+    while ok:
+        decoded.append(frame)
+        ok, frame = cap.read()
+    cap.release()
+    assert len(decoded) == 126 and decoded[0].shape[:2] == (32, 32)  # 125 steps + the reset frame
+    assert max(float(f.std()) for f in decoded) > 1.0  # not blank
     scalars = out / "logs" / "train_policy" / "scalars"
     for name in ("eval/success_rate", "eval/env_return", "train/fps", "train/loss_qvalue", "train/reward"):
-        assert (scalars / f"{name}.csv").stat().st_size > 0, name
+        rows = list(csv.reader(open(scalars / f"{name}.csv")))
+        assert rows and all(math.isfinite(float(r[-1])) for r in rows), name
     # the learner's reward is the reward model's: the logged training reward lies in its tanh range
     values = [float(r[-1]) for r in csv.reader(open(scalars / "train" / "reward.csv"))]
     assert all(-1.0 <= v <= 1.0 for v in values)
