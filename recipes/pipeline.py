@@ -89,8 +89,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # pretrained on frame transcripts, one token per frame, stage 1 aligned to the transcript's embeddings
         # vision pretraining stopped at 500 steps: selected on held-out training tasks (README, V7 / V8: binary 0.78
         # vs 0.63 on button-press-topdown + push, at a cost on the 14 training tasks' own episodes)
-        # vision targets centred per task: selected on the 12 + 4 split (README, W0 / W3: held-out tasks 0.695 vs
-        # 0.714, a tie within +-0.045; held-out episodes of training tasks 0.777 vs 0.656 on plate-slide-side)
+        # vision targets centred per task: selected on the 12 + 4 split (README, W0 / W3 over 2 seeds: held-out tasks
+        # 0.642 vs 0.665, a tie within the seed spread; plate-slide-side's held-out episodes 0.704 vs 0.618)
         "finetune": {"vision_steps": 500, "vision_centre": True, "lm_steps": 400, "mm_steps": 500, "epochs": 4.0,
                      "tokens_per_frame": 1, "lm_transcript": True, "mm_align": 1.0},
         # every non-tie pair of every column but Train (400 of its ~3,600)
