@@ -42,7 +42,7 @@ from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_target_weights, vision_targets,
 )
-from rlaif.critic.backbone import check_extra_vision_stores, extra_vision_episodes  # noqa: E402
+from rlaif.critic.backbone import extra_vision_episodes  # noqa: E402
 from rlaif.critic.diagnostics import feature_probe  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
@@ -124,9 +124,8 @@ def main() -> None:
         if not extra:
             parser.error("the variants with extra=True need --extra-stores")
         refuse = set(TEST_TASKS) | set(meta.get("test_tasks", []))
-        extra_episodes = extra_vision_episodes(extra, store.settings, refuse)
+        extra_episodes, extra_tasks = extra_vision_episodes(extra, store.settings, refuse)
         extra_frames, extra_targets, extra_owner = vision_targets(extra_episodes, with_episode=True)
-        extra_tasks = [m.task for _, metas in check_extra_vision_stores(extra, store.settings, refuse) for m in metas]
         for t in extra_tasks:
             task_index.setdefault(t, len(task_index))
         print(json.dumps({"extra_frames": len(extra_frames)}), flush=True)

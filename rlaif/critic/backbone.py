@@ -71,12 +71,13 @@ def check_extra_vision_stores(roots, settings: dict, refuse: Iterable[str]) -> l
     return out
 
 
-def extra_vision_episodes(roots, settings: dict, refuse: Iterable[str]) -> list:
-    """Every episode of the stores ``roots``, checked by :func:`check_extra_vision_stores`: frames for the
-    vision pretraining only (no pairs, no text). The encoder may see other tasks, the way CLIP saw other
-    images; never the tasks the critic is scored on."""
-    return [store.load(m.episode_id) for store, metas in check_extra_vision_stores(roots, settings, refuse)
-            for m in metas]
+def extra_vision_episodes(roots, settings: dict, refuse: Iterable[str]) -> tuple[list, list[str]]:
+    """Every episode of the stores ``roots`` and its task, checked by :func:`check_extra_vision_stores`: frames
+    for the vision pretraining only (no pairs, no text). The encoder may see other tasks, the way CLIP saw
+    other images; never the tasks the critic is scored on."""
+    checked = check_extra_vision_stores(roots, settings, refuse)
+    return ([store.load(m.episode_id) for store, metas in checked for m in metas],
+            [m.task for _, metas in checked for m in metas])
 
 
 def vision_refused_tasks(train) -> set[str]:
@@ -112,10 +113,9 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     tasks = [store.meta(e).task for e in episode_ids]
     owner_task = [tasks[o] for o in owner.tolist()]
     if recipe.vision_extra_stores:
-        checked = check_extra_vision_stores(recipe.vision_extra_stores, store.settings, vision_refused_tasks(train))
-        extra_tasks = [m.task for _, metas in checked for m in metas]
-        extra_frames, extra_targets, extra_owner = vision_targets(
-            (st.load(m.episode_id) for st, metas in checked for m in metas), with_episode=True)
+        episodes, extra_tasks = extra_vision_episodes(recipe.vision_extra_stores, store.settings,
+                                                      vision_refused_tasks(train))
+        extra_frames, extra_targets, extra_owner = vision_targets(episodes, with_episode=True)
         frames, targets = torch.cat([frames, extra_frames]), torch.cat([targets, extra_targets])
         fit = torch.cat([fit, torch.ones(len(extra_frames), dtype=torch.bool)])
         owner_task += [extra_tasks[o] for o in extra_owner.tolist()]
