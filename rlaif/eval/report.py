@@ -39,12 +39,21 @@ def _load(path: Path) -> Any:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def _section(doc: ReportDocument, title: str, run_dir: Path, rel: str, producer: str) -> Any:
+    """Open a section and load ``run_dir/rel``; a missing file is reported (naming its producer) and gives None."""
+    doc.heading(title)
+    data = _load(run_dir / rel)
+    if not data:
+        doc.missing(f"RUN/{rel} ({producer})")
+    return data
+
+
 def _table1(doc: ReportDocument, run_dir: Path) -> None:
-    doc.heading("Table 1: the critic's judgement accuracy")
-    free, binary = _load(run_dir / "table1" / "table1.json"), _load(run_dir / "table1" / "table1_binary.json")
+    free = _section(doc, "Table 1: the critic's judgement accuracy", run_dir, "table1/table1.json",
+                    "stage evaluate-critic")
     if not free:
-        doc.missing("RUN/table1/table1.json (stage evaluate-critic)")
         return
+    binary = _load(run_dir / "table1" / "table1_binary.json")
     from rlaif.critic.evaluate import TABLE1_COLUMNS
 
     doc.para("Accuracy against the ground-truth rule, ties excluded (as the paper). 'Free generation' parses the "
@@ -74,10 +83,9 @@ def _table1(doc: ReportDocument, run_dir: Path) -> None:
 
 
 def _diagnostics(doc: ReportDocument, run_dir: Path) -> None:
-    doc.heading("Where the critic's judgement fails: diagnostics")
-    diag = _load(run_dir / "table1" / "diagnostics.json")
+    diag = _section(doc, "Where the critic's judgement fails: diagnostics", run_dir, "table1/diagnostics.json",
+                    "stage evaluate-critic with --diagnostics")
     if not diag:
-        doc.missing("RUN/table1/diagnostics.json (stage evaluate-critic with --diagnostics)")
         return
     from rlaif.critic.diagnostics import diagnostics_lines
 
@@ -137,10 +145,9 @@ def _reward(doc: ReportDocument, run_dir: Path, tasks: list[str]) -> None:
 
 
 def _policy(doc: ReportDocument, run_dir: Path) -> None:
-    doc.heading("Policy learning (Figures 3 and 4 style)")
-    results = _load(run_dir / "policy" / "results.json")
+    results = _section(doc, "Policy learning (Figures 3 and 4 style)", run_dir, "policy/results.json",
+                       "stage compare-rewards")
     if not results:
-        doc.missing("RUN/policy/results.json (stage compare-rewards)")
         return
     c = results["config"]
     doc.para(f"Agent {c['agent']}, {c['frames']} frames per run, {len(c['seeds'])} seed(s), "
