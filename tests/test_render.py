@@ -80,6 +80,22 @@ def test_frame_with_other_envs_alive_equals_frame_rendered_alone(tmp_path):
         e.close()
 
 
+def test_closing_an_env_leaves_the_other_live_envs_frames_intact(tmp_path):
+    """Closing (or garbage-collecting) an env after another was made must not touch the other's GL objects."""
+    alone = tmp_path / "alone.npy"
+    subprocess.run([sys.executable, "-c", RENDER_ALONE, str(alone)], check=True, env=os.environ.copy())
+    reference = np.load(alone)
+    old = make_metaworld_env("door-open", image_size=64, seed=0, camera="corner3")
+    old.reset()
+    old.render_frame()
+    env = make_metaworld_env("reach", image_size=64, seed=11)
+    env.reset()
+    old.close()  # what `env = make_metaworld_env(...)` in a loop does to the previous env
+    del old
+    np.testing.assert_array_equal(env.render_frame(), reference)
+    env.close()
+
+
 def test_render_switches_change_the_frame():
     cheap = make_metaworld_env("reach", image_size=64, seed=0)
     fancy = make_metaworld_env("reach", image_size=64, seed=0,

@@ -128,10 +128,25 @@ class FrameRenderer:
         return np.ascontiguousarray(frame)
 
     def close(self) -> None:
-        if getattr(self, "_renderer", None) is not None:
-            self._renderer.close()
-            self._renderer = None
-            _LIVE.discard(self)
+        """Free this renderer's GL objects in its own context, then the context.
+
+        ``mujoco.Renderer.close`` destroys the GL context first and then frees the
+        ``MjrContext`` in whatever context is current: another live renderer's,
+        whose framebuffers and textures have the same ids. With OSMesa that
+        corrupted the other env's later frames (blank or another scene), e.g.
+        whenever an env was garbage-collected after a new one was made.
+        """
+        renderer = getattr(self, "_renderer", None)
+        if renderer is None:
+            return
+        gl, mjr = getattr(renderer, "_gl_context", None), getattr(renderer, "_mjr_context", None)
+        if gl is not None and mjr is not None:
+            gl.make_current()
+            mjr.free()
+            renderer._mjr_context = None
+        renderer.close()
+        self._renderer = None
+        _LIVE.discard(self)
 
     def __del__(self):
         try:
