@@ -65,11 +65,35 @@ VARIANTS = {
     "adv": {"steps": 500, "adversary": 1.0},
     "adv1500": {"steps": 1500, "adversary": 1.0},
     "centred-adv1500": {"steps": 1500, "centre": True, "adversary": 1.0},
+    "px96": {"steps": 500, "size": 96},
+    "px128": {"steps": 500, "size": 128},
+    "px128-centred": {"steps": 500, "size": 128, "centre": True},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining, ``centre``: targets
 centred per task, ``adversary``: the weight of a gradient-reversed task classifier (the success head's
-figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare)."""
+figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare), ``size``:
+the frame side every frame is area-resized to, for pretraining and probe alike (default 64, the cpu preset's;
+a larger size needs a dataset whose store was recorded at least that large, e.g. ``--image-size 128``)."""
+
+DEFAULT_SIZE = 64
+
+
+def resize(frames: torch.Tensor, size: int) -> torch.Tensor:
+    """uint8 ``(..., 3, H, W)`` -> ``(..., 3, size, size)`` by area averaging (the frames unchanged at that size)."""
+    h, w = frames.shape[-2:]
+    if (h, w) == (size, size):
+        return frames
+    if size > min(h, w):
+        raise SystemExit(f"frames of {h}x{w} cannot be shown at {size} px: collect the store with "
+                         f"`rlaif collect --image-size {size}` (or larger) and rebuild the dataset")
+    lead = frames.shape[:-3]
+    out = []
+    flat = frames.reshape(-1, *frames.shape[-3:])
+    for i in range(0, len(flat), 4096):
+        x = torch.nn.functional.interpolate(flat[i:i + 4096].float(), size=(size, size), mode="area")
+        out.append(x.round().clamp(0, 255).to(torch.uint8))
+    return torch.cat(out).reshape(*lead, 3, size, size)
 
 
 def episodes_of(ds: InstructionDataset) -> list[str]:
@@ -151,30 +175,34 @@ def main() -> None:
         if name in done and all(done[name].get(k) == x for k, x in v.items()):
             records.append(done[name])
             continue
+        size = v.get("size", DEFAULT_SIZE)
+        sized = {s: resize(f, size) for s, f in pairs.items()}
         encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
         weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
         start = time.perf_counter()
         if v["steps"]:
-            x, y, grp = frames[fit], targets[fit], groups[fit]
+            x, y, grp = resize(frames[fit], size), targets[fit], groups[fit]
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
-                x, y, grp = torch.cat([x, extra_frames]), torch.cat([y, extra_targets]), torch.cat([grp, extra_groups])
+                x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
+                grp = torch.cat([grp, extra_groups])
             _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed, weights=weights,
                                       colour=v.get("colour", 0.0), groups=grp, centre_groups=v.get("centre", False),
                                       adversary=v.get("adversary", 0.0), progress=False)
-            heldout = evaluate_vision(encoder, head, frames[~fit], targets[~fit])
-            transfer = evaluate_vision(encoder, head, test_frames, test_targets)
+            heldout = evaluate_vision(encoder, head, resize(frames[~fit], size), targets[~fit])
+            transfer = evaluate_vision(encoder, head, resize(test_frames, size), test_targets)
         else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful
             encoder.eval()
             heldout = transfer = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
         seconds = time.perf_counter() - start
-        feats = {s: pair_features(encoder, f) for s, f in pairs.items()}
+        feats = {s: pair_features(encoder, f) for s, f in sized.items()}
+        del sized
         evals = {s: (feats[s], data[s].entries) for s in splits if s != "train"}
         for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own
             ids = [i for i, e in enumerate(data["test"].entries) if e["task"] == task]
             evals[f"test:{task}"] = (feats["test"][ids], [data["test"].entries[i] for i in ids])
         probe = feature_probe(feats["train"], data["train"].entries, evals)
-        record = {"variant": name, **v, "pretrain_seconds": seconds, "heldout_episodes": heldout,
+        record = {"variant": name, **v, "size": size, "pretrain_seconds": seconds, "heldout_episodes": heldout,
                   "heldout_tasks": transfer, "probe": probe, "key": key}
         records.append(record)
         with open(work, "a") as f:
