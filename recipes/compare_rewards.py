@@ -76,6 +76,8 @@ class CompareRewardsConfig:
     critic_verdict: str = cfg("scored", "online, criticgpt: generate | scored | binary")
     critic_swap: bool = cfg(True, "online, criticgpt: judge each pair in both orders (cancels position bias)")
     oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0: PEBBLE's scripted teacher)")
+    unsup_frames: int = cfg(0, "online: PEBBLE's state-entropy pre-training frames after the seed phase (the "
+                               "rows are then labelled e.g. 'oracle-online (unsup 4000)')")
     feedback_every: int = cfg(1000, "online: frames between queries")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
@@ -161,13 +163,14 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
         elif r == "online":
             schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
                         "feedback_budget": config.feedback_budget, "segment": config.segment,
-                        "segment_stride": config.segment_stride}
+                        "segment_stride": config.segment_stride, "unsup_frames": config.unsup_frames}
+            unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
                          "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
                 if teacher == "oracle":
                     extra["oracle_margin"] = config.oracle_margin
-                rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online",
+                rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online{unsup}",
                              {"reward": r, "teacher": teacher, **schedule, **extra}))
         else:
             rows.append((r, {"reward": r}))
@@ -180,11 +183,13 @@ def _slug(label: str) -> str:
 
 def canonical_reward(label: str) -> str:
     """The row's name in ``results.json``'s ``runs``: env, sparse, liv, NAME-offline (a ``--reward-models``
-    entry; the critic's is ``critic-offline``), critic-online, oracle-online."""
+    entry; the critic's is ``critic-offline``), critic-online, oracle-online (with or without ``--unsup-frames``)."""
     if label.startswith("reward_model ("):
         name = label[len("reward_model ("):-1]
         return f"{'critic' if name == 'criticgpt' else name}-offline"
-    return "liv" if label.startswith("liv") else label
+    if label.startswith("liv"):
+        return "liv"
+    return label.split(" (unsup")[0]  # an online row with unsupervised pre-training is still that teacher's row
 
 
 def run(config: CompareRewardsConfig) -> dict:

@@ -119,7 +119,10 @@ class TrainPolicyConfig:
     oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0.1: the dataset's rule, which calls "
                                     "most early-training segments comparable; 0: every differing pair decided, "
                                     "as PEBBLE's scripted teacher)")
-    feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames)")
+    unsup_frames: int = cfg(0, "PEBBLE's unsupervised pre-training: frames after the seed phase learnt from the "
+                               "state-entropy reward, then the critic is reset (sac only)")
+    feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames + "
+                                              "unsup_frames)")
     feedback_every: int = cfg(2000, "online: frames between queries")
     feedback_pairs: int = cfg(32, "online: pairs asked per query")
     feedback_budget: int = cfg(256, "online: total labels")
@@ -156,6 +159,11 @@ class TrainPolicyConfig:
             raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {self.logger!r}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.unsup_frames < 0:
+            raise ValueError(f"unsup_frames must be >= 0, got {self.unsup_frames}")
+        if self.unsup_frames and self.agent != "sac":
+            raise ValueError("--unsup-frames (PEBBLE's state-entropy pre-training) needs --agent sac: the entropy "
+                             "is estimated on the stored states, which the drqv2 replay does not keep")
         apply_preset(self, PRESETS)
         if self.reward == "online":
             self._check_feedback()
@@ -200,7 +208,7 @@ class TrainPolicyConfig:
         from rlaif.reward import FeedbackConfig
 
         ar = self.action_repeat
-        start = self.feedback_start if self.feedback_start is not None else self.seed_frames
+        start = self.feedback_start if self.feedback_start is not None else self.seed_frames + self.unsup_frames
         return FeedbackConfig(first_query=start // ar, every=max(1, self.feedback_every // ar),
                               pairs_per_query=self.feedback_pairs, budget=self.feedback_budget, segment=self.segment,
                               frame_stride=self.segment_stride,
@@ -290,6 +298,7 @@ def run(config: TrainPolicyConfig) -> dict:
                       update_every=config.update_every, batch_size=config.batch_size, workers=config.workers,
                       frames_per_batch=config.frames_per_batch, eval_episodes=config.eval_episodes,
                       eval_video=config.eval_video, action_repeat=config.action_repeat, seed=config.seed,
+                      unsup_steps=config.unsup_frames // config.action_repeat,
                       progress=config.progress, label=f"{config.agent}/{config.reward}")
     counters = train_policy_loop(envs, agent, replay, out, loop, logger=logger, feedback=feedback, device=device,
                                  eval_pixels=config.agent == "drqv2")

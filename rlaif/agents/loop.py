@@ -54,6 +54,10 @@ class LoopConfig:
     """Write an evaluation video (every evaluation for pixel agents, the final one for state agents)."""
     action_repeat: int = 2
     """Meta-World steps per env step: frames = steps x action_repeat, as DrQ-v2 counts them."""
+    unsup_steps: int = 0
+    """PEBBLE's unsupervised pre-training: env steps after the seed phase in which the agent learns from the
+    state-entropy reward (:class:`~rlaif.agents.exploration.StateEntropyReward`) instead of the run's reward;
+    the critic is reset when they end. State-based agents only (the entropy is of the stored states)."""
     seed: int = 0
     progress: bool = True
     label: str = ""
@@ -86,6 +90,14 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
     """
     out = Path(out)
     ckpt_root = out / "checkpoint"
+    entropy = None
+    if loop.unsup_steps:
+        from rlaif.agents.exploration import StateEntropyReward
+
+        if not hasattr(agent, "reset_critic") or "observation" not in replay.obs_keys:
+            raise ValueError("unsupervised pre-training (unsup_steps > 0) needs a state-based agent whose replay "
+                             "stores 'observation' (the sac agent); it is not available for drqv2")
+        entropy = StateEntropyReward()
     counters = {"steps": 0, "updates": 0, "episodes_started": 0, "resumes": 0, "evals": [], "next_eval": 0}
     latest = latest_checkpoint(ckpt_root)
     if latest is not None:
@@ -93,6 +105,8 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
         counters["resumes"] += 1
         agent.set_step(counters["steps"])
         print(f"resumed from {latest} at frame {counters['steps'] * loop.action_repeat}")
+        if entropy is not None and "entropy" in counters:
+            entropy.load_state_dict(counters["entropy"])
     log = logger.log_scalar if logger is not None else (lambda *a, **k: None)
     extend_kwargs = {}
     if feedback is not None:
@@ -175,9 +189,20 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
             replay.extend_batch(batch, **extend_kwargs)
             agent.set_step(counters["steps"])
             if counters["steps"] >= loop.seed_steps:
+                unsup = entropy is not None and counters["steps"] < loop.seed_steps + loop.unsup_steps
+                if entropy is not None and not unsup and not counters.get("critic_reset"):
+                    agent.reset_critic(gen)  # the reward changes from the states' entropy to the run's
+                    counters["critic_reset"] = True
+                states = replay.stored("observation", max_rows=20_000, generator=gen) if unsup else None
                 for _ in range(max(1, steps // loop.update_every)):
-                    last = agent.update(replay.sample(loop.batch_size, generator=gen).to(device))
+                    sample = replay.sample(loop.batch_size, generator=gen)
+                    if unsup:
+                        sample.set(("next", "reward"), entropy(sample.get(("next", "observation")), states))
+                    last = agent.update(sample.to(device))
                     counters["updates"] += 1
+                if unsup:
+                    counters["entropy"] = entropy.state_dict()
+                    log("train/entropy_reward", float(sample.get(("next", "reward")).mean()), step=frame_now())
                 if loop.workers > 1:
                     collector.update_policy_weights_()
             bar.update(steps * loop.action_repeat)

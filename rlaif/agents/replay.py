@@ -300,6 +300,29 @@ class FrameReplay:
         return TensorDict({"segment_0": segs[0][0], "segment_1": segs[1][0],
                            "index": torch.stack([segs[0][1], segs[1][1]], 1)}, batch_size=[num_pairs])
 
+    @torch.no_grad()
+    def stored(self, key: NestedKey, *, max_rows: int | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Every stored row's ``key`` over all streams (e.g. the states, for a k-NN entropy estimate);
+        ``max_rows`` draws that many rows uniformly without replacement instead."""
+        if key not in ([self.frame_key] if self.frame_key is not None else []) + list(self.obs_keys):
+            raise KeyError(f"the replay stores {self.frame_key!r} and {list(self.obs_keys)}, not {key!r}")
+        sizes = [min(w, self.stream_capacity) for w in self.written]
+        total = sum(sizes)
+        if max_rows is not None and max_rows < total:
+            pick = torch.randperm(total, generator=generator)[:max_rows].sort().values
+        else:
+            pick = torch.arange(total)
+        parts, offset = [], 0
+        for rb, n in zip(self.buffers, sizes):
+            idx = pick[(pick >= offset) & (pick < offset + n)] - offset
+            if idx.numel():
+                parts.append(rb.storage.get(idx).get(key))
+            offset += n
+        if not parts:
+            raise RuntimeError("FrameReplay.stored: the replay is empty")
+        return torch.cat(parts)
+
     # ------------------------------------------------------------ relabelling
     @torch.no_grad()
     def relabel(self, reward_fn: Callable[[TensorDict], torch.Tensor], *, chunk: int = 1024) -> int:

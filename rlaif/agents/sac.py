@@ -8,6 +8,7 @@ Meta-World SAC: 3 x 256 MLPs, initial temperature 0.1, target tau 0.005.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -44,6 +45,21 @@ class SACAgent:
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor": self.actor_optim, "critic": self.critic_optim, "alpha": self.alpha_optim}
+
+    @torch.no_grad()
+    def reset_critic(self, generator: torch.Generator | None = None) -> None:
+        """Re-initialise both Q-networks (``nn.Linear``'s default initialisation), copy them to the targets and
+        clear the critic optimiser's moments: PEBBLE's reset when the reward changes (after the unsupervised phase)."""
+        params = self.loss.qvalue_network_params
+        for key, w in params.items(True, True):
+            if key[-1] != "weight":
+                continue
+            for i in range(w.shape[0]):  # one slice per Q-network
+                bound = 1.0 / math.sqrt(w.shape[-1])  # kaiming_uniform(a=sqrt(5)) == U(-1/sqrt(fan_in), ...)
+                w[i].uniform_(-bound, bound, generator=generator)
+                params.get((*key[:-1], "bias"))[i].uniform_(-bound, bound, generator=generator)
+        self.loss.target_qvalue_network_params.update_(params.data)
+        self.critic_optim.state.clear()
 
     def set_step(self, step: int) -> None:
         """SAC has no schedule (its exploration is the learned temperature); the same interface as DrQ-v2's."""
