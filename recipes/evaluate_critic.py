@@ -7,8 +7,9 @@ non-tie pair of each split, parse the verdict, and score accuracy against the
 ground truth (abstentions count as wrong and are reported). Further runs give
 the "CriticGPT (bs=N)" rows. ``--llava-dir`` adds the zero-shot LLaVA-1.5 row (no adapter).
 Writes ``OUT/table1.{md,csv,json}`` (verdicts parsed from the generated
-replies) and ``OUT/table1_binary.{md,csv,json}`` (the forced binary verdict,
-see :mod:`rlaif.critic.evaluate`), every reply in ``OUT/replies/ROW/SPLIT.jsonl``
+replies), ``OUT/table1_binary.{md,csv,json}`` (the forced binary verdict,
+see :mod:`rlaif.critic.evaluate`) and ``OUT/table1_both_orders.{md,csv,json}`` (that verdict read with the
+pair shown both ways, ``--both-orders``, on by default; not the paper's protocol), every reply in ``OUT/replies/ROW/SPLIT.jsonl``
 (a rerun with the same checkpoint and protocol reuses them: nothing is generated twice) and prints the table.
 """
 
@@ -26,7 +27,7 @@ import torch
 from recipes._config import cfg, require_dir, start_run
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
 from rlaif.critic.training import FRACTIONS
-from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, per_task_scores, score, write_table1
+from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, judge_swapped, per_task_scores, score, write_table1
 from rlaif.data.dataset import InstructionDataset
 from rlaif.utils import atomic_write_text
 
@@ -47,6 +48,9 @@ class EvaluateCriticConfig:
                                   "feature probe, binding, verdict source; needs the train split)")
     diagnostic_pairs: int = cfg(128, "non-tie pairs per split for the binding and verdict-source diagnostics")
     llava_dir: Optional[str] = cfg(None, "local llava-hf LLaVA-1.5 directory: adds the zero-shot row")
+    both_orders: bool = cfg(True, "also judge every pair with the two videos exchanged and write "
+                                  "table1_both_orders.{md,csv,json}: the binary verdict read in both orders, "
+                                  "which cancels a position bias (not the paper's protocol; doubles the cost)")
     batch_size: int = cfg(16, "pairs per generation batch")
     max_new_tokens: int = cfg(160, "tokens generated per reply")
     device: str = cfg("cpu", "cpu or cuda")
@@ -130,11 +134,22 @@ def run(config: EvaluateCriticConfig) -> dict:
     datasets = {s: InstructionDataset(config.dataset, s) for s in splits}
     table: dict = {}
     binary: dict = {}
+    both: dict = {}
     rows = rows_of(config)
     final_records: dict = {}
     for name, spec, ckpt in rows:
         critic = None
-        table[name], binary[name] = {}, {}
+
+        def loaded():
+            nonlocal critic
+            if critic is None:
+                critic = build_critic(spec, lora=ckpt is not None, device=config.device)
+                if ckpt is not None:
+                    load_trainable(critic, ckpt)
+                critic.eval()
+            return critic
+
+        table[name], binary[name], both[name] = {}, {}, {}
         for split, ds in datasets.items():
             limit = config.train_max_pairs if split == "train" else config.max_pairs
             path = out / "replies" / _slug(name) / f"{split}.jsonl"
@@ -146,17 +161,18 @@ def run(config: EvaluateCriticConfig) -> dict:
             if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == key:
                 records = [json.loads(x) for x in path.read_text().splitlines()]
             else:  # nothing cached for exactly this checkpoint and protocol
-                if critic is None:
-                    critic = build_critic(spec, lora=ckpt is not None, device=config.device)
-                    if ckpt is not None:
-                        load_trainable(critic, ckpt)
-                    critic.eval()
-                records = judge_split(critic, ds, max_pairs=limit, batch_size=config.batch_size,
+                records = judge_split(loaded(), ds, max_pairs=limit, batch_size=config.batch_size,
                                       max_new_tokens=config.max_new_tokens, progress=config.progress)
                 atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
                 atomic_write_text(meta_path, json.dumps(key, indent=2))
+            if config.both_orders and any("swapped" not in r for r in records):  # added to the cached replies
+                judge_swapped(loaded(), ds, records, batch_size=config.batch_size,
+                              max_new_tokens=config.max_new_tokens, progress=config.progress)
+                atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
             table[name][split] = score(split, records)
             binary[name][split] = score(split, records, binary=True)
+            if config.both_orders:
+                both[name][split] = score(split, records, both_orders=True)
             if name == "CriticGPT":
                 final_records[split] = records
     paths = write_table1(out, table)
@@ -166,5 +182,10 @@ def run(config: EvaluateCriticConfig) -> dict:
     bpaths = write_table1(out, binary, "table1_binary")
     print("Free generation (verdict parsed from the reply):\n" + paths["md"].read_text())
     print("Binary verdict (more likely of '1' / '2' after 'Answer:'):\n" + bpaths["md"].read_text())
-    return {"generation": {name: {s: v.to_dict() for s, v in r.items()} for name, r in table.items()},
-            "binary": {name: {s: v.to_dict() for s, v in r.items()} for name, r in binary.items()}}
+    result = {"generation": {name: {s: v.to_dict() for s, v in r.items()} for name, r in table.items()},
+              "binary": {name: {s: v.to_dict() for s, v in r.items()} for name, r in binary.items()}}
+    if config.both_orders:
+        opaths = write_table1(out, both, "table1_both_orders")
+        print("Binary verdict read in both orders (not the paper's protocol):\n" + opaths["md"].read_text())
+        result["both_orders"] = {name: {s: v.to_dict() for s, v in r.items()} for name, r in both.items()}
+    return result

@@ -250,6 +250,48 @@ def test_pick_pairs_spreads_over_tasks_and_skips_ties():
     assert pick_pairs(entries, 6) == picked and len(pick_pairs(entries, None)) == 9
 
 
+def test_both_orders_verdict_cancels_a_position_bias_and_judge_swapped_flips_the_videos():
+    from rlaif.critic.evaluate import both_orders_verdict, judge_swapped, score
+
+    # a critic that prefers trajectory 2 by a bias b in both orders, plus the true signal s of the pair
+    def record(truth, s, b=3.0):
+        given = [0.0, b + s]  # log p(1), log p(2) shown as given
+        swapped = [0.0, b - s]  # shown swapped, the better one of "2" above is now "1"
+        return {"truth": truth, "binary_logp": given, "binary_verdict": 2, "swapped": {"binary_logp": swapped}}
+
+    records = [record(2, 0.5), record(1, -0.5), record(1, -2.0), record(2, 1.0)]
+    assert [both_orders_verdict(r) for r in records] == [2, 1, 1, 2]
+    assert score("x", records, binary=True).correct == 2  # single order: the bias says 2 every time
+    assert score("x", records, both_orders=True).correct == 4
+
+    class Recorder:  # stands in for the critic: remembers the videos it is shown
+        seen = []
+
+        def encode_frames(self, frames):
+            Recorder.seen.append(frames.clone())
+            return frames
+
+        def generate(self, prompts, features, max_new_tokens):
+            return ["Answer: 1"] * len(prompts)
+
+        def choice_logits(self, prompts, prefixes, choices, features):
+            return torch.tensor([[0.0, -1.0]] * len(prompts))
+
+    class Split:
+        split = "test"
+        items = [{"frames": torch.stack([torch.full((1, 1), 10 * i), torch.full((1, 1), 10 * i + 1)]),
+                  "prompt": "p"} for i in range(3)]
+
+        def __getitem__(self, i):
+            return self.items[i]
+
+    done = [{"index": 0, "swapped": {"binary_logp": [0.0, 0.0]}}, {"index": 1}, {"index": 2}]
+    judge_swapped(Recorder(), Split(), done, progress=False)
+    assert len(Recorder.seen) == 1 and Recorder.seen[0].shape[0] == 2  # the record already judged is skipped
+    assert Recorder.seen[0][:, 0].flatten().tolist() == [11, 21] and Recorder.seen[0][:, 1].flatten().tolist() == [10, 20]
+    assert done[1]["swapped"] == {"reply": "Answer: 1", "verdict": 1, "binary_logp": [0.0, -1.0]}
+
+
 def test_choice_logits_score_the_verdict_token(tokenizer, llava_dir):
     from rlaif.critic.evaluate import binary_prefix
 

@@ -138,6 +138,12 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
     for name, row in binary.items():
         for split, sc in row.items():
             assert sc["abstained"] == 0 and sc["pairs"] == table[name][split]["pairs"]
+    both = json.loads((out / "table1_both_orders.json").read_text())  # the binary verdict read in both orders
+    assert list(both) == list(table)
+    from rlaif.critic.evaluate import both_orders_verdict
+
+    assert all(len(r["swapped"]["binary_logp"]) == 2 for r in replies)
+    assert both["CriticGPT"]["test"]["correct"] == sum(both_orders_verdict(r) == r["truth"] for r in replies)
     for s in table["CriticGPT"].values():
         lo, hi = s["ci95"]
         assert lo <= s["accuracy"] <= hi and hi - lo > 0.2  # 3 pairs: a wide Wilson interval

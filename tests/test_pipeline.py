@@ -240,6 +240,7 @@ def test_report_loads_in_headless_chromium_with_its_figures_and_video(run_dir):
     assert links and all((run_dir / "report" / link).exists() for link in links)
     assert "| CriticGPT |" in md and "0.999" in md  # ours and the paper's Table 1
     assert "Frame oracle" in md and "Verdict source" in md  # the diagnostics' lines
+    assert "read in both orders" in md and (run_dir / "table1" / "table1_both_orders.json").exists()
 
 
 def test_finetune_stage_under_torchrun(run_dir):

@@ -13,6 +13,14 @@ read off the model instead (``binary_verdict``): its reply up to the last
 ``Answer:`` (or the whole reply plus ``Answer:`` when it gave none) is fed back
 and the more likely of the next tokens " 1" and " 2" is the verdict. Both
 scores are reported.
+
+Not in the paper: the binary verdict *read in both orders* (``both_orders``):
+each pair is judged again with the two videos exchanged, and the verdict is
+the sign of the difference of the two margins ``log p(2) - log p(1)``, so a
+position bias that is the same in both orders cancels. The compact critics'
+bias is large and changes with the seed (said "2" on 35% of the held-out
+pairs at seed 0 and 65% at seed 1, against 50% true), which is why it is
+reported beside the paper's protocol, never instead of it.
 """
 
 from __future__ import annotations
@@ -31,7 +39,8 @@ from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.templates import ANSWER_PREFIX, parse_verdict
 
-__all__ = ["TABLE1_COLUMNS", "SplitScore", "wilson_interval", "pick_pairs", "judge_split", "binary_prefix", "score", "per_task_scores",
+__all__ = ["TABLE1_COLUMNS", "SplitScore", "wilson_interval", "pick_pairs", "judge_split", "judge_swapped",
+           "both_orders_verdict", "binary_prefix", "score", "per_task_scores",
            "table1_markdown",
            "write_table1"]
 
@@ -107,25 +116,58 @@ def pick_pairs(entries: Sequence[dict], max_pairs: int | None, seed: int = 0) ->
     return sorted(picked)
 
 
+def _reply_and_choice(critic: CriticGPT, prompts: list[str], frames: torch.Tensor, max_new_tokens: int):
+    """The generated replies and the log-probabilities of " 1" / " 2" after each reply's analysis."""
+    features = critic.encode_frames(frames)
+    replies = critic.generate(prompts, features=features, max_new_tokens=max_new_tokens)
+    logp = critic.choice_logits(prompts, [binary_prefix(r) for r in replies], [" 1", " 2"], features=features)
+    return replies, logp.tolist()
+
+
 def judge_split(critic: CriticGPT, dataset: InstructionDataset, *, max_pairs: int | None = None,
-                batch_size: int = 16, max_new_tokens: int = 160, seed: int = 0, progress: bool = True) -> list[dict]:
-    """Generate the critic's reply for the split's non-tie pairs (see :func:`pick_pairs`)."""
+                batch_size: int = 16, max_new_tokens: int = 160, seed: int = 0, both_orders: bool = False,
+                progress: bool = True) -> list[dict]:
+    """Generate the critic's reply for the split's non-tie pairs (see :func:`pick_pairs`); with
+    ``both_orders`` also for each pair shown the other way round (:func:`judge_swapped`)."""
     idx = pick_pairs(dataset.entries, max_pairs, seed)
     records = []
     for s in tqdm(range(0, len(idx), batch_size), desc=f"judge {dataset.split}", disable=not progress):
         chunk = idx[s:s + batch_size]
         items = [dataset[i] for i in chunk]
-        frames = torch.stack([it["frames"] for it in items])
-        prompts = [it["prompt"] for it in items]
-        features = critic.encode_frames(frames)
-        replies = critic.generate(prompts, features=features, max_new_tokens=max_new_tokens)
-        prefixes = [binary_prefix(r) for r in replies]
-        logp = critic.choice_logits(prompts, prefixes, [" 1", " 2"], features=features)
-        for i, it, reply, lp in zip(chunk, items, replies, logp.tolist()):
+        replies, logp = _reply_and_choice(critic, [it["prompt"] for it in items],
+                                          torch.stack([it["frames"] for it in items]), max_new_tokens)
+        for i, it, reply, lp in zip(chunk, items, replies, logp):
             records.append({"index": i, "id": it["id"], "truth": int(it["verdict"]), "reply": reply,
                             "verdict": parse_verdict(reply), "binary_verdict": 1 if lp[0] >= lp[1] else 2,
                             "binary_logp": lp})
+    if both_orders:
+        judge_swapped(critic, dataset, records, batch_size=batch_size, max_new_tokens=max_new_tokens,
+                      progress=progress)
     return records
+
+
+def judge_swapped(critic: CriticGPT, dataset: InstructionDataset, records: list[dict], *, batch_size: int = 16,
+                  max_new_tokens: int = 160, progress: bool = True) -> list[dict]:
+    """Add ``record["swapped"]`` (reply, parsed verdict, binary log-probabilities) to every record that lacks
+    it: the same pair and prompt with the two trajectories' videos exchanged. Its verdicts name trajectories
+    in the swapped order; :func:`both_orders_verdict` maps them back."""
+    todo = [r for r in records if "swapped" not in r]
+    for s in tqdm(range(0, len(todo), batch_size), desc=f"judge {dataset.split} (swapped)", disable=not progress):
+        chunk = todo[s:s + batch_size]
+        items = [dataset[r["index"]] for r in chunk]
+        replies, logp = _reply_and_choice(critic, [it["prompt"] for it in items],
+                                          torch.stack([it["frames"] for it in items]).flip(1), max_new_tokens)
+        for r, reply, lp in zip(chunk, replies, logp):
+            r["swapped"] = {"reply": reply, "verdict": parse_verdict(reply), "binary_logp": lp}
+    return records
+
+
+def both_orders_verdict(record: dict) -> int:
+    """The binary verdict read in both orders: trajectory 2 when the margin ``log p(2) - log p(1)`` shown as
+    given exceeds the margin shown swapped (where the same trajectory is "1"), so a constant position bias
+    cancels; else 1 (the single-order rule's tie-break)."""
+    lp, sw = record["binary_logp"], record["swapped"]["binary_logp"]
+    return 2 if (lp[1] - lp[0]) - (sw[1] - sw[0]) > 0 else 1
 
 
 def binary_prefix(reply: str) -> str:
@@ -134,8 +176,12 @@ def binary_prefix(reply: str) -> str:
     return reply[:at + len(ANSWER_PREFIX)] if at >= 0 else reply.rstrip() + "\n" + ANSWER_PREFIX
 
 
-def score(split: str, records: Sequence[dict], *, binary: bool = False) -> SplitScore:
-    """Free-generation score, or (``binary``) the forced binary verdict's (no abstentions, no ties)."""
+def score(split: str, records: Sequence[dict], *, binary: bool = False, both_orders: bool = False) -> SplitScore:
+    """Free-generation score, or (``binary``) the forced binary verdict's (no abstentions, no ties), or
+    (``both_orders``) the binary verdict read in both orders (:func:`both_orders_verdict`)."""
+    if both_orders:
+        return SplitScore(split=split, pairs=len(records),
+                          correct=sum(both_orders_verdict(r) == r["truth"] for r in records), abstained=0, said_tie=0)
     if binary:
         return SplitScore(split=split, pairs=len(records),
                           correct=sum(r["binary_verdict"] == r["truth"] for r in records), abstained=0, said_tie=0)
@@ -163,6 +209,8 @@ def per_task_scores(datasets: dict, records: dict) -> dict:
             sub = [r for r in recs if entries[r["index"]]["task"] == task]
             out[split][task] = {"binary": score(f"{split}:{task}", sub, binary=True).to_dict(),
                                 "generation": score(f"{split}:{task}", sub).to_dict()}
+            if all("swapped" in r for r in sub):
+                out[split][task]["both_orders"] = score(f"{split}:{task}", sub, both_orders=True).to_dict()
     return out
 
 def table1_markdown(rows: dict[str, dict[str, SplitScore]], columns: dict[str, str] = TABLE1_COLUMNS) -> str:

@@ -54,13 +54,18 @@ def _table1(doc: ReportDocument, run_dir: Path) -> None:
     if not free:
         return
     binary = _load(run_dir / "table1" / "table1_binary.json")
+    both = _load(run_dir / "table1" / "table1_both_orders.json")
     from rlaif.critic.evaluate import TABLE1_COLUMNS
 
     doc.para("Accuracy against the ground-truth rule, ties excluded (as the paper). 'Free generation' parses the "
              "verdict from the critic's generated analysis (an unparsable reply counts as wrong and is an "
              "abstention); 'binary' forces the choice between 'Answer: 1' and 'Answer: 2' by their likelihood, "
              "the paper's 'prompting the model to provide binary judgments'.")
-    for name, table in (("free generation", free), ("binary verdict", binary or {})):
+    tables = [("free generation", free), ("binary verdict", binary or {})]
+    if both:
+        tables.append(("binary verdict read in both orders (each pair also shown swapped; the margins' "
+                       "difference cancels a position bias; not the paper's protocol)", both))
+    for name, table in tables:
         splits = [s for s in TABLE1_COLUMNS if any(s in row for row in table.values())]
         titles = [TABLE1_COLUMNS[s] for s in splits]
         def cell(score: dict | None) -> str | None:
