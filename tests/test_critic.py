@@ -337,6 +337,32 @@ def test_feature_probe_reads_a_linear_signal_and_is_blind_to_noise():
     assert blind["test"]["accuracy"] < 0.75
 
 
+def test_frame_reader_reads_each_frames_word_and_applies_the_rule():
+    from rlaif.critic.diagnostics import frame_reader_probe
+    from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
+
+    g = torch.Generator().manual_seed(0)
+    levels = torch.tensor([0.1, 0.4, 0.6, 0.9])
+
+    def sample(n):
+        words = torch.randint(0, 5, (n, 2, 3), generator=g)  # 4 = success, else a progress level
+        entries = []
+        for w in words:
+            shown = [{"steps": [10, 20, 30], "success": [bool(x == 4) for x in w[k]],
+                      "progress": [float(levels[min(int(x), 3)]) for x in w[k]]} for k in range(2)]
+            v = preference_to_verdict(frame_oracle(*(ShownFrames.from_dict(d) for d in shown)))
+            entries.append({"shown": shown, "verdict": v})
+        feats = torch.nn.functional.one_hot(words, 5).float() * 3 + 0.3 * torch.randn(n, 2, 3, 5, generator=g)
+        return feats.unsqueeze(3), entries  # (N, 2, K, P=1, C)
+
+    (ftr, etr), (fte, ete) = sample(300), sample(100)
+    probe = frame_reader_probe(ftr, etr, {"test": (fte, ete)}, steps=300)
+    assert probe["test"]["word_accuracy"] > 0.95 and probe["test"]["accuracy"] > 0.9
+    assert probe["test"]["pairs"] == sum(e["verdict"] != 0 for e in ete)
+    blind = frame_reader_probe(torch.randn_like(ftr), etr, {"test": (torch.randn_like(fte), ete)}, steps=300)
+    assert blind["test"]["word_accuracy"] < 0.4 and blind["test"]["accuracy"] < 0.75
+
+
 def test_frame_transcript_is_laid_out_like_the_video_tokens():
     from rlaif.critic.compact import FRAME_WORDS, frame_transcript, lm_pretraining_text, train_tokenizer
     from rlaif.data.templates import VIDEO_TOKEN

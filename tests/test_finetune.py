@@ -149,7 +149,8 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
         assert lo <= s["accuracy"] <= hi and hi - lo > 0.2  # 3 pairs: a wide Wilson interval
     # the diagnostics of the final checkpoint
     diag = json.loads((out / "diagnostics.json").read_text())
-    assert set(diag) >= {"frame_oracle", "vision", "feature_probe", "binding", "verdict_source", "key"}
+    assert set(diag) >= {"frame_oracle", "vision", "feature_probe", "frame_reader", "binding", "verdict_source", "key"}
+    assert all(0.0 <= diag["frame_reader"][s]["word_accuracy"] <= 1.0 for s in ("train", "test"))
     test_entries = [e for e in json.loads((dataset / "test.json").read_text()) if e["verdict"] != 0]
     from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
 

@@ -14,6 +14,10 @@ that is low is the stage that holds the critic back:
 * :func:`feature_probe`: a linear Bradley–Terry probe from the frozen pooled
   features of the two trajectories to the verdict, fitted on the training
   split: the ceiling that vision allows a linear reader.
+* :func:`frame_reader_probe`: a linear classifier from *one frame's* features to
+  its transcript word, turned into the verdict by the rule: what reading each
+  frame on its own gives (the analysis text names each frame's state), against
+  the probe's comparison of the two trajectories.
 * :func:`binding_scores`: the teacher-forced loss of the answer with the true
   video, with the two trajectories swapped, and with another sample's video.
   Swapped > true means the critic knows which frames are trajectory 1's; other
@@ -40,7 +44,8 @@ from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
 
-__all__ = ["accuracy_record", "frame_oracle_scores", "vision_scores", "feature_probe", "binding_scores",
+__all__ = ["accuracy_record", "frame_oracle_scores", "vision_scores", "feature_probe", "frame_reader_probe",
+           "binding_scores",
            "verdict_source", "run_diagnostics", "diagnostics_lines"]
 
 
@@ -120,6 +125,65 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
             said = torch.where((_pair_features(feats[ids]) / std) @ w > 0, 2, 1)
         truth = torch.tensor([entries[i]["verdict"] for i in ids])
         out[name] = accuracy_record(int((said == truth).sum()), len(ids))
+    return out
+
+
+# ------------------------------------------------------------ frame reader
+_LEVEL_VALUES = (0.125, 0.375, 0.625, 0.875)
+"""A representative progress inside each of :data:`~rlaif.data.templates.PROGRESS_LEVELS` (any two levels differ
+by more than the rule's progress margin, so a level difference decides, as it does for the analysis text)."""
+
+
+def _frame_words(entries: Sequence[dict]) -> torch.Tensor:
+    """``(N, 2, K)`` transcript word of each shown frame: 0..3 its progress level, 4 success."""
+    from rlaif.data.templates import PROGRESS_LEVELS, progress_level
+
+    levels = [w for _, w in PROGRESS_LEVELS]
+    return torch.tensor([[[4 if ok else levels.index(progress_level(p)) for ok, p in zip(s["success"], s["progress"])]
+                          for s in e["shown"]] for e in entries])
+
+
+def _verdict_from_words(words: torch.Tensor, entry: dict) -> int:
+    shown = [ShownFrames(tuple(entry["shown"][k]["steps"]), tuple(bool(w == 4) for w in words[k].tolist()),
+                         tuple(_LEVEL_VALUES[min(int(w), 3)] for w in words[k].tolist())) for k in range(2)]
+    return preference_to_verdict(frame_oracle(*shown))
+
+
+def frame_reader_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
+                       evals: dict[str, tuple[torch.Tensor, Sequence[dict]]], *, steps: int = 600,
+                       seed: int = 0) -> dict:
+    """A per-frame reader: a linear classifier from one frame's frozen pooled features to its transcript word
+    (success, else the progress level), fitted on every frame of the training split, whose words are turned
+    into the verdict by the rule (:func:`frame_oracle` on the predicted facts). It bounds what reading each
+    frame *on its own* gives, against :func:`feature_probe`, which compares the two trajectories; per split:
+    the verdict's accuracy on non-tie pairs, the word accuracy and success's balanced accuracy per frame."""
+    x = train_features.float().mean(3)  # (N, 2, K, C)
+    y = _frame_words(train_entries).reshape(-1)
+    x = x.reshape(-1, x.shape[-1])
+    mean, std = x.mean(0), x.std(0).clamp(min=1e-4)
+    g = torch.Generator().manual_seed(seed)
+    head = torch.nn.Linear(x.shape[1], 5)
+    with torch.no_grad():
+        head.weight.normal_(0.0, 0.01, generator=g)
+        head.bias.zero_()
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2, weight_decay=1e-4)
+    for _ in range(steps):
+        batch = torch.randint(len(x), (min(512, len(x)),), generator=g)
+        loss = F.cross_entropy(head((x[batch] - mean) / std), y[batch])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = {}
+    for name, (feats, entries) in {"train": (train_features, train_entries), **evals}.items():
+        with torch.no_grad():
+            said = head((feats.float().mean(3) - mean) / std).argmax(-1)  # (N, 2, K)
+        truth = _frame_words(entries)
+        done_t, done_p = truth == 4, said == 4
+        rates = [float((done_p[done_t == v] == v).float().mean()) for v in (True, False) if bool((done_t == v).any())]
+        ids = _non_tie(entries)
+        correct = sum(_verdict_from_words(said[i], entries[i]) == entries[i]["verdict"] for i in ids)
+        out[name] = accuracy_record(correct, len(ids), word_accuracy=float((said == truth).float().mean()),
+                                    success_balanced_accuracy=sum(rates) / len(rates))
     return out
 
 
@@ -213,8 +277,9 @@ def run_diagnostics(critic: CriticGPT, datasets: dict[str, InstructionDataset], 
             out["vision"] = {"train (held-out episodes)": json.loads(summary.read_text())["vision_heldout"],
                              **out["vision"]}
     features = {s: encode_split(critic, d, progress=progress, desc=f"features {s}") for s, d in datasets.items()}
-    out["feature_probe"] = feature_probe(features["train"], datasets["train"].entries,
-                                         {s: (features[s], d.entries) for s, d in datasets.items() if s != "train"})
+    evals = {s: (features[s], d.entries) for s, d in datasets.items() if s != "train"}
+    out["feature_probe"] = feature_probe(features["train"], datasets["train"].entries, evals)
+    out["frame_reader"] = frame_reader_probe(features["train"], datasets["train"].entries, evals)
     out["binding"], out["verdict_source"] = {}, {}
     for s, d in tqdm(datasets.items(), desc="binding / verdict source", disable=not progress):
         out["binding"][s] = binding_scores(critic, d, features[s], max_pairs=max_pairs)
@@ -242,6 +307,9 @@ def diagnostics_lines(diag: dict, splits: Sequence[str] | None = None) -> list[s
         lines.append("- **Vision head** on held-out episodes: " + "; ".join(parts))
     lines.append(f"- **Linear probe** on frozen features (vision's ceiling for a linear reader): "
                  f"{per_split(diag.get('feature_probe', {}))}")
+    if diag.get("frame_reader"):
+        lines.append(f"- **Frame reader** (each frame's word from its own features, then the rule): "
+                     f"{per_split(diag['frame_reader'])}")
     b = diag.get("binding", {})
     if b:
         lines.append("- **Binding** (answer loss per token, true / swapped / other video): " + "; ".join(
