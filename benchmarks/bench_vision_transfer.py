@@ -65,6 +65,7 @@ VARIANTS = {
     "adv": {"steps": 500, "adversary": 1.0},
     "adv1500": {"steps": 1500, "adversary": 1.0},
     "centred-adv1500": {"steps": 1500, "centre": True, "adversary": 1.0},
+    "ema": {"steps": 500, "ema": 0.99},
     "px96": {"steps": 500, "size": 96},
     "px128": {"steps": 500, "size": 128},
     "px128-centred": {"steps": 500, "size": 128, "centre": True},
@@ -72,7 +73,8 @@ VARIANTS = {
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining, ``centre``: targets
 centred per task, ``adversary``: the weight of a gradient-reversed task classifier (the success head's
-figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare), ``size``:
+figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare), ``ema``: the
+returned encoder is the moving average of its iterates with that decay, ``size``:
 the frame side every frame is area-resized to, for pretraining and probe alike (default 64, the cpu preset's;
 a larger size needs a dataset whose store was recorded at least that large, e.g. ``--image-size 128``)."""
 
@@ -188,7 +190,7 @@ def main() -> None:
                 grp = torch.cat([grp, extra_groups])
             _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed, weights=weights,
                                       colour=v.get("colour", 0.0), groups=grp, centre_groups=v.get("centre", False),
-                                      adversary=v.get("adversary", 0.0), progress=False)
+                                      adversary=v.get("adversary", 0.0), ema=v.get("ema", 0.0), progress=False)
             heldout = evaluate_vision(encoder, head, resize(frames[~fit], size), targets[~fit])
             transfer = evaluate_vision(encoder, head, resize(test_frames, size), test_targets)
         else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful

@@ -424,3 +424,17 @@ def test_pretrain_vision_centres_targets_per_task_and_reverses_the_task_gradient
     assert centred[0] < plain[0]
     with pytest.raises(ValueError, match="groups"):
         pretrain_vision(enc, frames, targets, steps=1, weights=torch.ones(2), adversary=1.0, progress=False)
+    # ema: the same training trajectory, but the moving average of the iterates is returned
+    runs = {}
+    for decay in (0.0, 0.5):
+        torch.manual_seed(1)
+        e = CompactVisionEncoder(channels=8, dim=16)
+        start = [p.detach().clone() for p in e.parameters()]
+        curve, _ = pretrain_vision(e, frames, targets, steps=4, batch_size=4, weights=torch.ones(2), ema=decay,
+                                   progress=False)
+        runs[decay] = (curve, [p.detach().clone() for p in e.parameters()], start)
+    assert runs[0.0][0] == runs[0.5][0]  # identical losses: averaging does not change the steps
+    last, averaged, start = runs[0.0][1][0], runs[0.5][1][0], runs[0.5][2][0]
+    assert not torch.equal(last, averaged) and not torch.equal(averaged, start)
+    with pytest.raises(ValueError, match="decay in"):
+        pretrain_vision(enc, frames, targets, steps=1, weights=torch.ones(2), ema=1.5, progress=False)

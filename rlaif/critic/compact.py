@@ -241,7 +241,7 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
                     steps: int = 1500, batch_size: int = 64, lr: float = 2e-3, seed: int = 0,
                     weights: torch.Tensor | None = None, colour: float = 0.0,
                     groups: torch.Tensor | None = None, centre_groups: bool = False, adversary: float = 0.0,
-                    progress: bool = True) -> tuple[list[float], VisionHead]:
+                    ema: float = 0.0, progress: bool = True) -> tuple[list[float], VisionHead]:
     """Fit ``encoder`` + a linear head to standardised ``targets`` (weighted MSE); returns the loss curve and head.
 
     ``weights`` over the targets (default :func:`vision_target_weights`). Light
@@ -258,6 +258,10 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     * ``adversary > 0``: a task classifier on the pooled features, trained through a gradient reversal
       (DANN, Ganin et al. 2016) of that weight, ramped in as in DANN, pushes the encoder to features from
       which the task cannot be read.
+
+    ``ema > 0``: the encoder and head returned are the exponential moving average of the iterates with that
+    decay (``torch.optim.swa_utils.AveragedModel``), not the last iterate, whose noise a short one-cycle
+    schedule leaves large.
     """
     g = torch.Generator().manual_seed(seed)
     weights = vision_target_weights() if weights is None else weights
@@ -281,6 +285,14 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
         params += list(task_head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+    averaged = None
+    if ema:
+        if not 0.0 < ema < 1.0:
+            raise ValueError(f"ema is a decay in (0, 1), got {ema}")
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        pair = nn.ModuleList([encoder, head])
+        averaged = AveragedModel(pair, multi_avg_fn=get_ema_multi_avg_fn(ema))
     losses = []
     shifts = RandomShiftsAug(4)  # DrQ's augmentation (each frame its own shift), seeded through ``g``
     encoder.train()
@@ -298,7 +310,11 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
         total.backward()
         opt.step()
         sched.step()
+        if averaged is not None:
+            averaged.update_parameters(pair)
         losses.append(float(loss.detach()))
+    if averaged is not None:
+        pair.load_state_dict(averaged.module.state_dict())
     encoder.eval()
     return losses, head
 
