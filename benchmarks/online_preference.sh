@@ -2,7 +2,8 @@
 # The online-preference comparison (issue 14, seed Figure 3): on tasks the critic never saw in fine-tuning, SAC on
 # state for FRAMES frames with the env's dense reward, sparse success, compact LIV, the critic-labelled reward model
 # trained offline (critic-offline), and the reward model learnt online from labels on the agent's own segments,
-# taught by the critic (critic-online) or by the ground-truth rule (oracle-online, the upper bound).
+# taught by the critic (critic-online) or by the ground-truth rule with no tie margin (oracle-online, the upper bound:
+# PEBBLE's scripted teacher).
 #
 #   bash benchmarks/online_preference.sh CRITIC_RUN [OUT] [TASKS] [SEEDS]
 #
@@ -27,7 +28,7 @@ done
 # one segment = 125 env steps (250 Meta-World steps, the critic's training segments) seen as 25 frames
 rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$FRAMES" --eval-every 2000 \
   --eval-episodes 5 --rewards env,sparse,liv,reward_model,online --reward-models "critic=$OUT/reward/{task}/reward_model" \
-  --liv "$OUT/reward/{task}/liv" --online-teachers criticgpt,oracle --critic-run "$CRITIC" --segment 125 \
+  --liv "$OUT/reward/{task}/liv" --online-teachers criticgpt,oracle --oracle-margin 0 --critic-run "$CRITIC" --segment 125 \
   --segment-stride 5 --feedback-every 1000 --feedback-pairs 32 --feedback-budget 256 --no-progress
 mkdir -p benchmarks/results/online_preference
 cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/feedback_rounds.png "$OUT"/frames_strip_*.png \
