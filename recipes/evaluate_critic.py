@@ -160,15 +160,16 @@ def run(config: EvaluateCriticConfig) -> dict:
             meta_path = path.with_suffix(".key.json")
             if path.exists() and meta_path.exists() and json.loads(meta_path.read_text()) == key:
                 records = [json.loads(x) for x in path.read_text().splitlines()]
+                if config.both_orders and any("swapped" not in r for r in records):  # extend the cached replies
+                    judge_swapped(loaded(), ds, records, batch_size=config.batch_size,
+                                  max_new_tokens=config.max_new_tokens, progress=config.progress)
+                    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
             else:  # nothing cached for exactly this checkpoint and protocol
                 records = judge_split(loaded(), ds, max_pairs=limit, batch_size=config.batch_size,
-                                      max_new_tokens=config.max_new_tokens, progress=config.progress)
+                                      max_new_tokens=config.max_new_tokens, both_orders=config.both_orders,
+                                      progress=config.progress)
                 atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
                 atomic_write_text(meta_path, json.dumps(key, indent=2))
-            if config.both_orders and any("swapped" not in r for r in records):  # added to the cached replies
-                judge_swapped(loaded(), ds, records, batch_size=config.batch_size,
-                              max_new_tokens=config.max_new_tokens, progress=config.progress)
-                atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
             table[name][split] = score(split, records)
             binary[name][split] = score(split, records, binary=True)
             if config.both_orders:

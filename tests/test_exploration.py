@@ -67,9 +67,9 @@ def test_reset_critic_reinitialises_q_and_targets_only():
     for key, w in agent.loss.actor_network_params.items(True, True):
         assert torch.equal(w, actor_before.get(key)), key
     assert not agent.critic_optim.state
-    agent.update(batch)  # the optimiser still holds the very parameters the loss uses
-    assert not torch.equal(agent.loss.qvalue_network_params.get(("module", "0", "weight")),
-                           q_after.get(("module", "0", "weight")).clone().zero_())
+    reset = agent.loss.qvalue_network_params.get(("module", "0", "weight")).detach().clone()
+    agent.update(batch)  # the optimiser still holds the very parameters the loss uses: they move
+    assert not torch.equal(agent.loss.qvalue_network_params.get(("module", "0", "weight")), reset)
 
 
 def test_replay_stored_returns_every_row_or_a_uniform_subset():
