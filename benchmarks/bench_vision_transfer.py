@@ -40,7 +40,7 @@ from tqdm import tqdm  # noqa: E402
 
 from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.compact import (  # noqa: E402
-    CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_target_weights, vision_targets,
+    CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_targets, weights_for,
 )
 from rlaif.critic.backbone import extra_vision_episodes  # noqa: E402
 from rlaif.critic.diagnostics import feature_probe  # noqa: E402
@@ -69,6 +69,9 @@ VARIANTS = {
     "px96": {"steps": 500, "size": 96},
     "px128": {"steps": 500, "size": 128},
     "px128-centred": {"steps": 500, "size": 128, "centre": True},
+    "positions": {"steps": 500, "weighting": "positions"},
+    "ens3": {"steps": 500, "members": 3},
+    "ens3-centred": {"steps": 500, "members": 3, "centre": True},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining, ``centre``: targets
@@ -76,7 +79,11 @@ centred per task, ``adversary``: the weight of a gradient-reversed task classifi
 figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare), ``ema``: the
 returned encoder is the moving average of its iterates with that decay, ``size``:
 the frame side every frame is area-resized to, for pretraining and probe alike (default 64, the cpu preset's;
-a larger size needs a dataset whose store was recorded at least that large, e.g. ``--image-size 128``)."""
+a larger size needs a dataset whose store was recorded at least that large, e.g. ``--image-size 128``),
+``weighting: positions``: the hand, gripper and object positions (the same robot in every task) weighted 4x and
+success and progress 1x, the rule weighting turned round; ``members``: that many encoders pretrained with
+different seeds (``seed + 1000 * j``), their pooled features concatenated for the probe and their heads' figures
+averaged (a seed ensemble, against the vision stage's seed spread)."""
 
 DEFAULT_SIZE = 64
 
@@ -179,25 +186,32 @@ def main() -> None:
             continue
         size = v.get("size", DEFAULT_SIZE)
         sized = {s: resize(f, size) for s, f in pairs.items()}
-        encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
-        weights = vision_target_weights() if v.get("weighting", "rule") == "rule" else torch.ones(targets.shape[1])
+        weights = weights_for(v.get("weighting", "rule"), targets.shape[1])
         start = time.perf_counter()
-        if v["steps"]:
-            x, y, grp = resize(frames[fit], size), targets[fit], groups[fit]
-            if v.get("extra"):
-                extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
-                x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
-                grp = torch.cat([grp, extra_groups])
-            _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed, weights=weights,
-                                      colour=v.get("colour", 0.0), groups=grp, centre_groups=v.get("centre", False),
-                                      adversary=v.get("adversary", 0.0), ema=v.get("ema", 0.0), progress=False)
-            heldout = evaluate_vision(encoder, head, resize(frames[~fit], size), targets[~fit])
-            transfer = evaluate_vision(encoder, head, resize(test_frames, size), test_targets)
-        else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful
-            encoder.eval()
-            heldout = transfer = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
+        members, checks = [], []
+        for j in range(v.get("members", 1)):
+            encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
+            if v["steps"]:
+                x, y, grp = resize(frames[fit], size), targets[fit], groups[fit]
+                if v.get("extra"):
+                    extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
+                    x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
+                    grp = torch.cat([grp, extra_groups])
+                _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed + 1000 * j, weights=weights,
+                                          colour=v.get("colour", 0.0), groups=grp,
+                                          centre_groups=v.get("centre", False), adversary=v.get("adversary", 0.0),
+                                          ema=v.get("ema", 0.0), progress=False)
+                checks.append((evaluate_vision(encoder, head, resize(frames[~fit], size), targets[~fit]),
+                               evaluate_vision(encoder, head, resize(test_frames, size), test_targets)))
+            else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful
+                encoder.eval()
+                nan = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
+                checks.append((nan, nan))
+            members.append(encoder)
+        mean = lambda rs: {k: sum(r[k] for r in rs) / len(rs) for k in rs[0]}  # noqa: E731
+        heldout, transfer = mean([c[0] for c in checks]), mean([c[1] for c in checks])
         seconds = time.perf_counter() - start
-        feats = {s: pair_features(encoder, f) for s, f in sized.items()}
+        feats = {s: torch.cat([pair_features(m, f) for m in members], -1) for s, f in sized.items()}
         del sized
         evals = {s: (feats[s], data[s].entries) for s in splits if s != "train"}
         for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own

@@ -104,9 +104,27 @@ def require_dir(flag: str, path: str | None, marker: str, hint: str) -> None:
         raise InputError(f"{flag} {path}: no {marker} there; {hint}")
 
 
-def start_run(config: Any) -> Path:
-    """Create ``config.out`` and save the effective config there as ``config.json``."""
+RUN_FREE_FIELDS = ("progress", "threads", "device", "save_every", "logger")
+"""Fields a resumed run may change: they change how a run is executed and shown, never what it computes."""
+
+
+def start_run(config: Any, *, resumes: str | None = None, free: Sequence[str] = RUN_FREE_FIELDS) -> Path:
+    """Create ``config.out`` and save the effective config there as ``config.json``.
+
+    ``resumes``: the path, inside ``config.out``, of the saved progress this recipe resumes from (a checkpoint
+    directory, a state file). When it exists beside an earlier ``config.json``, the run is a resumption and
+    must be the same run: a field outside ``free`` that differs is refused (:class:`InputError`, naming the
+    fields), because continuing a run under other settings mixes two runs in one result.
+    """
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    saved, now = out / "config.json", config_to_dict(config)
+    if resumes is not None and (out / resumes).exists() and saved.exists():
+        before = json.loads(saved.read_text())
+        changed = sorted(k for k in now if k not in free and k in before and before[k] != now[k])
+        if changed:
+            diff = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in changed)
+            raise InputError(f"{out} holds a run with other settings ({diff}); resume it with the same flags, "
+                             "or choose another --out")
+    saved.write_text(json.dumps(now, indent=2))
     return out

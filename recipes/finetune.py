@@ -31,14 +31,14 @@ import rlaif  # noqa: F401  (headless GL backend first)
 import torch
 import torch.distributed as dist
 
-from recipes._config import InputError, cfg, config_to_dict, require_dir
+from recipes._config import InputError, cfg, require_dir, start_run
 from rlaif.critic import CompactConfig
 from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone, check_extra_vision_stores, vision_refused_tasks
 from rlaif.critic.checkpoint import CriticSpec, build_critic
+from rlaif.critic.compact import VISION_WEIGHTINGS
 from rlaif.critic.training import FRACTIONS, FinetuneSchedule, finetune_critic
 from rlaif.data.dataset import InstructionDataset
 
-_FREE = ("progress", "threads", "device", "save_every")  # fields a resumed run may change
 
 
 @dataclass
@@ -76,8 +76,9 @@ class FinetuneConfig:
     mm_align: float = cfg(1.0, "compact, with --lm-transcript: weight of stage 1's alignment of the video tokens "
                                "to the LM's embeddings of the frame transcript (0 = captions alone)")
     mm_train_lm: bool = cfg(False, "compact: also unfreeze the LM in stage 1 (the earlier recipe; LLaVA: off)")
-    vision_weighting: str = cfg("rule", "compact: vision loss weights, 'rule' (success and progress dominate) or "
-                                        "'uniform' (every target alike, the earlier recipe)")
+    vision_weighting: str = cfg("rule", "compact: vision loss weights, 'rule' (success and progress dominate), "
+                                        "'uniform' (every target alike, the earlier recipe) or 'positions' (hand, "
+                                        "gripper and object positions dominate)")
     vision_holdout: float = cfg(0.1, "compact: share of the training episodes held out of vision pretraining "
                                      "for its held-out check")
     vision_colour: float = cfg(0.0, "compact: strength of the random colour augmentation of the vision "
@@ -89,6 +90,8 @@ class FinetuneConfig:
                                      "are fitted; a pair verdict compares two trajectories of one task)")
     vision_adversary: float = cfg(0.0, "compact: weight of a gradient-reversed task classifier on the vision "
                                        "features (DANN: features from which the task cannot be read)")
+    vision_members: int = cfg(1, "compact: vision encoders pretrained from different seeds (seed + 1000 j) and "
+                                 "concatenated into one frozen tower (a seed ensemble; 1 = a single encoder)")
     vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
     lm_dim: int = cfg(128, "compact: LM width")
     lm_layers: int = cfg(4, "compact: LM layers")
@@ -106,8 +109,11 @@ class FinetuneConfig:
             raise ValueError(f"backbone must be 'compact' or 'llava', got {self.backbone!r}")
         if self.backbone == "llava" and not self.llava_dir:
             raise ValueError("backbone 'llava' needs --llava-dir DIR (a local llava-hf LLaVA-1.5 checkpoint)")
-        if self.vision_weighting not in ("rule", "uniform"):
-            raise ValueError(f"vision_weighting must be 'rule' or 'uniform', got {self.vision_weighting!r}")
+        if self.vision_weighting not in VISION_WEIGHTINGS:
+            raise ValueError(f"vision_weighting must be one of {sorted(VISION_WEIGHTINGS)}, "
+                             f"got {self.vision_weighting!r}")
+        if self.vision_members < 1:
+            raise ValueError(f"vision_members must be >= 1, got {self.vision_members}")
         if self.vision_colour < 0:
             raise ValueError(f"vision_colour must be >= 0, got {self.vision_colour}")
         if not 0.0 <= self.vision_holdout < 1.0:
@@ -180,17 +186,8 @@ def run(config: FinetuneConfig) -> dict:
     if config.threads:
         torch.set_num_threads(config.threads)
     out = Path(config.out)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        saved = out / "config.json"
-        if (out / "state" / "meta.json").exists() and saved.exists():  # resuming: the run must be the same run
-            before = {k: v for k, v in json.loads(saved.read_text()).items() if k not in _FREE}
-            now = {k: v for k, v in config_to_dict(config).items() if k not in _FREE}
-            changed = sorted(k for k in now if before.get(k) != now[k])
-            if changed:
-                raise ValueError(f"{out} holds a run with other settings ({', '.join(changed)}); resume it with "
-                                 "the same flags or choose another --out")
-        saved.write_text(json.dumps(config_to_dict(config), indent=2))
+    if rank == 0:  # resuming: the run must be the same run
+        start_run(config, resumes="state/meta.json")
     train = InstructionDataset(config.dataset, "train")
     if config.backbone == "compact":
         if rank == 0:

@@ -280,7 +280,7 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
 # ---------------------------------------------------------------------- run
 def run(config: TrainPolicyConfig) -> dict:
     torch.set_num_threads(config.threads)
-    out = start_run(config)
+    out = start_run(config, resumes="checkpoint")
     device = _device(config)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)

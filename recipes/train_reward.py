@@ -155,7 +155,7 @@ def run(config: TrainRewardConfig) -> dict:
                                                        "OUT/store), or leave --store out to collect here")
     if config.critic == "criticgpt":
         require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
-    out = start_run(config)
+    out = start_run(config, resumes="checkpoint")
     train_eps, val_eps = _episodes(config, out)
     train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))
     val = sample_segment_pairs(val_eps, config.val_pairs, config.segment_frames, random.Random(config.seed + 1))

@@ -6,7 +6,7 @@ from typing import Optional
 
 import pytest
 
-from recipes._config import cfg, parse_config
+from recipes._config import InputError, cfg, parse_config, start_run
 
 
 @dataclass
@@ -62,3 +62,23 @@ def test_missing_inputs_are_refused_before_any_work(tmp_path, capsys, argv, mess
     assert code == 2
     assert message.format(tmp=tmp_path) in capsys.readouterr().err
     assert not out.exists()  # nothing was started
+
+
+@dataclass
+class _Run:
+    out: str = cfg("runs/x", "output directory")
+    steps: int = cfg(3, "an int")
+    threads: int = cfg(1, "free: how the run is executed")
+
+
+def test_a_resumed_run_must_keep_its_settings(tmp_path):
+    out = str(tmp_path / "run")
+    start_run(_Run(out=out), resumes="ckpt")
+    start_run(_Run(out=out, steps=4), resumes="ckpt")  # nothing saved yet: a fresh start, any settings
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["steps"] == 4
+    (tmp_path / "run" / "ckpt").mkdir()
+    start_run(_Run(out=out, steps=4, threads=2), resumes="ckpt")  # a free field may change
+    with pytest.raises(InputError, match=r"other settings \(steps: 4 -> 5\); resume it with the same flags"):
+        start_run(_Run(out=out, steps=5), resumes="ckpt")
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["steps"] == 4  # the record is kept
+    start_run(_Run(out=out, steps=5))  # a recipe that does not resume is not checked

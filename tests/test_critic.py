@@ -438,3 +438,49 @@ def test_pretrain_vision_centres_targets_per_task_and_reverses_the_task_gradient
     assert not torch.equal(last, averaged) and not torch.equal(averaged, start)
     with pytest.raises(ValueError, match="decay in"):
         pretrain_vision(enc, frames, targets, steps=1, weights=torch.ones(2), ema=1.5, progress=False)
+
+
+def test_a_vision_ensemble_concatenates_its_members_and_its_head_averages_theirs(tmp_path):
+    from rlaif.critic.compact import (CompactVisionEncoder, VisionEnsemble, VisionHead, build_vision_encoder,
+                                      load_vision_head)
+
+    torch.manual_seed(0)
+    members = [CompactVisionEncoder(channels=8, dim=16) for _ in range(3)]
+    ens = VisionEnsemble(members).eval()
+    frames = torch.randint(0, 255, (5, 3, 16, 16), dtype=torch.uint8)
+    grid = ens(frames)
+    assert grid.shape == (5, 2, 2, 48) and ens.hidden_size == 48 and ens.config["members"] == 3
+    for j, m in enumerate(members):  # member j's features, in its own slice
+        assert torch.allclose(grid[..., 16 * j:16 * (j + 1)], m.eval()(frames))
+    heads = [VisionHead(16, 4) for _ in range(3)]
+    for h in heads:
+        h.mean.fill_(2.0)
+        h.std.fill_(3.0)
+    avg = VisionHead.average(heads)
+    pooled = grid.mean((1, 2))
+    want = torch.stack([h.predict(pooled[:, 16 * j:16 * (j + 1)]) for j, h in enumerate(heads)]).mean(0)
+    assert torch.allclose(avg.predict(pooled), want, atol=1e-5)
+    # saved and loaded back through vision.json's "members"
+    from safetensors.torch import save_file
+    save_file({k: v.contiguous() for k, v in ens.state_dict().items()}, str(tmp_path / "vision.safetensors"))
+    save_file({k: v.contiguous() for k, v in avg.state_dict().items()}, str(tmp_path / "vision_head.safetensors"))
+    (tmp_path / "vision.json").write_text(json.dumps(ens.config))
+    back, head = load_vision_head(tmp_path)
+    assert isinstance(back, VisionEnsemble) and torch.allclose(back(frames), grid)
+    assert torch.allclose(head.predict(pooled), want, atol=1e-5)
+    assert isinstance(build_vision_encoder({"channels": 8, "dim": 16}), CompactVisionEncoder)
+    with pytest.raises(ValueError, match="at least 2"):
+        VisionEnsemble(members[:1])
+    with pytest.raises(ValueError, match="members must be >= 1"):
+        build_vision_encoder({"channels": 8, "dim": 16, "members": 0})
+
+
+def test_named_vision_weightings():
+    from rlaif.critic.compact import VISION_TARGETS, weights_for
+
+    rule, positions = weights_for("rule"), weights_for("positions")
+    pos = [i for i, n in enumerate(VISION_TARGETS) if n.startswith(("hand_", "obj_", "gripper")) and n != "obj_to_target"]
+    assert len(pos) == 7 and rule[pos].eq(0.25).all() and positions[pos].eq(4.0).all()
+    assert positions[:2].eq(1.0).all() and rule[:2].eq(4.0).all() and weights_for("uniform").eq(1.0).all()
+    with pytest.raises(ValueError, match="one of"):
+        weights_for("position")

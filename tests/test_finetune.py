@@ -110,7 +110,7 @@ def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path)
     b = load_file(str(out / "checkpoints" / "frac_1" / "trainable.safetensors"))
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)  # nothing lost, nothing repeated
     other = _finetune(out, dataset, "--epochs", "3", check=False)
-    assert other.returncode != 0 and "other settings (epochs)" in other.stderr
+    assert other.returncode != 0 and "other settings (epochs: 2.0 -> 3.0)" in other.stderr
     assert _losses(out) == pytest.approx(_losses(reference), abs=1e-6)
 
 
@@ -350,3 +350,22 @@ def test_per_task_accuracy_splits_a_column_by_task():
     assert got["test"]["a"]["binary"]["correct"] == 2 and got["test"]["a"]["binary"]["pairs"] == 2
     assert got["test"]["b"]["binary"]["accuracy"] == pytest.approx(1 / 3)
     assert got["test"]["b"]["generation"]["correct"] == 1
+
+
+def test_a_seed_ensemble_of_vision_encoders_is_one_frozen_tower(reference, dataset, tmp_path):
+    from rlaif.critic.compact import VisionEnsemble, load_compact_critic
+
+    out = tmp_path / "ens"
+    _finetune(out, dataset, "--epochs", "0.5", "--vision-members", "2", "--vision-weighting", "positions")
+    got = json.loads((out / "backbone" / "backbone.json").read_text())
+    assert got["recipe"]["vision_members"] == 2 and len(got["vision_heldout_members"]) == 2
+    assert got["recipe"]["vision_weighting"] == "positions"
+    assert json.loads((out / "backbone" / "vision.json").read_text())["members"] == 2
+    critic = load_compact_critic(out / "backbone", tokens_per_frame=1)
+    assert isinstance(critic.vision, VisionEnsemble) and critic.vision.hidden_size == 32
+    first, second = critic.vision.members  # two seeds: two different encoders
+    assert any(not torch.equal(a, b) for a, b in zip(first.state_dict().values(), second.state_dict().values()))
+    proc = _finetune(tmp_path / "bad", dataset, "--vision-members", "0", check=False)
+    assert proc.returncode != 0 and "vision_members must be >= 1" in proc.stderr
+    proc = _finetune(tmp_path / "bad2", dataset, "--vision-weighting", "position", check=False)
+    assert proc.returncode != 0 and "vision_weighting must be one of ['positions', 'rule', 'uniform']" in proc.stderr

@@ -139,6 +139,11 @@ def test_train_policy_resumes_after_sigkill(tmp_path):
     # the CSV log continues the killed run's (TorchRL's CSVLogger appends)
     logged = {int(r[0]) for r in csv.reader(open(out / "logs" / "train_policy" / "scalars" / "eval" / "success_rate.csv"))}
     assert logged == set(range(0, 1601, 400))
+    # resuming the run under another budget would mix two runs in one result: refused before any work
+    changed = [a if a != "1600" else "3200" for a in args]
+    refused = subprocess.run(_cmd("train-policy", out, *changed), capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "other settings (frames: 1600 -> 3200)" in refused.stderr
+    assert json.loads((out / "metrics.json").read_text()) == m
 
 
 def test_train_policy_rejects_bad_arguments(tmp_path):

@@ -10,9 +10,9 @@ from typing import Iterable
 import torch
 
 from rlaif.critic.compact import (
-    FRAME_WORDS, CompactConfig, CompactVisionEncoder, build_compact_lm, evaluate_vision, lm_pretraining_text,
-    pretrain_lm, pretrain_multimodal, pretrain_vision, save_compact_backbone, train_tokenizer, vision_target_weights,
-    vision_targets,
+    FRAME_WORDS, CompactConfig, CompactVisionEncoder, VisionEnsemble, VisionHead, build_compact_lm, evaluate_vision,
+    lm_pretraining_text, pretrain_lm, pretrain_multimodal, pretrain_vision, save_compact_backbone, train_tokenizer,
+    vision_targets, weights_for,
 )
 from rlaif.critic.data import encode_split
 from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
@@ -36,6 +36,7 @@ class BackboneRecipe:
     vision_extra_stores: tuple[str, ...] = ()
     vision_centre: bool = False
     vision_adversary: float = 0.0
+    vision_members: int = 1
     tokens_per_frame: int = 1
     lm_transcript: bool = True
     mm_steps: int = 500
@@ -121,12 +122,23 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
         owner_task += [extra_tasks[o] for o in extra_owner.tolist()]
     index = {t: i for i, t in enumerate(sorted(set(owner_task)))}
     groups = torch.tensor([index[t] for t in owner_task])  # each frame's task
-    encoder = CompactVisionEncoder(channels=sizes.vision_channels, dim=sizes.vision_dim)
-    weights = vision_target_weights() if recipe.vision_weighting == "rule" else torch.ones(targets.shape[1])
-    vision_losses, head = pretrain_vision(encoder, frames[fit], targets[fit], steps=recipe.vision_steps,
-                                          seed=recipe.seed, weights=weights, colour=recipe.vision_colour,
-                                          groups=groups[fit], centre_groups=recipe.vision_centre,
-                                          adversary=recipe.vision_adversary, progress=progress)
+    weights = weights_for(recipe.vision_weighting, targets.shape[1])
+    members, heads, member_checks = [], [], []
+    for j in range(recipe.vision_members):  # member j from seed + 1000 j; one member is the plain encoder
+        member = CompactVisionEncoder(channels=sizes.vision_channels, dim=sizes.vision_dim)
+        curve, member_head = pretrain_vision(member, frames[fit], targets[fit], steps=recipe.vision_steps,
+                                             seed=recipe.seed + 1000 * j, weights=weights,
+                                             colour=recipe.vision_colour, groups=groups[fit],
+                                             centre_groups=recipe.vision_centre, adversary=recipe.vision_adversary,
+                                             progress=progress)
+        vision_losses = curve if j == 0 else [a + b for a, b in zip(vision_losses, curve)]
+        members.append(member)
+        heads.append(member_head)
+        if n_held and recipe.vision_members > 1:
+            member_checks.append(evaluate_vision(member, member_head, frames[~fit], targets[~fit]))
+    vision_losses = [x / len(members) for x in vision_losses]
+    encoder = members[0] if len(members) == 1 else VisionEnsemble(members)
+    head = heads[0] if len(heads) == 1 else VisionHead.average(heads)
     vision_check = evaluate_vision(encoder, head, frames[~fit], targets[~fit]) if n_held else {}
     # Stage 1 (LLaVA's pretraining): the projector learns to read both trajectories' video tokens on captions.
     projector = VideoProjector(mlp2x_gelu(encoder.hidden_size, lm.config.hidden_size), lm.config.hidden_size,
@@ -142,6 +154,7 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     summary = {"recipe": asdict(recipe), "lm_loss_first": lm_losses[0], "lm_loss_last": tail(lm_losses),
                "vision_loss_first": vision_losses[0], "vision_loss_last": tail(vision_losses),
                "vision_heldout": {"episodes": n_held, **vision_check},
+               "vision_heldout_members": member_checks,
                "caption_loss_first": mm["losses"][0] if mm["losses"] else None,
                "caption_loss_last": tail(mm["losses"]) if mm["losses"] else None,
                "caption_check_loss_own_video": mm["check_loss_own_video"],

@@ -47,11 +47,15 @@ from rlaif.utils.image import RandomShiftsAug, random_colour
 __all__ = [
     "CompactConfig",
     "CompactVisionEncoder",
+    "VisionEnsemble",
+    "build_vision_encoder",
     "train_tokenizer",
     "build_compact_lm",
     "VISION_TARGETS",
     "VisionHead",
     "vision_target_weights",
+    "VISION_WEIGHTINGS",
+    "weights_for",
     "vision_targets",
     "evaluate_vision",
     "pretrain_vision",
@@ -114,6 +118,36 @@ class CompactVisionEncoder(nn.Module):
         return self.net(x).permute(0, 2, 3, 1)  # (N, h, w, C)
 
 
+class VisionEnsemble(nn.Module):
+    """Several :class:`CompactVisionEncoder` s, pretrained from different seeds, as one tower: their patch grids
+    concatenated along the feature axis, ``(N, h, w, sum C)``.
+
+    The compact vision stage's transfer to unseen tasks varies with its seed as much as the whole critic does;
+    concatenating the features of seeds averages that spread out for any linear reader after it (the
+    projector's first layer, the probe), at the cost of one more encoder pass per member.
+    """
+
+    def __init__(self, members: Sequence[CompactVisionEncoder]) -> None:
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 encoders, got {len(members)}")
+        self.members = nn.ModuleList(members)
+        self.hidden_size = sum(m.hidden_size for m in members)
+        self.config = {**members[0].config, "members": len(members)}
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return torch.cat([m(pixels) for m in self.members], -1)
+
+
+def build_vision_encoder(config: dict) -> CompactVisionEncoder | VisionEnsemble:
+    """The (untrained) tower a backbone's ``vision.json`` describes: ``channels``, ``dim``, ``members`` (default 1)."""
+    members = int(config.get("members", 1))
+    if members < 1:
+        raise ValueError(f"vision.json: members must be >= 1, got {members}")
+    make = lambda: CompactVisionEncoder(channels=config["channels"], dim=config["dim"])  # noqa: E731
+    return make() if members == 1 else VisionEnsemble([make() for _ in range(members)])
+
+
 # ----------------------------------------------------------------- tokenizer
 def train_tokenizer(texts: Iterable[str], vocab_size: int = 2048, extra_tokens: Sequence[str] = ()):
     """A byte-level BPE ``PreTrainedTokenizerFast`` fitted to ``texts`` (with ``<s> </s> <pad> <unk>`` and
@@ -159,6 +193,25 @@ def vision_target_weights(success: float = 4.0, progress: float = 4.0, info: flo
     return torch.tensor([success, progress] + [info] * 6 + [positions] * 7)
 
 
+VISION_WEIGHTINGS: dict[str, dict | None] = {
+    "rule": {},
+    "uniform": None,
+    "positions": {"success": 1.0, "progress": 1.0, "positions": 4.0},
+}
+"""Named loss weightings of the vision pretraining (:func:`weights_for`): ``rule`` (success and progress 4x, the
+info signals 0.5x, positions 0.25x: what the preference rule reads), ``uniform`` (every target alike) and
+``positions`` (the hand, gripper and object positions 4x, success and progress 1x: the rule weighting turned
+round; the robot and its geometry are the same in every task, the look of a task's success is not)."""
+
+
+def weights_for(weighting: str, n_targets: int = len(VISION_TARGETS)) -> torch.Tensor:
+    """The loss weights of a named :data:`VISION_WEIGHTINGS` entry."""
+    if weighting not in VISION_WEIGHTINGS:
+        raise ValueError(f"vision weighting must be one of {sorted(VISION_WEIGHTINGS)}, got {weighting!r}")
+    spec = VISION_WEIGHTINGS[weighting]
+    return torch.ones(n_targets) if spec is None else vision_target_weights(**spec)
+
+
 def vision_targets(episodes: Iterable, with_episode: bool = False):
     """Frames and their god's-eye targets from stored episodes (``TrajectoryStore.load`` TensorDicts).
 
@@ -202,6 +255,19 @@ class VisionHead(nn.Module):
 
     def predict(self, pooled: torch.Tensor) -> torch.Tensor:
         return self.linear(pooled) * self.std + self.mean
+
+    @classmethod
+    def average(cls, heads: Sequence["VisionHead"]) -> "VisionHead":
+        """One head on a :class:`VisionEnsemble`'s concatenated features that predicts the mean of the members'
+        heads (each fitted on its own member's features, with the same target statistics)."""
+        k = len(heads)
+        out = cls(sum(h.linear.in_features for h in heads), heads[0].linear.out_features)
+        with torch.no_grad():
+            out.linear.weight.copy_(torch.cat([h.linear.weight for h in heads], 1) / k)
+            out.linear.bias.copy_(torch.stack([h.linear.bias for h in heads]).mean(0))
+            out.mean.copy_(heads[0].mean)
+            out.std.copy_(heads[0].std)
+        return out
 
 
 @torch.no_grad()
@@ -523,7 +589,7 @@ def pretrain_multimodal(critic: CriticGPT, features: torch.Tensor, entries: Sequ
 
 
 # ---------------------------------------------------------------- save / load
-def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder, lm, tokenizer,
+def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder | VisionEnsemble, lm, tokenizer,
                           extra: dict | None = None, projector: VideoProjector | None = None,
                           head: VisionHead | None = None) -> Path:
     """``path/vision.safetensors`` + ``vision.json``, ``path/lm/`` and ``path/tokenizer/`` (save_pretrained),
@@ -544,14 +610,13 @@ def save_compact_backbone(path: str | Path, encoder: CompactVisionEncoder, lm, t
     return path
 
 
-def load_vision_head(path: str | Path) -> tuple[CompactVisionEncoder, VisionHead]:
+def load_vision_head(path: str | Path) -> tuple[CompactVisionEncoder | VisionEnsemble, VisionHead]:
     """The backbone's frozen vision encoder and its pretraining head (for the vision diagnostics)."""
     path = Path(path)
     if not (path / "vision_head.safetensors").exists():
         raise FileNotFoundError(f"{path} has no vision_head.safetensors (a backbone built before the head was "
                                 "kept); rebuild it with `rlaif finetune --backbone compact`")
-    meta = json.loads((path / "vision.json").read_text())
-    encoder = CompactVisionEncoder(channels=meta["channels"], dim=meta["dim"])
+    encoder = build_vision_encoder(json.loads((path / "vision.json").read_text()))
     encoder.load_state_dict(load_file(str(path / "vision.safetensors")))
     state = load_file(str(path / "vision_head.safetensors"))
     head = VisionHead(encoder.hidden_size, state["mean"].shape[0])
@@ -573,8 +638,7 @@ def load_compact_critic(path: str | Path, *, tokens_per_frame: int = 4, max_fram
         if not (path / name).exists():
             raise FileNotFoundError(f"{path} is not a compact critic backbone: {name} is missing "
                                     "(make one with `rlaif finetune --backbone compact`)")
-    meta = json.loads((path / "vision.json").read_text())
-    encoder = CompactVisionEncoder(channels=meta["channels"], dim=meta["dim"])
+    encoder = build_vision_encoder(json.loads((path / "vision.json").read_text()))
     encoder.load_state_dict(load_file(str(path / "vision.safetensors")))
     lm = LlamaForCausalLM.from_pretrained(path / "lm")
     tokenizer = PreTrainedTokenizerFast.from_pretrained(path / "tokenizer")
