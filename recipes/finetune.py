@@ -40,7 +40,6 @@ from rlaif.critic.training import FRACTIONS, FinetuneSchedule, finetune_critic
 from rlaif.data.dataset import InstructionDataset
 
 
-
 @dataclass
 class FinetuneConfig:
     """Fine-tune the CriticGPT video critic (LoRA + projector) on an instruction dataset."""
