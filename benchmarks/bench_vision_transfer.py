@@ -189,14 +189,15 @@ def main() -> None:
         weights = weights_for(v.get("weighting", "rule"), targets.shape[1])
         start = time.perf_counter()
         members, checks = [], []
+        if v["steps"]:  # the pretraining frames, sized once for every member
+            x, y, grp = resize(frames[fit], size), targets[fit], groups[fit]
+            if v.get("extra"):
+                extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
+                x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
+                grp = torch.cat([grp, extra_groups])
         for j in range(v.get("members", 1)):
             encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
             if v["steps"]:
-                x, y, grp = resize(frames[fit], size), targets[fit], groups[fit]
-                if v.get("extra"):
-                    extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
-                    x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
-                    grp = torch.cat([grp, extra_groups])
                 _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed + 1000 * j, weights=weights,
                                           colour=v.get("colour", 0.0), groups=grp,
                                           centre_groups=v.get("centre", False), adversary=v.get("adversary", 0.0),
