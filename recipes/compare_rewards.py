@@ -73,7 +73,7 @@ class CompareRewardsConfig:
     online_teachers: tuple[str, ...] = cfg(("criticgpt", "oracle"), "online: teachers, one row each (criticgpt-online "
                                                                     "needs --critic-run)")
     critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
-    critic_verdict: str = cfg("scored", "online, criticgpt: generate | scored | binary")
+    critic_verdict: str = cfg("scored", "online, criticgpt: generate | scored | binary | direct")
     critic_swap: bool = cfg(True, "online, criticgpt: judge each pair in both orders (cancels position bias)")
     oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0: PEBBLE's scripted teacher)")
     unsup_frames: int = cfg(0, "online: PEBBLE's state-entropy pre-training frames after the seed phase (the "

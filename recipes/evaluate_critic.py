@@ -9,7 +9,9 @@ the "CriticGPT (bs=N)" rows. ``--llava-dir`` adds the zero-shot LLaVA-1.5 row (n
 Writes ``OUT/table1.{md,csv,json}`` (verdicts parsed from the generated
 replies), ``OUT/table1_binary.{md,csv,json}`` (the forced binary verdict,
 see :mod:`rlaif.critic.evaluate`) and ``OUT/table1_both_orders.{md,csv,json}`` (that verdict read with the
-pair shown both ways, ``--both-orders``, on by default; not the paper's protocol), every reply in ``OUT/replies/ROW/SPLIT.jsonl``
+pair shown both ways, ``--both-orders``, on by default; not the paper's protocol),
+``OUT/table1_direct[_both_orders].{md,csv,json}`` (the verdict right after the binary judgement prompt, no
+analysis; ``--direct``, on by default), every reply in ``OUT/replies/ROW/SPLIT.jsonl``
 (a rerun with the same checkpoint and protocol reuses them: nothing is generated twice) and prints the table.
 """
 
@@ -27,7 +29,8 @@ import torch
 from recipes._config import cfg, require_dir, start_run
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
 from rlaif.critic.training import FRACTIONS
-from rlaif.critic.evaluate import TABLE1_COLUMNS, judge_split, judge_swapped, per_task_scores, score, write_table1
+from rlaif.critic.evaluate import (TABLE1_COLUMNS, judge_direct, judge_split, judge_swapped, missing_direct,
+                                   per_task_scores, score, write_table1)
 from rlaif.data.dataset import InstructionDataset
 from rlaif.utils import atomic_write_text
 
@@ -51,6 +54,10 @@ class EvaluateCriticConfig:
     both_orders: bool = cfg(True, "also judge every pair with the two videos exchanged and write "
                                   "table1_both_orders.{md,csv,json}: the binary verdict read in both orders, "
                                   "which cancels a position bias (not the paper's protocol; doubles the cost)")
+    direct: bool = cfg(True, "also read the verdict right after the binary judgement prompt (no analysis; one "
+                             "forward pass per pair and order) and write table1_direct.{md,csv,json} (and "
+                             "table1_direct_both_orders with --both-orders); near chance unless the critic was "
+                             "trained on that format (rlaif finetune --binary-share)")
     batch_size: int = cfg(16, "pairs per generation batch")
     max_new_tokens: int = cfg(160, "tokens generated per reply")
     device: str = cfg("cpu", "cpu or cuda")
@@ -135,6 +142,8 @@ def run(config: EvaluateCriticConfig) -> dict:
     table: dict = {}
     binary: dict = {}
     both: dict = {}
+    direct: dict = {}
+    direct_both: dict = {}
     rows = rows_of(config)
     final_records: dict = {}
     for name, spec, ckpt in rows:
@@ -149,7 +158,7 @@ def run(config: EvaluateCriticConfig) -> dict:
                 critic.eval()
             return critic
 
-        table[name], binary[name], both[name] = {}, {}, {}
+        table[name], binary[name], both[name], direct[name], direct_both[name] = {}, {}, {}, {}, {}
         for split, ds in datasets.items():
             limit = config.train_max_pairs if split == "train" else config.max_pairs
             path = out / "replies" / _slug(name) / f"{split}.jsonl"
@@ -170,10 +179,17 @@ def run(config: EvaluateCriticConfig) -> dict:
                                       progress=config.progress)
                 atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
                 atomic_write_text(meta_path, json.dumps(key, indent=2))
+            if config.direct and missing_direct(records):  # the cached replies are extended, not regenerated
+                judge_direct(loaded(), ds, records, batch_size=config.batch_size, progress=config.progress)
+                atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in records))
             table[name][split] = score(split, records)
             binary[name][split] = score(split, records, binary=True)
             if config.both_orders:
                 both[name][split] = score(split, records, both_orders=True)
+            if config.direct:
+                direct[name][split] = score(split, records, direct=True)
+                if config.both_orders:
+                    direct_both[name][split] = score(split, records, direct=True, both_orders=True)
             if name == "CriticGPT":
                 final_records[split] = records
     paths = write_table1(out, table)
@@ -189,4 +205,12 @@ def run(config: EvaluateCriticConfig) -> dict:
         opaths = write_table1(out, both, "table1_both_orders")
         print("Binary verdict read in both orders (not the paper's protocol):\n" + opaths["md"].read_text())
         result["both_orders"] = {name: {s: v.to_dict() for s, v in r.items()} for name, r in both.items()}
+    if config.direct:
+        dpaths = write_table1(out, direct, "table1_direct")
+        print("Binary verdict right after the binary judgement prompt:\n" + dpaths["md"].read_text())
+        result["direct"] = {name: {s: v.to_dict() for s, v in r.items()} for name, r in direct.items()}
+        if config.both_orders:
+            write_table1(out, direct_both, "table1_direct_both_orders")
+            result["direct_both_orders"] = {name: {s: v.to_dict() for s, v in r.items()}
+                                            for name, r in direct_both.items()}
     return result

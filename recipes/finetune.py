@@ -64,6 +64,9 @@ class FinetuneConfig:
     standardize_features: Optional[bool] = cfg(None, "centre/scale vision features by the training split's "
                                                      "statistics (saved with the projector); default: on for "
                                                      "compact, off for LLaVA's pretrained projector")
+    binary_share: float = cfg(0.0, "share of the non-tie training pairs also trained as a binary judgement "
+                                   "(the verdict alone, as Table 1 prompts for it), beside the full critiques; "
+                                   "0 = critiques only (the paper's data)")
     save_every: int = cfg(10, "optimizer steps between resume states")
     # compact backbone pretraining
     vision_steps: int = cfg(800, "compact: vision-encoder pretraining steps")
@@ -117,6 +120,8 @@ class FinetuneConfig:
             raise ValueError(f"vision_colour must be >= 0, got {self.vision_colour}")
         if not 0.0 <= self.vision_holdout < 1.0:
             raise ValueError(f"vision_holdout must be in [0, 1), got {self.vision_holdout}")
+        if not 0.0 <= self.binary_share <= 1.0:
+            raise ValueError(f"binary_share must be in [0, 1], got {self.binary_share}")
         if self.batch_size < 1 or self.micro_batch < 1 or self.epochs <= 0:
             raise ValueError("batch_size, micro_batch and epochs must be positive")
 
@@ -206,7 +211,7 @@ def run(config: FinetuneConfig) -> dict:
     schedule = FinetuneSchedule(epochs=config.epochs, batch_size=config.batch_size, micro_batch=config.micro_batch,
                                 lr=config.lr, projector_lr=config.projector_lr, warmup_ratio=config.warmup_ratio,
                                 weight_decay=config.weight_decay, seed=config.seed, save_every=config.save_every,
-                                standardize_features=standardize, device=config.device, progress=config.progress)
+                                binary_share=config.binary_share, standardize_features=standardize, device=config.device, progress=config.progress)
     result = finetune_critic(critic, train, out, schedule, rank=rank, world=world, name=critic.name)
     result.update(parameters=critic.parameter_report(),
                   checkpoints={f"{f:g}": str(out / "checkpoints" / f"frac_{f:g}") for f in FRACTIONS})

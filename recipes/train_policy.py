@@ -109,7 +109,8 @@ class TrainPolicyConfig:
     teacher: str = cfg("oracle", "online: who labels the segment pairs: oracle | criticgpt (--critic-run) | remote")
     critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
     critic_checkpoint: str = cfg("frac_1", "online, criticgpt: which checkpoint of the run")
-    critic_verdict: str = cfg("binary", "online, criticgpt: generate | scored | binary (see `rlaif train-reward`)")
+    critic_verdict: str = cfg("binary", "online, criticgpt: generate | scored | binary | direct (see "
+                                                  "`rlaif train-reward`)")
     critic_swap: bool = cfg(False, "online, criticgpt: judge each pair in both orders and combine")
     endpoint: Optional[str] = cfg(None, "online, remote: base URL of an OpenAI-compatible server")
     remote_model: Optional[str] = cfg(None, "online, remote: served model name")
@@ -199,8 +200,10 @@ class TrainPolicyConfig:
                              f"(with critic.json); got {self.critic_run!r}")
         if self.teacher == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--teacher remote needs --endpoint URL and --remote-model NAME")
-        if self.critic_verdict not in ("generate", "scored", "binary"):
-            raise ValueError(f"critic_verdict must be generate, scored or binary, got {self.critic_verdict!r}")
+        from rlaif.critic.backend import VERDICT_MODES
+
+        if self.critic_verdict not in VERDICT_MODES:
+            raise ValueError(f"critic_verdict must be one of {', '.join(VERDICT_MODES)}, got {self.critic_verdict!r}")
         self.feedback_config()  # validates the schedule before any work
 
     def feedback_config(self):

@@ -63,7 +63,8 @@ class TrainRewardConfig:
     critic_checkpoint: str = cfg("frac_1", "criticgpt: which checkpoint of the run (frac_0.125 ... frac_1)")
     critic_device: str = cfg("cpu", "criticgpt: device the critic labels on (cpu or cuda)")
     critic_verdict: str = cfg("generate", "criticgpt: 'generate' (parsed from the reply; unparsable = abstain), "
-                                          "'scored' (likeliest Answer 0/1/2 after the reply) or 'binary' (1 vs 2)")
+                                          "'scored' (likeliest Answer 0/1/2 after the reply), 'binary' (1 vs 2) or "
+                                          "'direct' (1 vs 2 after the binary judgement prompt, nothing generated)")
     critic_swap: bool = cfg(False, "criticgpt: judge each pair in both orders and combine (cancels position "
                                    "bias; twice the labelling cost)")
     mistake_rate: float = cfg(0.0, "oracle: B-Pref mistake probability")
@@ -86,8 +87,10 @@ class TrainRewardConfig:
             raise ValueError(f"critic must be 'oracle', 'criticgpt' or 'remote', got {self.critic!r}")
         if self.critic == "criticgpt" and not self.critic_run:
             raise ValueError("--critic criticgpt needs --critic-run DIR (a `rlaif finetune` output directory)")
-        if self.critic_verdict not in ("generate", "scored", "binary"):
-            raise ValueError(f"critic_verdict must be 'generate', 'scored' or 'binary', got {self.critic_verdict!r}")
+        from rlaif.critic.backend import VERDICT_MODES
+
+        if self.critic_verdict not in VERDICT_MODES:
+            raise ValueError(f"critic_verdict must be one of {', '.join(VERDICT_MODES)}, got {self.critic_verdict!r}")
         if self.critic == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--critic remote needs --endpoint and --remote-model")
         if not 0.0 < self.val_fraction < 1.0:

@@ -144,6 +144,28 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
 
     assert all(len(r["swapped"]["binary_logp"]) == 2 for r in replies)
     assert both["CriticGPT"]["test"]["correct"] == sum(both_orders_verdict(r) == r["truth"] for r in replies)
+    # the verdict right after the binary judgement prompt, both orders, recomputed here from the critic itself
+    direct = json.loads((out / "table1_direct.json").read_text())
+    direct_both = json.loads((out / "table1_direct_both_orders.json").read_text())
+    assert list(direct) == list(direct_both) == list(table)
+    from rlaif.critic.checkpoint import load_run_critic
+    from rlaif.data.dataset import InstructionDataset
+    from rlaif.data.templates import ANSWER_PREFIX, binary_prompt
+
+    critic = load_run_critic(reference).eval()
+    test_set = InstructionDataset(dataset, "test")
+    r = replies[0]
+    entry = test_set.entries[r["index"]]
+    frames = test_set[r["index"]]["frames"]
+    for shown, logp in ((frames, r["direct_logp"]), (frames.flip(0), r["swapped"]["direct_logp"])):
+        lp = critic.choice_logits([binary_prompt(entry["question"], entry["video_first"])], [ANSWER_PREFIX],
+                                  [" 1", " 2"], frames=shown[None])
+        assert lp[0].tolist() == pytest.approx(logp, abs=1e-5)
+    assert r["direct_logp"] != pytest.approx(r["binary_logp"], abs=1e-6)  # another prompt, another reading
+    said = [1 if x["direct_logp"][0] >= x["direct_logp"][1] else 2 for x in replies]
+    assert direct["CriticGPT"]["test"]["correct"] == sum(v == x["truth"] for v, x in zip(said, replies))
+    assert direct_both["CriticGPT"]["test"]["correct"] == sum(
+        both_orders_verdict(x, "direct_logp") == x["truth"] for x in replies)
     for s in table["CriticGPT"].values():
         lo, hi = s["ci95"]
         assert lo <= s["accuracy"] <= hi and hi - lo > 0.2  # 3 pairs: a wide Wilson interval
@@ -230,11 +252,23 @@ def test_criticgpt_backend_labels_pairs_through_the_labeller(reference, dataset,
     with pytest.raises(FileNotFoundError, match="no critic.json"):
         CriticGPTBackend.from_run(tmp_path)
     # verdicts read by likelihood after the reply: never an abstention; binary never a tie
-    for mode, allowed in (("scored", {0.0, 0.5, 1.0}), ("binary", {0.0, 1.0})):
+    for mode, allowed in (("scored", {0.0, 0.5, 1.0}), ("binary", {0.0, 1.0}), ("direct", {0.0, 1.0})):
         scored = CriticGPTBackend.from_run(reference, task="reach", max_new_tokens=12, batch_size=2, verdict=mode)
         got = CriticLabeller(scored)(pairs.clone())
         assert not got["abstained"].any() and set(got["preference"].tolist()) <= allowed, mode
         assert f"verdict={mode}" in got["critic"]
+    # direct: the verdict right after the binary judgement prompt, nothing generated (one forward pass)
+    from rlaif.critic.backend import critic_prompt
+    from rlaif.data.templates import ANSWER_PREFIX, BINARY_INSTRUCTION
+
+    direct = CriticGPTBackend.from_run(reference, task="reach", batch_size=2, verdict="direct")
+    direct.critic.generate = None  # must not be called
+    got = CriticLabeller(direct)(pairs.clone())
+    prompt = critic_prompt("reach", binary=True)
+    assert BINARY_INSTRUCTION in prompt and prompt.startswith("<video>")
+    lp = direct.critic.choice_logits([prompt] * 3, [ANSWER_PREFIX] * 3, [" 1", " 2"],
+                                     frames=torch.stack([direct._frames(seg(k)["pixels"]) for k in (0, 1)], 1))
+    assert got["preference"].tolist() == [0.0 if a >= b else 1.0 for a, b in lp.tolist()]
     with pytest.raises(ValueError, match="verdict must be one of"):
         CriticGPTBackend.from_run(reference, verdict="loudest")
     both = CriticGPTBackend.from_run(reference, task="reach", max_new_tokens=12, batch_size=2, verdict="scored",
@@ -261,7 +295,7 @@ class _PositionBiasedCritic:
         return torch.tensor([[base[c] for c in choices]] * len(prompts))
 
 
-@pytest.mark.parametrize("verdict", ["generate", "scored", "binary"])
+@pytest.mark.parametrize("verdict", ["generate", "scored", "binary", "direct"])
 def test_order_swapping_cancels_position_bias(verdict):
     from tensordict import TensorDict
 
@@ -284,7 +318,7 @@ def test_order_swapping_cancels_position_bias(verdict):
         assert a["preference"].tolist() == [1.0] * 3
         # averaged over both orders the two positions weigh the same: a tie where ties exist, never abstention
         assert not b["abstained"].any()
-        if verdict == "scored":
+        if verdict in ("scored", "direct"):
             assert b["preference"].tolist() == [0.5] * 3
     hard = _combine(torch.tensor([[1.0, 0, 0], [float("nan")] * 3]), torch.tensor([[1.0, 0, 0], [0, 0, 1.0]]),
                     hard=True)
@@ -369,3 +403,32 @@ def test_a_seed_ensemble_of_vision_encoders_is_one_frozen_tower(reference, datas
     assert proc.returncode != 0 and "vision_members must be >= 1" in proc.stderr
     proc = _finetune(tmp_path / "bad2", dataset, "--vision-weighting", "position", check=False)
     assert proc.returncode != 0 and "vision_weighting must be one of ['positions', 'rule', 'uniform']" in proc.stderr
+
+
+def test_binary_judgements_join_the_epoch_beside_the_critiques(reference, dataset, tmp_path):
+    from rlaif.critic.data import binary_examples
+    from rlaif.data.dataset import InstructionDataset
+    from rlaif.data.templates import BINARY_INSTRUCTION, binary_turns, parse_verdict
+
+    train = InstructionDataset(dataset, "train")
+    non_tie = [i for i, e in enumerate(train.entries) if e["verdict"] != 0]
+    idx, prompts, answers = binary_examples(train, 0.5, seed=3)
+    assert len(idx) == round(0.5 * len(non_tie)) and set(idx) <= set(non_tie)
+    assert binary_examples(train, 0.5, seed=3)[0] == idx != binary_examples(train, 0.5, seed=4)[0]
+    for i, p, a in zip(idx, prompts, answers):
+        e = train.entries[i]
+        assert BINARY_INSTRUCTION in p and e["question"] in p and "<video>" in p
+        assert a == f"Answer: {e['verdict']}" and parse_verdict(a) == e["verdict"]
+    with pytest.raises(ValueError, match="ties have no binary answer"):
+        binary_turns("q", 0, True)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        binary_examples(train, 1.5)
+    # a run with every non-tie pair also as a binary judgement: the epoch holds both formats
+    out = tmp_path / "binary"
+    shutil.copytree(reference / "backbone", out / "backbone")
+    _finetune(out, dataset, "--epochs", "1", "--binary-share", "1")
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["steps_per_epoch"] == (len(train) + len(non_tie)) // 4 > 4  # the reference's epoch: 4 steps
+    assert len(_losses(out)) == metrics["total_steps"]
+    bad = _finetune(tmp_path / "bad", dataset, "--binary-share", "2", check=False)
+    assert bad.returncode != 0 and "binary_share must be in [0, 1]" in bad.stderr

@@ -13,14 +13,15 @@ from rlaif.critic.checkpoint import load_run_critic
 from rlaif.critic.evaluate import binary_prefix
 from rlaif.critic.model import CriticGPT
 from rlaif.data.outcome import verdict_to_preference
-from rlaif.data.templates import INSTRUCTIONS, QUESTIONS, VIDEO_TOKEN, parse_verdict
+from rlaif.data.templates import ANSWER_PREFIX, INSTRUCTIONS, QUESTIONS, VIDEO_TOKEN, binary_prompt, parse_verdict
 from rlaif.envs.tasks import get_task
 from rlaif.reward.labeller import ABSTAIN, Label
 
 __all__ = ["CriticGPTBackend", "critic_prompt", "VERDICT_MODES"]
 
-VERDICT_MODES = {"generate": None, "scored": (0, 1, 2), "binary": (1, 2)}
-"""How the verdict is read: parsed from the reply, or the choices scored after the reply's analysis."""
+VERDICT_MODES = {"generate": None, "scored": (0, 1, 2), "binary": (1, 2), "direct": (1, 2)}
+"""How the verdict is read: parsed from the reply, the choices scored after the reply's analysis, or (direct)
+scored right after the binary judgement prompt, with nothing generated."""
 _OUTCOMES = (0.0, 0.5, 1.0)  # preference values: segment 0 better, tie, segment 1 better
 
 
@@ -47,9 +48,11 @@ def _combine(a: torch.Tensor, b: torch.Tensor, *, hard: bool) -> torch.Tensor:
     return out
 
 
-def critic_prompt(task: str) -> str:
-    """The human turn the critic was fine-tuned on (first phrasing of each part, video first)."""
-    return f"{VIDEO_TOKEN}\n{QUESTIONS[0].format(goal=get_task(task).goal)}\n{INSTRUCTIONS[0]}"
+def critic_prompt(task: str, *, binary: bool = False) -> str:
+    """The human turn the critic was fine-tuned on (first phrasing of each part, video first); ``binary``: the
+    binary judgement's (:func:`~rlaif.data.templates.binary_prompt`)."""
+    question = QUESTIONS[0].format(goal=get_task(task).goal)
+    return binary_prompt(question, True) if binary else f"{VIDEO_TOKEN}\n{question}\n{INSTRUCTIONS[0]}"
 
 
 class CriticGPTBackend:
@@ -62,7 +65,9 @@ class CriticGPTBackend:
     abstention, ``preference`` NaN, its text kept as provenance) or is scored
     after it (``"scored"``: the likeliest of ``Answer: 0 / 1 / 2`` following the
     reply's analysis, so ties stay possible and nothing abstains; ``"binary"``:
-    ``1`` vs ``2`` only, Table 1's forced binary verdict).
+    ``1`` vs ``2`` only, Table 1's forced binary verdict; ``"direct"``: ``1`` vs
+    ``2`` right after the binary judgement prompt, one forward pass and nothing
+    generated, for a critic fine-tuned with ``--binary-share``).
 
     Args:
         critic: the critic (:func:`~rlaif.critic.checkpoint.load_run_critic`, or use :meth:`from_run`).
@@ -73,7 +78,7 @@ class CriticGPTBackend:
         image_size: frame side the critic expects (``None``: as given).
         batch_size: pairs per generation batch.
         max_new_tokens: tokens per reply.
-        verdict: ``"generate"``, ``"scored"`` or ``"binary"`` (above).
+        verdict: ``"generate"``, ``"scored"``, ``"binary"`` or ``"direct"`` (above).
         swap: also show every pair the other way round (segment 1 as trajectory 1) and combine both
             verdicts (see :func:`_combine`): cancels a preference for one screen position, at twice the cost.
 
@@ -134,7 +139,7 @@ class CriticGPTBackend:
         labels: list[Label] = []
         for s in range(0, n, self.batch_size):
             sl = slice(s, s + self.batch_size)
-            prompts = [critic_prompt(t) for t in tasks[sl]]
+            prompts = [critic_prompt(t, binary=self.verdict == "direct") for t in tasks[sl]]
             replies, dist = self._judge(prompts, frames[sl])
             if self.swap:  # the same pair shown the other way round; its distribution mirrored back
                 replies_swapped, dist_swapped = self._judge(prompts, frames[sl].flip(1))
@@ -149,6 +154,12 @@ class CriticGPTBackend:
     def _judge(self, prompts: list[str], frames: torch.Tensor) -> tuple[list[str], torch.Tensor]:
         """Replies and, per pair, a distribution over (segment 0 better, tie, segment 1 better); a NaN row is
         an abstention (an unparsable reply in ``generate`` mode)."""
+        if self.verdict == "direct":
+            logp = self.critic.choice_logits(prompts, [ANSWER_PREFIX] * len(prompts), [" 1", " 2"],
+                                             frames=frames).float().cpu()
+            dist = torch.zeros(len(prompts), 3)
+            dist[:, [0, 2]] = logp.softmax(-1)
+            return [f"{ANSWER_PREFIX} {1 if float(lp[0]) >= float(lp[1]) else 2}" for lp in logp], dist
         replies = self.critic.generate(prompts, frames=frames, max_new_tokens=self.max_new_tokens)
         dist = torch.zeros(len(replies), 3)
         if self.verdict == "generate":

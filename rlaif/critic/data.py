@@ -10,7 +10,7 @@ from tqdm.auto import tqdm
 from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 
-__all__ = ["encode_split", "epoch_batches", "split_text"]
+__all__ = ["binary_examples", "encode_split", "epoch_batches", "split_text"]
 
 
 @torch.no_grad()
@@ -33,6 +33,23 @@ def split_text(dataset: InstructionDataset) -> tuple[list[str], list[str]]:
     """(human turns, gpt turns) of every sample."""
     return ([e["conversations"][0]["value"] for e in dataset.entries],
             [e["conversations"][1]["value"] for e in dataset.entries])
+
+
+def binary_examples(dataset: InstructionDataset, share: float, *, seed: int = 0) -> tuple[list[int], list[str], list[str]]:
+    """Binary-judgement examples (:func:`~rlaif.data.templates.binary_turns`) for a seeded ``share`` of the
+    split's non-tie samples: (their sample indices, human turns, gpt turns). They train the verdict straight from
+    the video, the format Table 1's binary judgement prompts for, beside the full critiques."""
+    import random
+
+    from rlaif.data.templates import binary_turns
+
+    if not 0.0 <= share <= 1.0:
+        raise ValueError(f"the binary-judgement share must be in [0, 1], got {share}")
+    non_tie = [i for i, e in enumerate(dataset.entries) if e["verdict"] in (1, 2)]
+    picked = sorted(random.Random(seed).sample(non_tie, int(round(share * len(non_tie)))))
+    turns = [binary_turns(dataset.entries[i]["question"], dataset.entries[i]["verdict"],
+                          dataset.entries[i]["video_first"]) for i in picked]
+    return picked, [t[0]["value"] for t in turns], [t[1]["value"] for t in turns]
 
 
 def epoch_batches(n: int, batch_size: int, *, seed: int, epoch: int, rank: int = 0, world: int = 1,

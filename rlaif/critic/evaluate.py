@@ -37,10 +37,10 @@ from tqdm.auto import tqdm
 
 from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
-from rlaif.data.templates import ANSWER_PREFIX, parse_verdict
+from rlaif.data.templates import ANSWER_PREFIX, binary_prompt, parse_verdict
 
 __all__ = ["TABLE1_COLUMNS", "SplitScore", "wilson_interval", "pick_pairs", "judge_split", "judge_swapped",
-           "both_orders_verdict", "binary_prefix", "score", "per_task_scores",
+           "judge_direct", "missing_direct", "both_orders_verdict", "binary_prefix", "score", "per_task_scores",
            "table1_markdown",
            "write_table1"]
 
@@ -162,11 +162,40 @@ def judge_swapped(critic: CriticGPT, dataset: InstructionDataset, records: list[
     return records
 
 
-def both_orders_verdict(record: dict) -> int:
+def missing_direct(records: Sequence[dict]) -> list[tuple[dict, bool]]:
+    """``(record, swapped?)`` for every judged order of every record that has no ``direct_logp`` yet."""
+    return [(r, flip) for r in records for flip in (False, True)
+            if (r.get("swapped") if flip else r) is not None and "direct_logp" not in (r["swapped"] if flip else r)]
+
+
+def judge_direct(critic: CriticGPT, dataset: InstructionDataset, records: list[dict], *, batch_size: int = 16,
+                 progress: bool = True) -> list[dict]:
+    """Add ``record["direct_logp"]`` (and ``record["swapped"]["direct_logp"]`` where the swapped order was
+    judged) to every record that lacks it: the log-probabilities of " 1" / " 2" right after the *binary
+    judgement* prompt (the pair's question with :data:`~rlaif.data.templates.BINARY_INSTRUCTION`, then
+    ``Answer:``), i.e. the verdict with no analysis before it. One forward pass per pair and order, nothing
+    generated. Meaningful for a critic trained on that format too (``rlaif finetune --binary-share``); for
+    one that never saw it this reads near chance."""
+    todo = missing_direct(records)
+    for s in tqdm(range(0, len(todo), batch_size), desc=f"judge {dataset.split} (binary prompt)",
+                  disable=not progress):
+        chunk = todo[s:s + batch_size]
+        entries = [dataset.entries[r["index"]] for r, _ in chunk]
+        prompts = [binary_prompt(e["question"], e["video_first"]) for e in entries]
+        frames = torch.stack([dataset[r["index"]]["frames"].flip(0) if flip else dataset[r["index"]]["frames"]
+                              for r, flip in chunk])
+        lp = critic.choice_logits(prompts, [ANSWER_PREFIX] * len(chunk), [" 1", " 2"], frames=frames).tolist()
+        for (r, flip), row in zip(chunk, lp):
+            (r["swapped"] if flip else r)["direct_logp"] = row
+    return records
+
+
+def both_orders_verdict(record: dict, key: str = "binary_logp") -> int:
     """The binary verdict read in both orders: trajectory 2 when the margin ``log p(2) - log p(1)`` shown as
     given exceeds the margin shown swapped (where the same trajectory is "1"), so a constant position bias
-    cancels; else 1 (the single-order rule's tie-break)."""
-    lp, sw = record["binary_logp"], record["swapped"]["binary_logp"]
+    cancels; else 1 (the single-order rule's tie-break). ``key``: ``binary_logp`` (after the critic's own
+    analysis) or ``direct_logp`` (after the binary judgement prompt, :func:`judge_direct`)."""
+    lp, sw = record[key], record["swapped"][key]
     return 2 if (lp[1] - lp[0]) - (sw[1] - sw[0]) > 0 else 1
 
 
@@ -176,15 +205,20 @@ def binary_prefix(reply: str) -> str:
     return reply[:at + len(ANSWER_PREFIX)] if at >= 0 else reply.rstrip() + "\n" + ANSWER_PREFIX
 
 
-def score(split: str, records: Sequence[dict], *, binary: bool = False, both_orders: bool = False) -> SplitScore:
+def score(split: str, records: Sequence[dict], *, binary: bool = False, both_orders: bool = False,
+          direct: bool = False) -> SplitScore:
     """Free-generation score, or (``binary``) the forced binary verdict's (no abstentions, no ties), or
-    (``both_orders``) the binary verdict read in both orders (:func:`both_orders_verdict`)."""
+    (``both_orders``) the binary verdict read in both orders (:func:`both_orders_verdict`); ``direct``: the
+    binary verdict after the binary judgement prompt instead of after the analysis (:func:`judge_direct`),
+    in one order or (with ``both_orders``) in both."""
+    key = "direct_logp" if direct else "binary_logp"
     if both_orders:
-        return SplitScore(split=split, pairs=len(records),
-                          correct=sum(both_orders_verdict(r) == r["truth"] for r in records), abstained=0, said_tie=0)
-    if binary:
-        return SplitScore(split=split, pairs=len(records),
-                          correct=sum(r["binary_verdict"] == r["truth"] for r in records), abstained=0, said_tie=0)
+        return SplitScore(split=split, pairs=len(records), abstained=0, said_tie=0,
+                          correct=sum(both_orders_verdict(r, key) == r["truth"] for r in records))
+    if binary or direct:
+        said = [(1 if r[key][0] >= r[key][1] else 2) for r in records]
+        return SplitScore(split=split, pairs=len(records), abstained=0, said_tie=0,
+                          correct=sum(v == r["truth"] for v, r in zip(said, records)))
     return SplitScore(
         split=split, pairs=len(records),
         correct=sum(r["verdict"] == r["truth"] for r in records),
@@ -211,6 +245,11 @@ def per_task_scores(datasets: dict, records: dict) -> dict:
                                 "generation": score(f"{split}:{task}", sub).to_dict()}
             if all("swapped" in r for r in sub):
                 out[split][task]["both_orders"] = score(f"{split}:{task}", sub, both_orders=True).to_dict()
+            if all("direct_logp" in r for r in sub):
+                out[split][task]["direct"] = score(f"{split}:{task}", sub, direct=True).to_dict()
+                if all("direct_logp" in r.get("swapped", {}) for r in sub):
+                    out[split][task]["direct_both_orders"] = score(f"{split}:{task}", sub, direct=True,
+                                                                   both_orders=True).to_dict()
     return out
 
 def table1_markdown(rows: dict[str, dict[str, SplitScore]], columns: dict[str, str] = TABLE1_COLUMNS) -> str:

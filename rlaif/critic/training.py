@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from transformers import get_cosine_schedule_with_warmup
 
 from rlaif.critic.checkpoint import load_trainable, save_trainable
-from rlaif.critic.data import encode_split, epoch_batches, split_text, take
+from rlaif.critic.data import binary_examples, encode_split, epoch_batches, split_text, take
 
 __all__ = ["FRACTIONS", "FinetuneSchedule", "finetune_critic", "fraction_steps", "make_critic_optimizer"]
 
@@ -57,6 +57,10 @@ class FinetuneSchedule:
     seed: int = 0
     save_every: int = 10
     """Optimiser steps between resume states."""
+    binary_share: float = 0.0
+    """Share of the non-tie samples also trained as a binary judgement (the verdict alone after
+    :data:`~rlaif.data.templates.BINARY_INSTRUCTION`; :func:`~rlaif.critic.data.binary_examples`), added to the
+    epoch beside the full critiques."""
     standardize_features: bool = True
     """Centre / scale the frozen vision features by the training split's statistics (kept with the projector)."""
     device: str = "cpu"
@@ -127,9 +131,13 @@ def finetune_critic(critic, train, out: str | Path, schedule: FinetuneSchedule, 
     if schedule.standardize_features:
         critic.projector.set_feature_stats(features)
     prompts, answers = split_text(train)
-    steps_per_epoch = len(train) // schedule.batch_size
+    sample_of = list(range(len(train)))  # example -> its sample's row of ``features``
+    if schedule.binary_share > 0:
+        picked, bin_prompts, bin_answers = binary_examples(train, schedule.binary_share, seed=schedule.seed)
+        prompts, answers, sample_of = prompts + bin_prompts, answers + bin_answers, sample_of + picked
+    steps_per_epoch = len(prompts) // schedule.batch_size
     if steps_per_epoch == 0:
-        raise ValueError(f"the training split has {len(train)} samples, fewer than one batch of "
+        raise ValueError(f"the training split has {len(prompts)} examples, fewer than one batch of "
                          f"{schedule.batch_size}")
     total_steps = max(1, int(round(schedule.epochs * steps_per_epoch)))
     milestones = fraction_steps(total_steps)
@@ -149,7 +157,7 @@ def finetune_critic(critic, train, out: str | Path, schedule: FinetuneSchedule, 
     while step < total_steps:
         epoch, within = divmod(step, steps_per_epoch)
         if plan[0] != epoch:
-            plan = (epoch, epoch_batches(len(train), schedule.batch_size, seed=schedule.seed, epoch=epoch,
+            plan = (epoch, epoch_batches(len(prompts), schedule.batch_size, seed=schedule.seed, epoch=epoch,
                                          rank=rank, world=world, drop_last=True))
         batch = plan[1][within]
         assert len(batch) == per_rank
@@ -168,7 +176,7 @@ def finetune_critic(critic, train, out: str | Path, schedule: FinetuneSchedule, 
             ctx = model.no_sync() if (world > 1 and i < len(micro) - 1) else contextlib.nullcontext()
             with ctx:
                 loss_sum, _ = model(enc["input_ids"][m].to(device), enc["attention_mask"][m].to(device),
-                                    enc["labels"][m].to(device), features[[batch[j] for j in m]].to(device))
+                                    enc["labels"][m].to(device), features[[sample_of[batch[j]] for j in m]].to(device))
                 (loss_sum * world / count).backward()  # DDP averages over ranks: * world gives the global mean
             total += loss_sum.detach()
         if world > 1:

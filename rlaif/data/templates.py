@@ -40,6 +40,9 @@ __all__ = [
     "render_grounded_analysis",
     "render_evaluation",
     "build_turns",
+    "BINARY_INSTRUCTION",
+    "binary_prompt",
+    "binary_turns",
     "parse_verdict",
 ]
 
@@ -279,6 +282,29 @@ def build_turns(question: str, instruction: str, analysis: str, evaluation: str,
     else:
         human = f"{question}\n{instruction}\n{VIDEO_TOKEN}"
     return [{"from": "human", "value": human}, {"from": "gpt", "value": f"{analysis}\n{evaluation}"}]
+
+
+BINARY_INSTRUCTION = (
+    "A trajectory that succeeds beats one that fails; between two successes the faster wins; between two failures "
+    "the one that ends nearer the goal wins. Which trajectory is better? Reply with the verdict alone: '"
+    + ANSWER_PREFIX + " 1' or '" + ANSWER_PREFIX + " 2'."
+)
+"""The binary judgement of Table 1's protocol ("prompting the model to provide binary judgments"): the verdict
+alone, no analysis, no "0"."""
+
+
+def binary_prompt(question: str, video_first: bool) -> str:
+    """The human turn of a binary judgement: the sample's question with :data:`BINARY_INSTRUCTION`."""
+    return build_turns(question, BINARY_INSTRUCTION, "", "", video_first)[0]["value"]
+
+
+def binary_turns(question: str, verdict: int, video_first: bool) -> list[dict[str, str]]:
+    """The conversation of a binary judgement: :func:`binary_prompt`, and the verdict line alone (``verdict`` 1
+    or 2; a tie has no binary answer)."""
+    if verdict not in (1, 2):
+        raise ValueError(f"a binary judgement needs verdict 1 or 2, got {verdict!r} (ties have no binary answer)")
+    return [{"from": "human", "value": binary_prompt(question, video_first)},
+            {"from": "gpt", "value": f"{ANSWER_PREFIX} {verdict}"}]
 
 
 _ANSWER_RE = re.compile(r"answer[\s*_]*(?:is)?[\s*_]*[:=\-]?[\s*_\"'`(\[]*([012])(?![0-9])", re.IGNORECASE)
