@@ -67,7 +67,7 @@ STAGES: tuple[Stage, ...] = (
     Stage("finetune", "recipes.finetune", "critic", ("dataset",), ("critic.json", "checkpoints/frac_1"),
           "fine-tune CriticGPT (frozen encoder + LM, LoRA + projector)"),
     Stage("evaluate-critic", "recipes.evaluate_critic", "table1", ("dataset", "finetune"),
-          ("table1.json", "table1_binary.json", "diagnostics.json"),
+          ("table1.json", "table1_binary.json", "table1_direct.json", "diagnostics.json"),
           "Table 1: the critic's accuracy per split, and the diagnostics of where it fails"),
     Stage("train-reward", "recipes.train_reward", "reward", ("dataset", "finetune"),
           ("{task}/reward_model/model.json", "{task}/liv/liv.json", "{task}/reward_quality.json"),
@@ -89,14 +89,19 @@ PRESETS: dict[str, dict[str, Any]] = {
         # pretrained on frame transcripts, one token per frame, stage 1 aligned to the transcript's embeddings
         # vision pretraining stopped at 500 steps: selected on held-out training tasks (README, V7 / V8: binary 0.78
         # vs 0.63 on button-press-topdown + push, at a cost on the 14 training tasks' own episodes)
-        # vision targets centred per task: selected on the 12 + 4 split (README, W0 / W3 over 2 seeds: held-out tasks
-        # 0.642 vs 0.665, a tie within the seed spread; plate-slide-side's held-out episodes 0.704 vs 0.618)
-        "finetune": {"vision_steps": 500, "vision_centre": True, "lm_steps": 400, "mm_steps": 500, "epochs": 4.0,
-                     "tokens_per_frame": 1, "lm_transcript": True, "mm_align": 1.0},
+        # every non-tie pair also trained as a binary judgement, and the vision loss weighting positions: selected
+        # on the 12 + 4 split (README, D8 against W8 over 2 seeds, the same backbones: the verdict right after the
+        # binary prompt, both orders, 0.829 / 0.761 on the held-out tasks against 0.709 / 0.707 after the analysis;
+        # W8 itself was a tie with the previous preset W3, whose centred targets are dropped with it)
+        "finetune": {"vision_steps": 500, "vision_weighting": "positions", "lm_steps": 400, "mm_steps": 500,
+                     "epochs": 4.0, "tokens_per_frame": 1, "lm_transcript": True, "mm_align": 1.0,
+                     "binary_share": 1.0},
         # every non-tie pair of every column but Train (400 of its ~3,600)
         "evaluate-critic": {"fractions": (1.0,), "max_pairs": None, "train_max_pairs": 400},
         "train-reward": {"episodes": 30, "image_size": 64, "segment_frames": 50, "train_pairs": 200,
-                         "val_pairs": 100, "epochs": 4, "workers": 2, "critic_verdict": "scored",
+                         # the critic's labels: the verdict after the binary judgement prompt (one forward pass
+                         # per order, nothing generated; the reading the 12 + 4 split selected)
+                         "val_pairs": 100, "epochs": 4, "workers": 2, "critic_verdict": "direct",
                          # the compact critic prefers the second trajectory shown: judge both orders (measured:
                          # held-out pair agreement of the reward model 0.11 without, 0.77 with)
                          "critic_swap": True},
@@ -105,7 +110,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5,
                             "rewards": ("sparse", "liv", "reward_model", "online"), "online_teachers": ("criticgpt",),
                             "segment": 125, "segment_stride": 5, "feedback_every": 1000, "feedback_pairs": 32,
-                            "feedback_budget": 256},
+                            "feedback_budget": 256, "critic_verdict": "direct"},
         "report": {},
     },
     "paper": {
@@ -132,12 +137,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "finetune": {"vision_steps": 3, "lm_steps": 3, "mm_steps": 3, "vocab_size": 400, "lm_dim": 32,
                      "lm_layers": 1, "lm_heads": 2, "lm_ffn": 64, "vision_dim": 16, "vision_channels": 8,
                      "batch_size": 4, "micro_batch": 2, "lora_rank": 2, "tokens_per_frame": 1, "epochs": 1.0,
-                     "threads": 1},
+                     "vision_weighting": "positions", "binary_share": 1.0, "threads": 1},
         "evaluate-critic": {"fractions": (1.0,), "max_pairs": 4, "train_max_pairs": 4, "max_new_tokens": 16,
                             "diagnostic_pairs": 4},
         "train-reward": {"episodes": 5, "image_size": 32, "segment_frames": 5, "train_pairs": 12, "val_pairs": 8,
                          "epochs": 1, "ensemble_size": 2, "channels": 8, "hidden": 16, "batch_size": 8,
-                         "liv_steps": 3, "workers": 1, "critic_verdict": "scored"},
+                         "liv_steps": 3, "workers": 1, "critic_verdict": "direct", "critic_swap": True},
         "compare-rewards": {"preset": "cpu", "frames": 100, "seed_frames": 50, "eval_every": 100,
                             "eval_episodes": 1, "hidden_dim": 16, "batch_size": 8},
         "report": {},

@@ -55,6 +55,8 @@ def _table1(doc: ReportDocument, run_dir: Path) -> None:
         return
     binary = _load(run_dir / "table1" / "table1_binary.json")
     both = _load(run_dir / "table1" / "table1_both_orders.json")
+    direct = _load(run_dir / "table1" / "table1_direct.json")
+    direct_both = _load(run_dir / "table1" / "table1_direct_both_orders.json")
     from rlaif.critic.evaluate import TABLE1_COLUMNS
 
     doc.para("Accuracy against the ground-truth rule, ties excluded (as the paper). 'Free generation' parses the "
@@ -65,6 +67,11 @@ def _table1(doc: ReportDocument, run_dir: Path) -> None:
     if both:
         tables.append(("binary verdict read in both orders (each pair also shown swapped; the margins' "
                        "difference cancels a position bias; not the paper's protocol)", both))
+    if direct:
+        tables.append(("binary judgement prompt: the verdict right after a prompt that asks for it alone, no "
+                       "analysis (a critic fine-tuned with --binary-share)", direct))
+    if direct_both:
+        tables.append(("binary judgement prompt, read in both orders", direct_both))
     for name, table in tables:
         splits = [s for s in TABLE1_COLUMNS if any(s in row for row in table.values())]
         titles = [TABLE1_COLUMNS[s] for s in splits]
