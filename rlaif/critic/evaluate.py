@@ -21,6 +21,12 @@ position bias that is the same in both orders cancels. The compact critics'
 bias is large and changes with the seed (said "2" on 35% of the held-out
 pairs at seed 0 and 65% at seed 1, against 50% true), which is why it is
 reported beside the paper's protocol, never instead of it.
+
+The *binary judgement prompt* (``direct``, :func:`judge_direct`): the pair's
+question with :data:`~rlaif.data.templates.BINARY_INSTRUCTION`, which asks for
+the verdict alone, and the more likely of " 1" / " 2" right after
+``Answer:``, with no analysis before it; in one order and in both. A critic
+fine-tuned with ``--binary-share`` learns that format beside the critiques.
 """
 
 from __future__ import annotations
