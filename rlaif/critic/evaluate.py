@@ -221,10 +221,13 @@ def score(split: str, records: Sequence[dict], *, binary: bool = False, both_ord
     if both_orders:
         return SplitScore(split=split, pairs=len(records), abstained=0, said_tie=0,
                           correct=sum(both_orders_verdict(r, key) == r["truth"] for r in records))
-    if binary or direct:
+    if direct:
         said = [(1 if r[key][0] >= r[key][1] else 2) for r in records]
         return SplitScore(split=split, pairs=len(records), abstained=0, said_tie=0,
                           correct=sum(v == r["truth"] for v, r in zip(said, records)))
+    if binary:
+        return SplitScore(split=split, pairs=len(records), abstained=0, said_tie=0,
+                          correct=sum(r["binary_verdict"] == r["truth"] for r in records))
     return SplitScore(
         split=split, pairs=len(records),
         correct=sum(r["verdict"] == r["truth"] for r in records),
