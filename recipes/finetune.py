@@ -211,7 +211,8 @@ def run(config: FinetuneConfig) -> dict:
     schedule = FinetuneSchedule(epochs=config.epochs, batch_size=config.batch_size, micro_batch=config.micro_batch,
                                 lr=config.lr, projector_lr=config.projector_lr, warmup_ratio=config.warmup_ratio,
                                 weight_decay=config.weight_decay, seed=config.seed, save_every=config.save_every,
-                                binary_share=config.binary_share, standardize_features=standardize, device=config.device, progress=config.progress)
+                                binary_share=config.binary_share, standardize_features=standardize,
+                                device=config.device, progress=config.progress)
     result = finetune_critic(critic, train, out, schedule, rank=rank, world=world, name=critic.name)
     result.update(parameters=critic.parameter_report(),
                   checkpoints={f"{f:g}": str(out / "checkpoints" / f"frac_{f:g}") for f in FRACTIONS})

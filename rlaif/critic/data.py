@@ -35,7 +35,8 @@ def split_text(dataset: InstructionDataset) -> tuple[list[str], list[str]]:
             [e["conversations"][1]["value"] for e in dataset.entries])
 
 
-def binary_examples(dataset: InstructionDataset, share: float, *, seed: int = 0) -> tuple[list[int], list[str], list[str]]:
+def binary_examples(dataset: InstructionDataset, share: float, *,
+                    seed: int = 0) -> tuple[list[int], list[str], list[str]]:
     """Binary-judgement examples (:func:`~rlaif.data.templates.binary_turns`) for a seeded ``share`` of the
     split's non-tie samples: (their sample indices, human turns, gpt turns). They train the verdict straight from
     the video, the format Table 1's binary judgement prompts for, beside the full critiques."""

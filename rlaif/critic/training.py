@@ -176,7 +176,8 @@ def finetune_critic(critic, train, out: str | Path, schedule: FinetuneSchedule, 
             ctx = model.no_sync() if (world > 1 and i < len(micro) - 1) else contextlib.nullcontext()
             with ctx:
                 loss_sum, _ = model(enc["input_ids"][m].to(device), enc["attention_mask"][m].to(device),
-                                    enc["labels"][m].to(device), features[[sample_of[batch[j]] for j in m]].to(device))
+                                    enc["labels"][m].to(device),
+                                    features[[sample_of[batch[j]] for j in m]].to(device))
                 (loss_sum * world / count).backward()  # DDP averages over ranks: * world gives the global mean
             total += loss_sum.detach()
         if world > 1:
