@@ -17,7 +17,7 @@ baseline for the speed-up.
 
 A second table times the model call alone on the env's frames: the fused
 inference path the transform uses (``RewardModel.predict``) against the
-vmapped per-member path (``RewardModel.members(...).mean(0)``, what the
+vmapped per-member path (``RewardModel.vmapped_members(...).mean(0)``, what the
 transform ran before), as a share of the env's step + render.
 
     python benchmarks/bench_reward_transform.py [--size 84] [--steps 200] [--paired-steps 600] [--repeats 5]
@@ -62,7 +62,7 @@ class _VmappedPath(TensorDictModuleBase):
         self.model, self.in_keys, self.out_keys = model, [model.in_key], [model.out_key]
 
     def forward(self, tensordict):
-        return tensordict.set(self.out_keys[0], self.model.members(tensordict.get(self.in_keys[0])).mean(0))
+        return tensordict.set(self.out_keys[0], self.model.vmapped_members(tensordict.get(self.in_keys[0])).mean(0))
 
 
 def _paired_step_seconds(envs: dict, steps: int) -> dict:
@@ -122,10 +122,10 @@ def main() -> None:
         calls = max(50, steps)
         with torch.no_grad():
             fused = _seconds_per_call(lambda: model.predict(pixels), calls, args.repeats) / n
-            vmapped = _seconds_per_call(lambda: model.members(pixels).mean(0), calls, args.repeats) / n
+            vmapped = _seconds_per_call(lambda: model.vmapped_members(pixels).mean(0), calls, args.repeats) / n
         env_step = t_plain / n
         model_rows += [[f"{label}: RewardModel.predict (fused, used)", fused * 1e3, fused / env_step],
-                       [f"{label}: RewardModel.members().mean(0) (vmapped)", vmapped * 1e3, vmapped / env_step]]
+                       [f"{label}: RewardModel.vmapped_members().mean(0)", vmapped * 1e3, vmapped / env_step]]
         payload[label] = {"env_fps": n / t_plain, "with_transform_fps": n / t_with, "overhead": overhead,
                           "rollout_env_fps": plain, "rollout_with_transform_fps": with_rm,
                           "rollout_overhead": rollout_overhead,

@@ -11,7 +11,10 @@ row uses a compact LIV trained on the same task's episodes (``OUT/liv/TASK``)
 unless ``--liv DIR`` is given. Then ``rlaif train-policy`` runs for every
 (task, reward, seed) into ``OUT/runs/TASK/REWARD/seedS``; a run with a
 ``metrics.json`` is skipped, a killed one resumes from its checkpoint, so
-rerunning the same command finishes the comparison.
+rerunning the same command finishes the comparison. ``--workers N`` runs N
+of them at a time, each in its own (spawned) process with ``--threads``
+torch threads; they are started seed by seed (every task and reward of seed 0
+first), so a comparison stopped early has whole seeds.
 
 Writes ``OUT/results.{md,json,csv}`` (final success rate mean ± s.e. over
 seeds, and final dense env return), ``OUT/success_curves.png`` (Figure 3)
@@ -83,6 +86,13 @@ class CompareRewardsConfig:
     feedback_budget: int = cfg(256, "online: labels per run")
     segment: int = cfg(25, "online: env steps per segment")
     segment_stride: int = cfg(1, "online: env steps per segment frame")
+    online_epochs: int = cfg(20, "online: most passes over the labels per reward update (train-policy's "
+                                 "--reward-epochs)")
+    online_fit_frames: Optional[int] = cfg(None, "online: SURF's temporal crop of each segment in the reward "
+                                                 "update, frames (train-policy's --reward-fit-frames)")
+    workers: int = cfg(1, "policy runs at a time, one process each (a run uses --threads threads)")
+    first_seed_only: tuple[str, ...] = cfg((), "rewards run on the first seed only, by their results.json name "
+                                                "(e.g. critic-offline,oracle-online: rows the comparison needs once)")
     device: str = cfg("auto", "auto | cpu | cuda (policy networks)")
     threads: int = cfg(1, "torch CPU threads")
     progress: bool = cfg(True, "progress bars")
@@ -108,6 +118,13 @@ class CompareRewardsConfig:
                 raise ValueError(f"--reward-models entries are name=DIR, got {entry!r}")
         if not self.seeds:
             raise ValueError("--seeds must name at least one seed")
+        names = ("env", "sparse", "liv", "critic-online", "oracle-online", "remote-online")
+        odd = [r for r in self.first_seed_only if r not in names and not r.endswith("-offline")]
+        if odd:
+            raise ValueError(f"--first-seed-only names rows by their results.json name ({', '.join(names)}, "
+                             f"NAME-offline); got {odd}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
 
 
 def _reward_models(config: CompareRewardsConfig, out: Path, task: str) -> dict[str, str]:
@@ -163,7 +180,8 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
         elif r == "online":
             schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
                         "feedback_budget": config.feedback_budget, "segment": config.segment,
-                        "segment_stride": config.segment_stride, "unsup_frames": config.unsup_frames}
+                        "segment_stride": config.segment_stride, "unsup_frames": config.unsup_frames,
+                        "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames}
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
@@ -192,40 +210,84 @@ def canonical_reward(label: str) -> str:
     return label.split(" (unsup")[0]  # an online row with unsupervised pre-training is still that teacher's row
 
 
-def run(config: CompareRewardsConfig) -> dict:
+def _runs_on(config: CompareRewardsConfig, label: str, seed: int) -> bool:
+    return seed == config.seeds[0] or canonical_reward(label) not in config.first_seed_only
+
+
+def _train_one(policy_config: TrainPolicyConfig) -> str:
+    """One policy run (the body of a worker process)."""
     from recipes.train_policy import run as train_policy
+
+    train_policy(policy_config)
+    return policy_config.out
+
+
+def _train_pending(config: CompareRewardsConfig, pending: list[TrainPolicyConfig]) -> None:
+    """Run every pending policy run, ``config.workers`` at a time (in order: seed, task, reward)."""
+    if config.workers == 1 or len(pending) <= 1:
+        for policy_config in pending:
+            _train_one(policy_config)
+        return
+    import multiprocessing
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+    from tqdm.auto import tqdm
+
+    # spawn, not fork: each run builds its own MuJoCo / GL context and torch thread pool
+    with ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(_train_one, dataclasses.replace(c, progress=False)): c.out for c in pending}
+        bar = tqdm(total=len(futures), desc="compare-rewards runs", unit="run", disable=not config.progress)
+        remaining = set(futures)
+        while remaining:
+            done, remaining = wait(remaining, return_when=FIRST_EXCEPTION)
+            for future in done:
+                if future.exception() is not None:
+                    for other in remaining:
+                        other.cancel()
+                    raise RuntimeError(f"policy run {futures[future]} failed (rerun the command to resume the "
+                                       f"others)") from future.exception()
+                bar.update(1)
+        bar.close()
+
+
+def run(config: CompareRewardsConfig) -> dict:
     from rlaif.eval import plot_feedback_rounds, plot_frames_strip, plot_success_curves
     from rlaif.eval.comparison import comparison_table, write_comparison
 
     if "online" in config.rewards and "criticgpt" in config.online_teachers:
         require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
     out = start_run(config)
+    rows = {task: _rows(config, out, task) for task in config.tasks}  # trains the oracle reward models / LIVs
+
+    def run_dir(task: str, label: str, seed: int) -> Path:
+        return out / "runs" / task / _slug(label) / f"seed{seed}"
+
+    pending = [TrainPolicyConfig(
+        out=str(run_dir(task, label, seed)), task=task, agent=config.agent, preset=config.preset, seed=seed,
+        frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
+        eval_episodes=config.eval_episodes, image_size=config.image_size, hidden_dim=config.hidden_dim,
+        batch_size=config.batch_size, action_repeat=config.action_repeat, device=config.device,
+        threads=config.threads, progress=config.progress, **overrides)
+        for seed in config.seeds for task in config.tasks for label, overrides in rows[task]
+        if _runs_on(config, label, seed) and not (run_dir(task, label, seed) / "metrics.json").exists()]
+    _train_pending(config, pending)
+
     curves: dict[str, dict[str, list]] = {}
     runs: list[dict] = []
     for task in config.tasks:
         curves[task] = {}
         strips = {}
-        for label, overrides in _rows(config, out, task):
+        for label, _ in rows[task]:
             curves[task][label] = []
-            for seed in config.seeds:
-                run_dir = out / "runs" / task / _slug(label) / f"seed{seed}"
-                metrics_path = run_dir / "metrics.json"
-                if not metrics_path.exists():
-                    train_policy(TrainPolicyConfig(
-                        out=str(run_dir), task=task, agent=config.agent, preset=config.preset, seed=seed,
-                        frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
-                        eval_episodes=config.eval_episodes, image_size=config.image_size,
-                        hidden_dim=config.hidden_dim, batch_size=config.batch_size,
-                        action_repeat=config.action_repeat, device=config.device, threads=config.threads,
-                        progress=config.progress, **overrides))
-                metrics = json.loads(metrics_path.read_text())
+            for seed in (s for s in config.seeds if _runs_on(config, label, s)):
+                metrics = json.loads((run_dir(task, label, seed) / "metrics.json").read_text())
                 curve = [(e["frame"], e["success_rate"]) for e in metrics["evals"]]
                 curves[task][label].append(curve)
                 runs.append({"task": task, "reward": canonical_reward(label), "label": label, "seed": seed,
                              "final_success": metrics["final_success_rate"], "frames": metrics["frames"],
                              "final_env_return": metrics["evals"][-1]["env_return"], "curve": curve,
                              "feedback": metrics.get("feedback", {}).get("rounds")})
-                frames_file = run_dir / "final_frames.npz"
+                frames_file = run_dir(task, label, seed) / "final_frames.npz"
                 if label not in strips and frames_file.exists():
                     strips[label] = np.load(frames_file)["frames"]
         if strips:
@@ -235,10 +297,10 @@ def run(config: CompareRewardsConfig) -> dict:
     if online:
         plot_feedback_rounds(online, out / "feedback_rounds.png", title="online feedback, per round")
     plot_success_curves(curves, out / "success_curves.png",
-                        title=f"{config.agent}, {config.frames} frames, mean ± s.e. over {len(config.seeds)} seeds")
+                        title=f"{config.agent}, {config.frames} frames, mean ± s.e. over seeds (n per line)")
     payload = {"config": dataclasses.asdict(config), "results": comparison_table(runs), "runs": runs,
                "curves": curves}
-    text = write_comparison(out, payload, f"Final success rate (mean ± s.e. over {len(config.seeds)} seeds; "
+    text = write_comparison(out, payload, f"Final success rate (mean ± s.e. over the row's seeds; "
                                           f"{config.eval_episodes} deterministic episodes each) after "
                                           f"{config.frames} frames, agent {config.agent}.")
     print(text)

@@ -132,6 +132,8 @@ class TrainPolicyConfig:
     selection: str = cfg("disagreement", "online: query selection: uniform | disagreement | entropy (B-Pref)")
     reward_epochs: int = cfg(20, "online: most passes over the labels per update (stops at --reward-accuracy)")
     reward_accuracy: float = cfg(0.97, "online: training accuracy that ends an update (PEBBLE: 0.97)")
+    reward_fit_frames: Optional[int] = cfg(None, "online: train on windows of this many consecutive segment frames "
+                                                 "(SURF's temporal crop; cheaper in proportion); unset: whole segments")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
@@ -216,7 +218,8 @@ class TrainPolicyConfig:
                               pairs_per_query=self.feedback_pairs, budget=self.feedback_budget, segment=self.segment,
                               frame_stride=self.segment_stride,
                               selection=self.selection, max_epochs=self.reward_epochs,
-                              target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs)
+                              target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs,
+                              fit_frames=self.reward_fit_frames)
 
     # env steps, the unit of the collector
     @property

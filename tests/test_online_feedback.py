@@ -145,6 +145,31 @@ def test_feedback_config_refuses_bad_schedules():
         FeedbackConfig(selection="greedy")
     with pytest.raises(ValueError, match="budget must be >= 1"):
         FeedbackConfig(budget=0)
+    with pytest.raises(ValueError, match=r"fit_frames must lie in \[1, 5\]"):
+        FeedbackConfig(segment=25, frame_stride=5, first_query=25, fit_frames=6)
+
+
+def test_temporal_crop_cuts_consecutive_windows_independently_per_segment():
+    from rlaif.reward.training import preference_epoch, temporal_crop
+
+    n, t = 64, 6
+    steps = torch.arange(t, dtype=torch.uint8).reshape(1, t, 1, 1, 1).expand(n, t, 3, 4, 4)
+    pairs = TensorDict({"segment_0": {"pixels": steps.clone()}, "segment_1": {"pixels": steps + 10},
+                        "preference": torch.rand(n)}, [n])
+    out = temporal_crop(pairs, 3, torch.Generator().manual_seed(0))
+    first = {}
+    for seg, base in (("segment_0", 0), ("segment_1", 10)):
+        x = out[seg, "pixels"][:, :, 0, 0, 0].long() - base  # (n, 3): the steps each window holds
+        assert x.shape == (n, 3) and bool((x[:, 1:] - x[:, :-1] == 1).all())  # consecutive frames
+        assert set(x[:, 0].tolist()) == {0, 1, 2, 3}  # every start occurs
+        first[seg] = x[:, 0]
+    assert not torch.equal(first["segment_0"], first["segment_1"])  # the two segments are cut independently
+    torch.testing.assert_close(out["preference"], pairs["preference"])
+    assert torch.equal(temporal_crop(pairs, 6, torch.Generator())["segment_0", "pixels"], steps)  # whole: unchanged
+    model = RewardModel(RewardModelConfig(channels=4, hidden=8, ensemble_size=2))
+    with pytest.raises(ValueError, match="crop must be >= 1 frame"):
+        preference_epoch(model, torch.optim.Adam(model.trainable_parameters()), pairs, batch_size=8,
+                         generator=torch.Generator(), crop=0)
 
 
 # ------------------------------------------------------- the recipe, with a remote teacher killed mid-query

@@ -100,16 +100,34 @@ def test_fused_inference_equals_the_members(size, channels, ensemble):
     torch.manual_seed(0)
     model = RewardModel(RewardModelConfig(channels=channels, hidden=16, ensemble_size=ensemble))
     x = torch.randint(0, 256, (2, 3, 3, size, size), dtype=torch.uint8)
-    ref = model.members(x)
+    ref = model.vmapped_members(x)
     fast = model.fast_members(x)
     assert fast.shape == ref.shape == (ensemble, 2, 3, 1) and not fast.requires_grad
     assert torch.allclose(fast, ref, atol=1e-5, rtol=1e-5)
     assert torch.allclose(model.predict(x), ref.mean(0), atol=1e-5, rtol=1e-5)
-    with torch.no_grad():  # forward without grad takes the fused path; with grad, the vmapped one
+    with torch.no_grad():  # forward without grad takes the cached fused weights; with grad, a live view of them
         assert torch.allclose(model(TensorDict({"pixels": x}, [2, 3]))["reward"], ref.mean(0), atol=1e-5)
     assert model(TensorDict({"pixels": x}, [2, 3]))["reward"].requires_grad
     with pytest.raises(TypeError, match="uint8"):
         model.predict(x.float())
+
+
+@pytest.mark.parametrize("size,ensemble", [(64, 3), (33, 1)])
+def test_grouped_training_pass_equals_the_vmapped_members_with_gradients(size, ensemble):
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=ensemble))
+    x = torch.randint(0, 256, (2, 4, 3, size, size), dtype=torch.uint8)
+    weights = torch.randn(ensemble, 2, 4, 1)  # a loss that weighs every member and frame differently
+    grads = []
+    for fn in (model.members, model.vmapped_members):
+        model.zero_grad(set_to_none=True)
+        out = fn(x)
+        assert out.shape == (ensemble, 2, 4, 1) and out.requires_grad
+        (out * weights).sum().backward()
+        grads.append([p.grad.clone() for p in model.trainable_parameters()])
+    assert torch.allclose(model.members(x), model.vmapped_members(x), atol=1e-5, rtol=1e-5)
+    assert len(grads[0]) == 12 and all(torch.allclose(a, b, atol=1e-5, rtol=1e-4) for a, b in zip(*grads))
+    assert any(float(g.abs().sum()) > 0 for g in grads[0])
 
 
 def test_fused_weights_follow_training_and_loading(tmp_path):

@@ -173,6 +173,30 @@ def test_train_policy_rejects_bad_arguments(tmp_path):
     assert proc.returncode == 2 and "needs --reward-model DIR" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_compare_rewards_workers_run_seed_by_seed_and_match_one_worker(tmp_path):
+    from recipes.compare_rewards import CompareRewardsConfig, run
+
+    common = dict(tasks=("reach",), seeds=(0, 1), rewards=("env", "sparse"), frames=100, seed_frames=50,
+                  eval_every=100, eval_episodes=1, hidden_dim=16, batch_size=8, progress=False)
+    two = run(CompareRewardsConfig(out=str(tmp_path / "two"), workers=2, first_seed_only=("sparse",), **common))
+    assert sorted((r["reward"], r["seed"]) for r in two["runs"]) == [("env", 0), ("env", 1), ("sparse", 0)]
+    assert len({r["final_env_return"] for r in two["runs"]}) == 3  # distinct runs, not one copied
+    assert {r["reward"]: r["seeds"] for r in two["results"]} == {"env": 2, "sparse": 1}
+    assert "| reach | sparse | 1 |" in (tmp_path / "two" / "results.md").read_text()
+    # a run in a worker process is the run of the same seed in this process
+    one = run(CompareRewardsConfig(out=str(tmp_path / "one"), **{**common, "seeds": (1,), "rewards": ("env",)}))
+    assert [(r["final_env_return"], r["curve"]) for r in one["runs"]] == [
+        (r["final_env_return"], r["curve"]) for r in two["runs"] if (r["reward"], r["seed"]) == ("env", 1)]
+    # started seed by seed: every reward of seed 0 before any of seed 1
+    started = sorted((p.stat().st_mtime_ns, json.loads(p.read_text())["seed"])
+                     for p in (tmp_path / "two" / "runs" / "reach").glob("*/seed*/config.json"))
+    assert [s for _, s in started] == [0, 0, 1]
+    with pytest.raises(ValueError, match="--workers must be >= 1"):
+        CompareRewardsConfig(out=str(tmp_path / "bad"), workers=0, **common)
+    with pytest.raises(ValueError, match="--first-seed-only names rows"):
+        CompareRewardsConfig(out=str(tmp_path / "bad"), first_seed_only=("reward_model",), **common)
+
+
 @pytest.mark.slow
 def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
     rm = _reward_model(tmp_path / "rm")

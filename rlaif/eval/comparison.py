@@ -42,9 +42,9 @@ def write_comparison(out: str | Path, payload: dict, caption: str) -> str:
         writer.writeheader()
         for row in table:
             writer.writerow({k: row[k] for k in fields})
-    lines = [caption, "", "| task | reward | final success | final env return |", "|---|---|---|---|"]
+    lines = [caption, "", "| task | reward | seeds | final success | final env return |", "|---|---|---:|---|---|"]
     for row in table:
-        lines.append(f"| {row['task']} | {row['reward']} | {row['final_success_mean']:.2f} ± "
+        lines.append(f"| {row['task']} | {row['reward']} | {row['seeds']} | {row['final_success_mean']:.2f} ± "
                      f"{row['final_success_stderr']:.2f} | {row['final_env_return_mean']:.1f} ± "
                      f"{row['final_env_return_stderr']:.1f} |")
     text = "\n".join(lines) + "\n"

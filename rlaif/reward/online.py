@@ -75,6 +75,10 @@ class FeedbackConfig:
     """Candidates drawn per kept pair for ``disagreement`` / ``entropy`` (B-Pref's ``large_batch``)."""
     max_epochs: int = 20
     target_accuracy: float = 0.97
+    fit_frames: int | None = None
+    """Train each update on windows of this many consecutive frames of each segment (SURF's temporal cropping;
+    the cost of a pass scales with it; the accuracy that ends an update is then measured on windows). None: whole
+    segments (PEBBLE)."""
     batch_size: int = 32
     lr: float = 3e-4
     heldout_pairs: int = 128
@@ -90,6 +94,9 @@ class FeedbackConfig:
         if self.segment % self.frame_stride:
             raise ValueError(f"the segment ({self.segment} steps) must be a multiple of frame_stride "
                              f"({self.frame_stride})")
+        if self.fit_frames is not None and not 1 <= self.fit_frames <= self.segment // self.frame_stride:
+            raise ValueError(f"fit_frames must lie in [1, {self.segment // self.frame_stride}] (the segment's "
+                             f"frames), got {self.fit_frames}")
         if self.heldout_pairs < 0:
             raise ValueError(f"feedback heldout_pairs must be >= 0, got {self.heldout_pairs}")
         if self.first_query < self.segment:
@@ -128,12 +135,14 @@ def select_pairs(model: RewardModel, candidates: TensorDict, n: int, method: str
 
 
 def train_on_labels(model: RewardModel, optim: torch.optim.Optimizer, pairs: TensorDict, *, max_epochs: int,
-                    target_accuracy: float, batch_size: int, generator: torch.Generator) -> dict:
-    """PEBBLE's reward update: passes over every labelled pair until the training accuracy reaches the target."""
+                    target_accuracy: float, batch_size: int, generator: torch.Generator,
+                    crop: int | None = None) -> dict:
+    """PEBBLE's reward update: passes over every labelled pair until the training accuracy reaches the target
+    (``crop``: on SURF's temporal windows of that many frames, :func:`~rlaif.reward.training.temporal_crop`)."""
     if not bool((~torch.isnan(pairs["preference"])).any()):
         return {"epochs": 0, "loss": float("nan"), "train_accuracy": float("nan")}
     for epoch in range(max_epochs):
-        fit = preference_epoch(model, optim, pairs, batch_size=batch_size, generator=generator)
+        fit = preference_epoch(model, optim, pairs, batch_size=batch_size, generator=generator, crop=crop)
         if not math.isnan(fit["accuracy"]) and fit["accuracy"] >= target_accuracy:
             break
     return {"epochs": epoch + 1, "loss": fit["loss"], "train_accuracy": fit["accuracy"]}
@@ -216,7 +225,7 @@ class OnlineFeedback:
         self.labelled = new if self.labelled is None else torch.cat([self.labelled, new])
         fit = train_on_labels(self.model, self.optim, self.labelled, max_epochs=cfg.max_epochs,
                               target_accuracy=cfg.target_accuracy, batch_size=cfg.batch_size,
-                              generator=torch.Generator().manual_seed(self.seed * 7 + n_round))
+                              generator=torch.Generator().manual_seed(self.seed * 7 + n_round), crop=cfg.fit_frames)
         relabelled = replay.relabel(lambda rows: self.reward(rows.get(replay.frame_key)))
         heldout, heldout_pairs = float("nan"), 0
         if cfg.heldout_pairs:

@@ -19,10 +19,29 @@ from rlaif.utils.io import atomic_dir
 __all__ = ["preference_epoch", "agreement", "label_agreement", "save_reward_checkpoint", "resume_reward_checkpoint"]
 
 
+def temporal_crop(pairs: TensorDictBase, frames: int, generator: torch.Generator) -> TensorDictBase:
+    """SURF's temporal cropping (Park et al., 2022): each segment of each pair cut to a window of ``frames``
+    consecutive frames, its start drawn uniformly and independently of the other segment's. Returns a new
+    TensorDict with the windows' ``("segment_i", "pixels")`` and the label; segments no longer than ``frames``
+    are kept whole."""
+    out = pairs.select("preference").clone(False)
+    for seg in ("segment_0", "segment_1"):
+        x = pairs.get((seg, "pixels"))  # (N, T, 3, H, W)
+        n, t = x.shape[:2]
+        if t > frames:
+            start = torch.randint(0, t - frames + 1, (n, 1), generator=generator)
+            x = x[torch.arange(n).unsqueeze(1), start + torch.arange(frames)]
+        out.set((seg, "pixels"), x)
+    return out
+
+
 def preference_epoch(model: RewardModel, optim: torch.optim.Optimizer, pairs: TensorDictBase, *, batch_size: int,
-                     generator: torch.Generator) -> dict[str, float]:
+                     generator: torch.Generator, crop: int | None = None) -> dict[str, float]:
     """One pass of :class:`~rlaif.reward.PreferenceLoss` over ``pairs`` in shuffled batches; abstained (NaN)
-    labels are dropped. Returns the mean loss and the accuracy over the decided labels."""
+    labels are dropped. ``crop``: train each batch on :func:`temporal_crop` windows of that many frames (the
+    cost of a pass scales with it). Returns the mean loss and the accuracy over the decided labels."""
+    if crop is not None and crop < 1:
+        raise ValueError(f"crop must be >= 1 frame, got {crop}")
     loss_fn = PreferenceLoss(model)
     data = pairs[~torch.isnan(pairs["preference"])]
     if data.shape[0] == 0:
@@ -30,7 +49,7 @@ def preference_epoch(model: RewardModel, optim: torch.optim.Optimizer, pairs: Te
     losses, correct, decided = [], 0.0, 0
     model.train()
     for idx in torch.randperm(data.shape[0], generator=generator).split(batch_size):
-        batch = data[idx]
+        batch = data[idx] if crop is None else temporal_crop(data[idx], crop, generator)
         metrics = loss_fn(batch)
         optim.zero_grad(set_to_none=True)
         metrics["loss_reward"].backward()
