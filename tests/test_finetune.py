@@ -432,3 +432,43 @@ def test_binary_judgements_join_the_epoch_beside_the_critiques(reference, datase
     assert len(_losses(out)) == metrics["total_steps"]
     bad = _finetune(tmp_path / "bad", dataset, "--binary-share", "2", check=False)
     assert bad.returncode != 0 and "binary_share must be in [0, 1]" in bad.stderr
+
+
+def test_length_grouped_micro_batches_keep_the_step_loss_and_gradients(reference, dataset):
+    from rlaif.critic.checkpoint import load_run_critic
+    from rlaif.critic.data import binary_examples, encode_split, split_text
+    from rlaif.critic.training import micro_batches
+    from rlaif.data.dataset import InstructionDataset
+
+    mask = torch.tensor([[1] * n + [0] * (6 - n) for n in (2, 6, 3, 5, 1)])
+    assert micro_batches(mask, 2) == [([1, 3], 6), ([2, 0], 3), ([4], 1)]
+    critic = load_run_critic(reference)
+    critic.eval()  # no dropout: the two ways must compute the same function
+    train = InstructionDataset(dataset, "train")
+    prompts, answers = split_text(train)
+    idx, bp, ba = binary_examples(train, 1.0, seed=0)
+    rows = list(range(4)) + [len(prompts) + i for i in range(4)]  # critiques and binary judgements mixed
+    features = encode_split(critic, train, progress=False)[[r if r < len(prompts) else idx[r - len(prompts)]
+                                                            for r in rows]]
+    allp, alla = prompts + bp, answers + ba
+    enc = critic.tokenize([allp[r] for r in rows], [alla[r] for r in rows])
+    assert len({int(n) for n in enc["attention_mask"].sum(1)}) > 1  # rows of different lengths
+    params = [p for p in critic.parameters() if p.requires_grad]
+
+    def step(groups):
+        critic.zero_grad(set_to_none=True)
+        total = 0.0
+        for m, length in groups:
+            loss, _ = critic(enc["input_ids"][m, :length], enc["attention_mask"][m, :length],
+                             enc["labels"][m, :length], features[m])
+            loss.backward()
+            total += float(loss)
+        return total, [p.grad.clone() for p in params]
+
+    full = enc["input_ids"].shape[1]
+    plain_loss, plain_grads = step([(list(range(s, s + 2)), full) for s in range(0, 8, 2)])
+    grouped = micro_batches(enc["attention_mask"], 2)
+    assert max(length for _, length in grouped) == full > min(length for _, length in grouped)  # padding was cut
+    loss, grads = step(grouped)
+    assert abs(loss - plain_loss) < 1e-4 * abs(plain_loss)
+    assert all(torch.allclose(a, b, atol=1e-6, rtol=1e-4) for a, b in zip(grads, plain_grads))
