@@ -19,3 +19,16 @@ def assert_image(path, min_hw=(100, 100)):
     assert img.shape[0] >= min_hw[0] and img.shape[1] >= min_hw[1], f"{path}: {img.shape} < {min_hw}"
     assert float(img.std()) > 5 and len(np.unique(img.reshape(-1, 3), axis=0)) > 10, f"{path} is blank"
     return img
+
+
+def cli_refusal(capsys, *argv):
+    """Run ``rlaif ARGV`` in this process (the CLI's own ``main``: parsing, config checks, the recipe's input
+    checks) and return ``(exit status, stderr)``. Costs no interpreter start-up, unlike a subprocess; each test
+    that uses it also runs one case through a real process."""
+    from recipes.cli import main
+
+    try:
+        code = main(list(argv))
+    except SystemExit as exc:  # argparse's error path
+        code = exc.code
+    return code, capsys.readouterr().err

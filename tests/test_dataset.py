@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import cli_refusal
 import torch
 
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
@@ -243,7 +244,7 @@ def test_overwrite_as_the_error_advises_keeps_the_collected_store(store, tmp_pat
     assert InstructionDataset(out, "train", check_videos=False)[0]["frames"].shape[1] == 4
 
 
-def test_bad_arguments_are_refused_before_any_collection(tmp_path):
+def test_bad_arguments_are_refused_before_any_collection(tmp_path, capsys):
     out = tmp_path / "never"
     cases = [
         (["--per-task-sets", "none"], "none"),
@@ -254,9 +255,13 @@ def test_bad_arguments_are_refused_before_any_collection(tmp_path):
         (["--analysis-style", "verbose"], "analysis_style"),
         (["--store", str(tmp_path / "nowhere")], "not a trajectory store"),
     ]
-    for extra, message in cases:
-        proc = subprocess.run([sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), *extra],
-                              capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2, (extra, proc.stderr[-500:])
-        assert message in proc.stderr and "Traceback" not in proc.stderr, (extra, proc.stderr[-500:])
+    for i, (extra, message) in enumerate(cases):
+        if i == 0:  # through a real process once: the exit status and message a shell sees
+            proc = subprocess.run([sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), *extra],
+                                  capture_output=True, text=True, timeout=120)
+            code, err = proc.returncode, proc.stderr
+        else:
+            code, err = cli_refusal(capsys, "dataset", "--out", str(out), *extra)
+        assert code == 2, (extra, err[-500:])
+        assert message in err and "Traceback" not in err, (extra, err[-500:])
         assert not out.exists()  # refused before anything was written or collected

@@ -10,6 +10,7 @@ import sys
 import time
 
 import pytest
+from conftest import cli_refusal
 
 from recipes.pipeline import PipelineConfig, parse_overrides
 from rlaif.pipeline import join_overrides as _join_overrides, tree_digest
@@ -132,7 +133,7 @@ def test_one_stage_on_its_own(run_dir, tmp_path):
     assert proc.returncode != 0 and "reads dataset, which has not finished" in proc.stderr
 
 
-def test_bad_input_is_refused_at_the_boundary(tmp_path):
+def test_bad_input_is_refused_at_the_boundary(tmp_path, capsys):
     cases = [
         (["--preset", "paper"], "needs --llava-dir DIR"),
         (["--overrides", "finetune.out=elsewhere"], "the pipeline sets finetune.out itself"),
@@ -140,10 +141,14 @@ def test_bad_input_is_refused_at_the_boundary(tmp_path):
         (["--overrides", "finetune.epochs=many"], "finetune.epochs=many"),
         (["--stages", "dance"], "unknown stage 'dance'"),
     ]
-    for extra, message in cases:
-        proc = subprocess.run([sys.executable, "-m", "recipes.cli", "pipeline", "--out", str(tmp_path / "x"), *extra],
-                              capture_output=True, text=True, timeout=120)
-        assert proc.returncode != 0 and message in proc.stderr, (extra, proc.stderr[-1500:])
+    for i, (extra, message) in enumerate(cases):
+        if i == 0:  # through a real process once: the exit status and message a shell sees
+            proc = subprocess.run([sys.executable, "-m", "recipes.cli", "pipeline", "--out", str(tmp_path / "x"),
+                                   *extra], capture_output=True, text=True, timeout=120)
+            code, err = proc.returncode, proc.stderr
+        else:
+            code, err = cli_refusal(capsys, "pipeline", "--out", str(tmp_path / "x"), *extra)
+        assert code != 0 and message in err, (extra, err[-1500:])
     if not __import__("torch").cuda.is_available():  # the paper preset needs a GPU: said before any work
         proc = subprocess.run([sys.executable, "-m", "recipes.cli", "pipeline", "--preset", "paper", "--out",
                                str(tmp_path / "p"), "--llava-dir", str(tmp_path)], capture_output=True, text=True,
