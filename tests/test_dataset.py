@@ -27,7 +27,9 @@ CONFIG = DatasetConfig(pairs_per_task=12, hard_pairs_per_task=4, segment_length=
 def store(tmp_path_factory):
     root = tmp_path_factory.mktemp("traj") / "store"
     specs = plan_episodes(TRAIN + TEST, 8, (0.0, 0.25, 0.5, 0.75, 1.0), seed=0)
-    collect_episodes(str(root), specs, settings=RecordingSettings(image_size=32, frame_stride=5), progress=False)
+    # two processes: the episodes are the ones a serial collection records (tests/test_collect.py)
+    collect_episodes(str(root), specs, settings=RecordingSettings(image_size=32, frame_stride=5), workers=2,
+                     progress=False)
     return root
 
 

@@ -27,7 +27,7 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("critic_data")
     specs = plan_episodes(("plate-slide-side", "reach"), 6, (0.0, 0.5, 1.0), seed=0)
     collect_episodes(str(root / "store"), specs, settings=RecordingSettings(image_size=32, frame_stride=10),
-                     progress=False)
+                     workers=2, progress=False)  # the episodes a serial collection records (tests/test_collect.py)
     config = DatasetConfig(pairs_per_task=16, hard_pairs_per_task=4, segment_length=200, frame_stride=20,
                            num_frames=3, train_tasks=("plate-slide-side",), test_tasks=("reach",),
                            per_task_sets=(), video_scale=1, write_videos=False)
