@@ -222,6 +222,17 @@ def _train_one(policy_config: TrainPolicyConfig) -> str:
     return policy_config.out
 
 
+def _die_with_parent() -> None:
+    """Worker initializer: on Linux, SIGKILL this worker when the parent dies, so a parent killed alone leaves no
+    run still writing its directory when the command is started again."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
 def _train_pending(config: CompareRewardsConfig, pending: list[TrainPolicyConfig]) -> None:
     """Run every pending policy run, ``config.workers`` at a time (in order: seed, task, reward)."""
     if config.workers == 1 or len(pending) <= 1:
@@ -234,7 +245,8 @@ def _train_pending(config: CompareRewardsConfig, pending: list[TrainPolicyConfig
     from tqdm.auto import tqdm
 
     # spawn, not fork: each run builds its own MuJoCo / GL context and torch thread pool
-    with ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(config.workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_die_with_parent) as pool:
         futures = {pool.submit(_train_one, dataclasses.replace(c, progress=False)): c.out for c in pending}
         bar = tqdm(total=len(futures), desc="compare-rewards runs", unit="run", disable=not config.progress)
         remaining = set(futures)

@@ -197,6 +197,33 @@ def test_compare_rewards_workers_run_seed_by_seed_and_match_one_worker(tmp_path)
         CompareRewardsConfig(out=str(tmp_path / "bad"), first_seed_only=("reward_model",), **common)
 
 
+def test_compare_rewards_workers_die_with_a_killed_parent(tmp_path):
+    """Killing the command alone (SIGKILL, no process group) must not leave runs writing their directories."""
+    out = tmp_path / "cmp"
+    proc = subprocess.Popen(_cmd("compare-rewards", out, "--tasks", "reach", "--seeds", "0,1", "--rewards", "env",
+                                 "--frames", "4000", "--seed-frames", "100", "--eval-every", "4000",
+                                 "--eval-episodes", "1", "--hidden-dim", "16", "--batch-size", "8", "--no-progress",
+                                 "--workers", "2"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    configs = [out / "runs" / "reach" / "env" / f"seed{s}" / "config.json" for s in (0, 1)]
+    deadline = time.time() + 120
+    while not all(c.exists() for c in configs) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert all(c.exists() for c in configs), "the two worker runs never started"
+    children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+    workers = [c for c in children if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(workers) >= 2
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 20
+    alive = workers
+    while alive and time.time() < deadline:
+        time.sleep(0.2)
+        alive = [w for w in alive if Path(f"/proc/{w}").exists()
+                 and Path(f"/proc/{w}/stat").read_text().split()[2] != "Z"]
+    assert not alive, f"workers {alive} outlived their killed parent"
+    assert not any((c.parent / "metrics.json").exists() for c in configs)  # they were stopped mid-run
+
+
 @pytest.mark.slow
 def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
     rm = _reward_model(tmp_path / "rm")
