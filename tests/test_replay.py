@@ -90,6 +90,17 @@ def test_nstep_and_frame_stack_at_sample_time(tmp_path, n, stack):
     assert bool((batch["observation"][last, 1] <= 4 - n).all())
 
 
+def test_a_sample_without_frames_is_the_sample_with_them_less_the_frames(tmp_path):
+    lengths, term = [6, 2, 9, 1, 4], [False, True, True, False, False]
+    rb = FrameReplay(1000, stack=3, n_step=2, gamma=GAMMA, obs_keys=("observation",), scratch_dir=tmp_path)
+    rb.extend_batch(collector_batch(lengths, term))
+    full = rb.sample(64, generator=torch.Generator().manual_seed(1))
+    light = rb.sample(64, generator=torch.Generator().manual_seed(1), frames=False)
+    assert "pixels" in full.keys() and ("next", "pixels") in full.keys(True)
+    assert set(light.keys(True)) == set(full.keys(True)) - {"pixels", ("next", "pixels")}
+    assert (light == full.exclude("pixels", ("next", "pixels"))).all()
+
+
 def test_streams_wraparound_and_episode_cut_by_resume(tmp_path):
     # stream 1's last episode is cut (no done flag) and a new one starts: treated as truncation, bootstrap
     lengths, term = [7, 5, 8, 6, 9, 4], [True, False, True, False, True, False]

@@ -195,7 +195,7 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
                     counters["critic_reset"] = True
                 states = replay.stored("observation", max_rows=20_000, generator=gen) if unsup else None
                 for _ in range(max(1, steps // loop.update_every)):
-                    sample = replay.sample(loop.batch_size, generator=gen)
+                    sample = replay.sample(loop.batch_size, generator=gen, frames=agent.reads_frames)
                     if unsup:
                         sample.set(("next", "reward"), entropy(sample.get(("next", "observation")), states))
                     last = agent.update(sample.to(device))

@@ -163,9 +163,18 @@ class FrameReplay:
         return lo, hi
 
     def _get(self, s: int, absolute: torch.Tensor, keys: Sequence[NestedKey]) -> TensorDict:
-        return self.buffers[s].storage.get(absolute % self.stream_capacity).select(*keys)
+        """Rows ``absolute`` (mod the capacity) of stream ``s``, reading only ``keys`` from the memmap."""
+        storage = self.buffers[s].storage
+        data = getattr(storage, "_storage", None)  # LazyMemmapStorage's TensorDict of memory maps
+        if isinstance(data, TensorDictBase):
+            # select, then index: the other entries (the frames above all) are not read; storage.get(idx) would
+            # read every entry of the rows first (5 ms vs 0.1 ms for 256 rows of 64x64 frames)
+            return data.select(*keys)[absolute % self.stream_capacity]
+        return storage.get(absolute % self.stream_capacity).select(*keys)
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:
+    def sample(self, batch_size: int, generator: torch.Generator | None = None, *, frames: bool = True) -> TensorDict:
+        """A batch of ``batch_size`` transitions (the class docstring's keys); ``frames=False`` leaves the frame
+        entries out (an agent on state: only the reward reads the frames, and it was written at collection)."""
         ranges = [self._valid_range(s) for s in range(self.streams)]
         sizes = torch.tensor([max(0, hi - lo + 1) for lo, hi in ranges], dtype=torch.float64)
         if float(sizes.sum()) == 0:
@@ -176,12 +185,12 @@ class FrameReplay:
         for s in range(self.streams):
             m = int((which == s).sum())
             if m:
-                parts.append(self._sample_stream(s, m, *ranges[s], generator))
+                parts.append(self._sample_stream(s, m, *ranges[s], generator, frames=frames))
         return torch.cat(parts) if len(parts) > 1 else parts[0]
 
-    def _sample_stream(self, s: int, m: int, lo: int, hi: int, generator) -> TensorDict:
+    def _sample_stream(self, s: int, m: int, lo: int, hi: int, generator, *, frames: bool = True) -> TensorDict:
         n, st = self.n_step, self.stack
-        frames = [self.frame_key] if self.frame_key is not None else []
+        frames = [self.frame_key] if self.frame_key is not None and frames else []
         keys = [*frames, *self.obs_keys, "action", "reward", "terminated", "truncated", "first", "step"]
         # one read per sample: the window of rows src - (stack - 1) ... src + n covers the source's
         # stack, the n-step lookahead and the stack of the bootstrap frame.

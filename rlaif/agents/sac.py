@@ -31,6 +31,8 @@ class SACAgent:
     actor_optim: torch.optim.Optimizer
     critic_optim: torch.optim.Optimizer
     alpha_optim: torch.optim.Optimizer
+    reads_frames = False
+    """Its batches need no frames (it acts on state; a pixel reward was written into the replay)."""
 
     def update(self, batch) -> dict[str, float]:
         """One SAC step on ``batch`` (critic, actor and temperature), then the soft target update."""

@@ -135,6 +135,9 @@ class DrQV2Agent:
     """DrQ-v2 from TorchRL parts: encoder + actor + twin critic, :class:`~rlaif.agents.DrQV2Loss`, Adam, soft
     target update and the exploration-std schedule."""
 
+    reads_frames = True
+    """Its replay batches carry the stacked frames it learns from."""
+
     def __init__(self, action_spec, device: torch.device, *, frame_stack: int = 3, image_size: int = 84,
                  feature_dim: int = 50, hidden_dim: int = 1024, lr: float = 1e-4, tau: float = 0.01,
                  std_steps: int = 100_000, channels_last: bool = True, compile: bool = False) -> None:
