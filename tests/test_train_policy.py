@@ -173,6 +173,28 @@ def test_train_policy_rejects_bad_arguments(tmp_path):
     assert proc.returncode == 2 and "needs --reward-model DIR" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_the_comparison_summarises_online_feedback_per_row(tmp_path):
+    from rlaif.eval.comparison import comparison_table, write_comparison
+
+    def rnd(labels, agreement, decided, heldout, pairs):
+        return {"labels_total": labels, "teacher_agreement": agreement, "teacher_decided": decided,
+                "heldout_agreement": heldout, "heldout_decided": pairs}
+
+    seed0 = [rnd(32, None, 0, float("nan"), 0), rnd(64, 0.5, 4, 0.6, 10)]
+    seed1 = [rnd(32, 1.0, 2, 0.8, 20), rnd(64, 0.75, 4, 0.9, 30)]
+    runs = [{"task": "reach", "label": "critic-online", "final_success": f, "final_env_return": 1.0, "feedback": fb}
+            for f, fb in ((0.2, seed0), (0.4, seed1))]
+    runs.append({"task": "reach", "label": "env", "final_success": 1.0, "final_env_return": 2.0, "feedback": None})
+    online, env = comparison_table(runs)
+    # pooled over rounds and seeds: (0.5 * 4 + 1.0 * 2 + 0.75 * 4) / 10 decided pairs; held-out after the last rounds
+    assert online["teacher_agreement"] == pytest.approx(0.7) and online["teacher_decided"] == 10
+    assert online["reward_heldout_agreement"] == pytest.approx(0.75) and online["reward_heldout_pairs"] == 40
+    assert online["labels_per_run"] == 64 and "teacher_agreement" not in env
+    text = write_comparison(tmp_path, {"results": [online, env]}, "caption")
+    assert "| reach | critic-online | 64 | 0.70 (10) | 0.75 (40) |" in text
+    assert len(list(csv.DictReader(open(tmp_path / "results.csv")))) == 2
+
+
 def test_compare_rewards_workers_run_seed_by_seed_and_match_one_worker(tmp_path):
     from recipes.compare_rewards import CompareRewardsConfig, run
 
