@@ -184,14 +184,18 @@ def test_the_comparison_summarises_online_feedback_per_row(tmp_path):
     seed1 = [rnd(32, 1.0, 2, 0.8, 20), rnd(64, 0.75, 4, 0.9, 30)]
     runs = [{"task": "reach", "label": "critic-online", "final_success": f, "final_env_return": 1.0, "feedback": fb}
             for f, fb in ((0.2, seed0), (0.4, seed1))]
-    runs.append({"task": "reach", "label": "env", "final_success": 1.0, "final_env_return": 2.0, "feedback": None})
+    curve = [(0, 0.0), (1000, 0.0), (2000, 0.6), (2500, 0.2), (3000, 1.0)]  # the last third: frames 2000-3000
+    runs.append({"task": "reach", "label": "env", "final_success": 1.0, "final_env_return": 2.0, "feedback": None,
+                 "curve": curve})
     online, env = comparison_table(runs)
+    assert env["late_success_mean"] == pytest.approx(0.6) and "late_success_mean" not in online  # no curves
     # pooled over rounds and seeds: (0.5 * 4 + 1.0 * 2 + 0.75 * 4) / 10 decided pairs; held-out after the last rounds
     assert online["teacher_agreement"] == pytest.approx(0.7) and online["teacher_decided"] == 10
     assert online["reward_heldout_agreement"] == pytest.approx(0.75) and online["reward_heldout_pairs"] == 40
     assert online["labels_per_run"] == 64 and "teacher_agreement" not in env
     text = write_comparison(tmp_path, {"results": [online, env]}, "caption")
     assert "| reach | critic-online | 64 | 0.70 (10) | 0.75 (40) |" in text
+    assert "| reach | env | 1 | 1.00 ± 0.00 | 0.60 ± 0.00 | 2.0 ± 0.0 |" in text
     assert len(list(csv.DictReader(open(tmp_path / "results.csv")))) == 2
 
 

@@ -10,12 +10,21 @@ from typing import Sequence
 from rlaif.eval.curves import mean_and_stderr
 from rlaif.utils.io import atomic_write_text
 
-__all__ = ["comparison_table", "feedback_summary", "write_comparison"]
+__all__ = ["comparison_table", "feedback_summary", "late_success", "write_comparison"]
+
+
+def late_success(curve: Sequence[Sequence[float]]) -> float:
+    """Mean success rate over the evaluations in the last third of a run's frames (``curve``: ``(frame,
+    success)`` pairs): less noisy than the final evaluation alone (5 episodes each in the cpu comparison)."""
+    last = max(f for f, _ in curve)
+    late = [s for f, s in curve if f >= last * 2 / 3]
+    return sum(late) / len(late)
 
 
 def comparison_table(runs: Sequence[dict]) -> list[dict]:
     """One row per (task, label) of ``runs`` (each with ``task``, ``label``, ``final_success``,
-    ``final_env_return``), in first-seen order: seeds, means and standard errors."""
+    ``final_env_return`` and, optionally, ``curve``), in first-seen order: seeds, means and standard errors, and
+    :func:`late_success` where the runs have curves."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in runs:
         groups.setdefault((r["task"], r["label"]), []).append(r)
@@ -27,6 +36,9 @@ def comparison_table(runs: Sequence[dict]) -> list[dict]:
         entry = {"task": task, "reward": label, "seeds": len(rows), "final_success_mean": m,
                  "final_success_stderr": se, "final_env_return_mean": rm, "final_env_return_stderr": rse,
                  "final_success_per_seed": finals}
+        if all(r.get("curve") for r in rows):
+            entry["late_success_mean"], entry["late_success_stderr"] = mean_and_stderr(
+                [late_success(r["curve"]) for r in rows])
         if any(r.get("feedback") for r in rows):
             entry.update(feedback_summary([r.get("feedback") or [] for r in rows]))
         table.append(entry)
@@ -61,10 +73,13 @@ def write_comparison(out: str | Path, payload: dict, caption: str) -> str:
         writer.writeheader()
         for row in table:
             writer.writerow({k: row.get(k, "") for k in fields})
-    lines = [caption, "", "| task | reward | seeds | final success | final env return |", "|---|---|---:|---|---|"]
+    lines = [caption, "", "| task | reward | seeds | final success | success, last third of the run | "
+             "final env return |", "|---|---|---:|---|---|---|"]
     for row in table:
+        late = (f"{row['late_success_mean']:.2f} ± {row['late_success_stderr']:.2f}"
+                if "late_success_mean" in row else "–")
         lines.append(f"| {row['task']} | {row['reward']} | {row['seeds']} | {row['final_success_mean']:.2f} ± "
-                     f"{row['final_success_stderr']:.2f} | {row['final_env_return_mean']:.1f} ± "
+                     f"{row['final_success_stderr']:.2f} | {late} | {row['final_env_return_mean']:.1f} ± "
                      f"{row['final_env_return_stderr']:.1f} |")
     online = [row for row in table if "teacher_decided" in row]
     if online:

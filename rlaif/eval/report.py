@@ -164,9 +164,12 @@ def _policy(doc: ReportDocument, run_dir: Path) -> None:
     c = results["config"]
     doc.para(f"Agent {c['agent']}, {c['frames']} frames per run, {len(c['seeds'])} seed(s), "
              f"{c['eval_episodes']} deterministic evaluation episodes; mean ± standard error over seeds.")
-    rows = [[r["task"], r["reward"], f"{r['final_success_mean']:.2f} ± {r['final_success_stderr']:.2f}",
+    rows = [[r["task"], r["reward"], str(r.get("seeds", "")),
+             f"{r['final_success_mean']:.2f} ± {r['final_success_stderr']:.2f}",
+             f"{r['late_success_mean']:.2f} ± {r['late_success_stderr']:.2f}" if "late_success_mean" in r else "–",
              f"{r['final_env_return_mean']:.1f} ± {r['final_env_return_stderr']:.1f}"] for r in results["results"]]
-    doc.table(["task", "reward", "final success", "final env return"], rows, "Final evaluation")
+    doc.table(["task", "reward", "seeds", "final success", "success, last third of the run", "final env return"],
+              rows, "Final evaluation")
     if (run_dir / "policy" / "success_curves.png").exists():
         doc.image(run_dir / "policy" / "success_curves.png", "Success rate during training, per reward")
     online = [r for r in results.get("runs", []) if r.get("feedback")]
