@@ -329,9 +329,13 @@ def test_feature_probe_reads_a_linear_signal_and_is_blind_to_noise():
     g = torch.Generator().manual_seed(0)
     feats = torch.randn(200, 2, 3, 1, 8, generator=g)
     verdicts = [2 if float(feats[i, 1, :, 0, 0].sum() - feats[i, 0, :, 0, 0].sum()) > 0 else 1 for i in range(200)]
-    entries = [{"verdict": v} for v in verdicts]
+    entries = [{"verdict": v, "task": "a" if i % 3 else "b"} for i, v in enumerate(verdicts)]
     probe = feature_probe(feats[:150], entries[:150], {"test": (feats[150:], entries[150:])}, steps=400)
     assert probe["train"]["accuracy"] > 0.9 and probe["test"]["accuracy"] > 0.85
+    per_task = probe["test"]["per_task"]  # the split's accuracy, divided by task
+    assert set(per_task) == {"a", "b"} and sum(r["pairs"] for r in per_task.values()) == probe["test"]["pairs"]
+    assert sum(r["accuracy"] * r["pairs"] for r in per_task.values()) == pytest.approx(
+        probe["test"]["accuracy"] * probe["test"]["pairs"])
     noise = [{"verdict": int(v)} for v in torch.randint(1, 3, (200,), generator=g)]
     blind = feature_probe(feats[:150], noise[:150], {"test": (feats[150:], noise[150:])}, steps=400)
     assert blind["test"]["accuracy"] < 0.75

@@ -125,6 +125,12 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
             said = torch.where((_pair_features(feats[ids]) / std) @ w > 0, 2, 1)
         truth = torch.tensor([entries[i]["verdict"] for i in ids])
         out[name] = accuracy_record(int((said == truth).sum()), len(ids))
+        tasks = [entries[i].get("task") for i in ids]
+        if len(set(tasks)) > 1:  # which task a split's ceiling is lost on
+            right = (said == truth).tolist()
+            out[name]["per_task"] = {
+                t: accuracy_record(sum(r for r, u in zip(right, tasks) if u == t), tasks.count(t))
+                for t in sorted(set(tasks))}
     return out
 
 
@@ -305,8 +311,11 @@ def diagnostics_lines(diag: dict, splits: Sequence[str] | None = None) -> list[s
         parts = [f"{g} success {v['success_balanced_accuracy']:.2f} (balanced), progress R² {v['progress_r2']:.2f}"
                  for g, v in vision.items() if "success_balanced_accuracy" in v]
         lines.append("- **Vision head** on held-out episodes: " + "; ".join(parts))
+    probe = diag.get("feature_probe", {})
+    per_task = "; ".join(f"{s} per task " + ", ".join(f"{t} {acc(r)}" for t, r in probe[s]["per_task"].items())
+                         for s in splits if s in probe and "per_task" in probe[s] and s != "train")
     lines.append(f"- **Linear probe** on frozen features (vision's ceiling for a linear reader): "
-                 f"{per_split(diag.get('feature_probe', {}))}")
+                 f"{per_split(probe)}" + (f" ({per_task})" if per_task else ""))
     if diag.get("frame_reader"):
         lines.append(f"- **Frame reader** (each frame's word from its own features, then the rule): "
                      f"{per_split(diag['frame_reader'])}")
