@@ -11,7 +11,8 @@
 # judgement prompt (VERDICT=direct, one forward pass per pair and order; needs a critic fine-tuned with
 # --binary-share, as the cpu preset's is); VERDICT=scored reads them after the generated critique (older critics).
 # WORKERS policy runs go at a time (one process each, seed by seed: seed 0 of every task and row first);
-# critic-offline and oracle-online run on the first seed only (the issue asks for one seed of those rows).
+# critic-offline and oracle-online run on the first seed only (the issue asks for one seed of those rows;
+# FIRST_SEED_ONLY=critic-offline runs oracle-online on every seed).
 # The online reward update is PEBBLE's (every label so far, until 0.97 training accuracy) capped at
 # ONLINE_EPOCHS passes, on SURF's temporal crops of FIT_FRAMES of the 25 segment frames (the update's cost
 # scales with both; measured: a pass over 128 pairs 16.9 s vmapped, 7.9 s grouped, 3.2 s cropped to 10 frames).
@@ -29,6 +30,7 @@ WORKERS=${WORKERS:-2}
 EVERY=${EVERY:-3000}
 ONLINE_EPOCHS=${ONLINE_EPOCHS:-10}
 FIT_FRAMES=${FIT_FRAMES:-10}
+FIRST_SEED_ONLY=${FIRST_SEED_ONLY:-critic-offline,oracle-online}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 for task in ${TASKS//,/ }; do
   # critic-offline: the pipeline's train-reward stage (cpu preset) on this task, labelled by the critic
@@ -45,7 +47,7 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --liv "$OUT/reward/{task}/liv" --online-teachers criticgpt,oracle --oracle-margin 0 --critic-run "$CRITIC" --segment 125 \
   --critic-verdict "$VERDICT" --segment-stride 5 --feedback-every "$EVERY" --feedback-pairs 32 --feedback-budget 256 \
   --online-epochs "$ONLINE_EPOCHS" --online-fit-frames "$FIT_FRAMES" --workers "$WORKERS" \
-  --first-seed-only critic-offline,oracle-online --no-progress
+  --first-seed-only "$FIRST_SEED_ONLY" --no-progress
 mkdir -p benchmarks/results/online_preference
 cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/feedback_rounds.png "$OUT"/frames_strip_*.png \
   benchmarks/results/online_preference/
