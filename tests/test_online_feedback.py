@@ -220,6 +220,72 @@ def _cmd(out, endpoint):
     return [sys.executable, "-m", "recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE]
 
 
+class _FailingTeacher(BaseHTTPRequestHandler):
+    """An endpoint that answers 'Answer: 2' to odd requests and fails even ones with HTTP 500 (``all_fail``: every
+    request)."""
+
+    requests = 0
+    all_fail = False
+    lock = threading.Lock()
+
+    def do_POST(self):  # noqa: N802
+        self.rfile.read(int(self.headers["Content-Length"]))
+        with _FailingTeacher.lock:
+            _FailingTeacher.requests += 1
+            n = _FailingTeacher.requests
+        if _FailingTeacher.all_fail or n % 2 == 0:
+            self.send_error(500, "overloaded")
+            return
+        body = json.dumps({"choices": [{"message": {"content": "Answer: 2"}}]}).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_a_failing_remote_teacher_abstains_and_the_round_learns_from_the_rest(tmp_path):
+    from rlaif.reward import RemoteBackend
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), _FailingTeacher)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/v1"
+    try:
+        torch.manual_seed(0)
+        rb = _replay(episodes=8)
+        config = FeedbackConfig(first_query=10, every=10, pairs_per_query=8, budget=16, segment=5, max_epochs=5,
+                                heldout_pairs=16, batch_size=8, selection="uniform")
+
+        def feedback(root):
+            backend = RemoteBackend(url, "t", task="reach", max_retries=0, concurrency=1)
+            return OnlineFeedback(config, CriticLabeller(backend, cache=root / "labels.jsonl"), root / "fb",
+                                  model=RewardModel(RewardModelConfig(channels=4, hidden=16, ensemble_size=2)),
+                                  seed=1)
+
+        _FailingTeacher.requests, _FailingTeacher.all_fail = 0, False
+        fb = feedback(tmp_path / "half")
+        before = {k: v.clone() for k, v in fb.model.state_dict().items()}
+        record = fb.query(rb, 10)
+        # half the requests failed: those pairs are abstentions, kept as NaN, and the fit used the others
+        assert record["queried"] == 8 and record["abstained"] == 4 and record["label_mean"] == 1.0
+        assert int(torch.isnan(fb.labelled["preference"]).sum()) == 4 and record["fit_epochs"] >= 1
+        assert any(not torch.equal(before[k], v) for k, v in fb.model.state_dict().items())
+        # a teacher that fails on everything: the round is logged, nothing is fit, the reward is unchanged
+        _FailingTeacher.requests, _FailingTeacher.all_fail = 0, True
+        mute = feedback(tmp_path / "mute")
+        frozen = {k: v.clone() for k, v in mute.model.state_dict().items()}
+        record = mute.query(rb, 10)
+        assert record["abstained"] == 8 and record["fit_epochs"] == 0 and record["label_mean"] is None
+        assert all(torch.equal(frozen[k], v) for k, v in mute.model.state_dict().items())
+        assert not mute.due(15) and mute.due(20)  # the schedule goes on: the next round comes as planned
+    finally:
+        server.shutdown()
+
+
 def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teacher):
     out = tmp_path / "run"
     # rounds at env steps 50, 100, 150 (8 pairs each, asked 4 at a time); the teacher hangs on request 13:
