@@ -188,7 +188,10 @@ class _Teacher(BaseHTTPRequestHandler):
         if n > _Teacher.answer_limit:
             time.sleep(120)  # the process is killed while it waits
             return
-        body = json.dumps({"choices": [{"message": {"content": "Trajectory 2 gets closer. Answer: 2"}}]}).encode()
+        self.reply("Trajectory 2 gets closer. Answer: 2")
+
+    def reply(self, content):
+        body = json.dumps({"choices": [{"message": {"content": content}}]}).encode()
         self.send_response(200)
         self.send_header("Content-Type", "application/json")
         self.send_header("Content-Length", str(len(body)))
@@ -220,7 +223,7 @@ def _cmd(out, endpoint):
     return [sys.executable, "-m", "recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE]
 
 
-class _FailingTeacher(BaseHTTPRequestHandler):
+class _FailingTeacher(_Teacher):
     """An endpoint that answers 'Answer: 2' to odd requests and fails even ones with HTTP 500 (``all_fail``: every
     request)."""
 
@@ -236,15 +239,7 @@ class _FailingTeacher(BaseHTTPRequestHandler):
         if _FailingTeacher.all_fail or n % 2 == 0:
             self.send_error(500, "overloaded")
             return
-        body = json.dumps({"choices": [{"message": {"content": "Answer: 2"}}]}).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
-
-    def log_message(self, *args):
-        pass
+        self.reply("Answer: 2")
 
 
 def test_a_failing_remote_teacher_abstains_and_the_round_learns_from_the_rest(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 from typing import Sequence
 
@@ -53,8 +54,8 @@ def feedback_summary(per_seed_rounds: Sequence[Sequence[dict]]) -> dict:
     agreed = sum((r.get("teacher_agreement") or 0.0) * int(r.get("teacher_decided") or 0)
                  for rounds in per_seed_rounds for r in rounds)
     last = [rounds[-1] for rounds in per_seed_rounds if rounds]
-    heldout = [r["heldout_agreement"] for r in last if r.get("heldout_agreement") == r.get("heldout_agreement")
-               and r.get("heldout_agreement") is not None]  # NaN: no decided held-out pair
+    heldout = [r["heldout_agreement"] for r in last if r.get("heldout_agreement") is not None
+               and not math.isnan(r["heldout_agreement"])]  # NaN: no decided held-out pair
     return {"labels_per_run": sum(r["labels_total"] for r in last) / len(last) if last else 0,
             "teacher_agreement": agreed / decided if decided else None, "teacher_decided": decided,
             "reward_heldout_agreement": sum(heldout) / len(heldout) if heldout else None,
