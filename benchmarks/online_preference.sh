@@ -43,7 +43,7 @@ done
 # one segment = 125 env steps (250 Meta-World steps, the critic's training segments) seen as 25 frames; 8 rounds
 # of 32 labels, every EVERY frames from the end of the seed phase
 rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$FRAMES" --eval-every 2000 \
-  --eval-episodes 5 --rewards env,sparse,liv,reward_model,online --reward-models "critic=$OUT/reward/{task}/reward_model" \
+  --eval-episodes 5 --rewards env,sparse,liv,reward_model,preference --reward-models "critic=$OUT/reward/{task}/reward_model" \
   --liv "$OUT/reward/{task}/liv" --online-teachers criticgpt,oracle --oracle-margin 0 --critic-run "$CRITIC" --segment 125 \
   --critic-verdict "$VERDICT" --segment-stride 5 --feedback-every "$EVERY" --feedback-pairs 32 --feedback-budget 256 \
   --online-epochs "$ONLINE_EPOCHS" --online-fit-frames "$FIT_FRAMES" --workers "$WORKERS" \

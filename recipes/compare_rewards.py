@@ -56,7 +56,7 @@ class CompareRewardsConfig:
     tasks: tuple[str, ...] = cfg(("reach",), "Meta-World tasks")
     seeds: tuple[int, ...] = cfg((0, 1, 2), "policy seeds")
     rewards: tuple[str, ...] = cfg(("sparse", "env", "reward_model", "liv"), "reward types (reward_model: one row per "
-                                   "--reward-models entry; online: one row per --online-teachers entry)")
+                                   "--reward-models entry; preference: one row per --online-teachers entry)")
     reward_models: tuple[str, ...] = cfg((), "name=DIR reward-model directories ({task} is replaced); empty: train an oracle one")
     liv: Optional[str] = cfg(None, "LIV reward directory ({task} replaced); default: train a compact LIV per task")
     preset: str = cfg("cpu", "cpu (SAC on state, minutes per run) | paper (DrQ-v2 on pixels, train-policy's paper "
@@ -73,7 +73,7 @@ class CompareRewardsConfig:
     reward_episodes: int = cfg(24, "episodes collected to train the oracle reward model / LIV")
     reward_epochs: int = cfg(6, "epochs of the oracle reward model")
     liv_steps: int = cfg(300, "training steps of the compact LIV")
-    online_teachers: tuple[str, ...] = cfg(("criticgpt", "oracle"), "online: teachers, one row each (criticgpt-online "
+    online_teachers: tuple[str, ...] = cfg(("criticgpt", "oracle"), "preference: teachers, one row each (criticgpt-online "
                                                                     "needs --critic-run)")
     critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
     critic_verdict: str = cfg("scored", "online, criticgpt: generate | scored | binary | direct")
@@ -101,10 +101,10 @@ class CompareRewardsConfig:
         apply_preset(self, PRESETS)
         for t in self.tasks:
             get_task(t)
-        bad = [r for r in self.rewards if r not in (*REWARDS, "online")]
+        bad = [r for r in self.rewards if r not in (*REWARDS, "preference")]
         if bad:
-            raise ValueError(f"unknown rewards {bad}; valid: {', '.join(REWARDS)}, online")
-        if "online" in self.rewards:
+            raise ValueError(f"unknown rewards {bad}; valid: {', '.join(REWARDS)}, preference")
+        if "preference" in self.rewards:
             from rlaif.reward import TEACHERS
 
             wrong = [t for t in self.online_teachers if t not in TEACHERS]
@@ -177,7 +177,7 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                 rows.append((f"reward_model ({name})", {"reward": r, "reward_model": path}))
         elif r == "liv":
             rows.append(("liv (compact)", {"reward": r, "liv": _liv(config, out, task)}))
-        elif r == "online":
+        elif r == "preference":
             schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
                         "feedback_budget": config.feedback_budget, "segment": config.segment,
                         "segment_stride": config.segment_stride, "unsup_frames": config.unsup_frames,
@@ -266,7 +266,7 @@ def run(config: CompareRewardsConfig) -> dict:
     from rlaif.eval import plot_feedback_rounds, plot_frames_strip, plot_success_curves
     from rlaif.eval.comparison import comparison_table, write_comparison
 
-    if "online" in config.rewards and "criticgpt" in config.online_teachers:
+    if "preference" in config.rewards and "criticgpt" in config.online_teachers:
         require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
     out = start_run(config)
     rows = {task: _rows(config, out, task) for task in config.tasks}  # trains the oracle reward models / LIVs

@@ -109,7 +109,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # critic's 250 Meta-World steps, seen as 25 frames; 8 rounds of 32 pairs; each reward update at most 10
         # passes on SURF's 10-frame crops: the update was what slowed the rounds to minutes); two runs at a time
         "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5,
-                            "rewards": ("sparse", "liv", "reward_model", "online"), "online_teachers": ("criticgpt",),
+                            "rewards": ("sparse", "liv", "reward_model", "preference"), "online_teachers": ("criticgpt",),
                             "segment": 125, "segment_stride": 5, "feedback_every": 1000, "feedback_pairs": 32,
                             "feedback_budget": 256, "critic_verdict": "direct", "online_epochs": 10,
                             "online_fit_frames": 10, "workers": 2},

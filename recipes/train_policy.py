@@ -69,7 +69,7 @@ class TrainPolicyConfig:
 
     out: str = cfg("runs/policy", "output directory")
     task: str = cfg("reach", "Meta-World task")
-    reward: str = cfg("reward_model", "reward the learner gets: env | sparse | reward_model | liv | online (a reward "
+    reward: str = cfg("reward_model", "reward the learner gets: env | sparse | reward_model | liv | preference (a reward "
                                       "model learnt during training from the teacher's labels on the agent's own "
                                       "segments, PEBBLE)")
     reward_model: Optional[str] = cfg(None, "reward_model: directory written by `rlaif train-reward` (OUT/reward_model); "
@@ -105,7 +105,7 @@ class TrainPolicyConfig:
     channels_last: bool = cfg(True, "drqv2: NHWC encoder convolutions (measured faster, benchmarks/bench_drqv2.py)")
     compile: bool = cfg(False, "drqv2: torch.compile the encoder (see benchmarks/bench_drqv2.py)")
     progress: bool = cfg(True, "show a progress bar")
-    # --- online preference feedback (--reward online); frames are env frames, like --frames
+    # --- online preference feedback (--reward preference); frames are env frames, like --frames
     teacher: str = cfg("oracle", "online: who labels the segment pairs: oracle | criticgpt (--critic-run) | remote")
     critic_run: Optional[str] = cfg(None, "online, criticgpt: a `rlaif finetune` run directory")
     critic_checkpoint: str = cfg("frac_1", "online, criticgpt: which checkpoint of the run")
@@ -143,9 +143,9 @@ class TrainPolicyConfig:
             raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {self.preset!r}")
         if self.agent not in AGENTS:
             raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {self.agent!r}")
-        if self.reward not in (*REWARDS, "online"):
-            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, online; got {self.reward!r}")
-        if self.reward == "reward_model" or (self.reward == "online" and self.reward_model):
+        if self.reward not in (*REWARDS, "preference"):
+            raise ValueError(f"reward must be one of {', '.join(REWARDS)}, preference; got {self.reward!r}")
+        if self.reward == "reward_model" or (self.reward == "preference" and self.reward_model):
             if not self.reward_model:
                 raise ValueError("--reward reward_model needs --reward-model DIR (the OUT/reward_model directory "
                                  "written by `rlaif train-reward`)")
@@ -168,7 +168,7 @@ class TrainPolicyConfig:
             raise ValueError("--unsup-frames (PEBBLE's state-entropy pre-training) needs --agent sac: the entropy "
                              "is estimated on the stored states, which the drqv2 replay does not keep")
         apply_preset(self, PRESETS)
-        if self.reward == "online":
+        if self.reward == "preference":
             self._check_feedback()
         self._check_reward_frames()
         if self.agent == "sac" and self.n_step != 1:
@@ -185,7 +185,7 @@ class TrainPolicyConfig:
         from rlaif.reward.model import check_frames
 
         meta_file = {"reward_model": ("model.json", self.reward_model), "liv": ("liv.json", self.liv),
-                     "online": ("model.json", self.reward_model) if self.reward_model else None}.get(self.reward)
+                     "preference": ("model.json", self.reward_model) if self.reward_model else None}.get(self.reward)
         if meta_file is None:
             return
         frames = json.loads((Path(meta_file[1]) / meta_file[0]).read_text()).get("frames")
@@ -228,14 +228,14 @@ class TrainPolicyConfig:
 
     @property
     def pixels_needed(self) -> bool:
-        return self.agent == "drqv2" or self.reward in ("reward_model", "liv", "online")
+        return self.agent == "drqv2" or self.reward in ("reward_model", "liv", "preference")
 
 
 # ------------------------------------------------------------------ wiring
 def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
     """The recipe's env settings as the library's :class:`~rlaif.agents.PolicyEnvConfig`."""
     path = config.reward_model if config.reward == "reward_model" else config.liv if config.reward == "liv" else None
-    reward = "env" if config.reward == "online" else config.reward  # online: the replay is labelled, not the env
+    reward = "env" if config.reward == "preference" else config.reward  # preference: the replay is labelled, not the env
     return PolicyEnvConfig(config.task, reward=reward, reward_path=path, pixels=config.pixels_needed,
                            image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
                            frame_stack=config.frame_stack if config.agent == "drqv2" else None)
@@ -260,11 +260,11 @@ def replay_for(config: TrainPolicyConfig, scratch: Path):
     capacity = min(config.replay_capacity, config.total_steps + config.total_steps // 50 + 64 * config.workers)
     return make_policy_replay(config.agent, capacity, streams=config.workers,
                               frame_stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma,
-                              scratch=scratch, frames=config.reward == "online")
+                              scratch=scratch, frames=config.reward == "preference")
 
 
 def make_feedback(config: TrainPolicyConfig, out: Path):
-    """The online teacher loop (``--reward online``), restored from ``OUT/feedback`` when a run resumes."""
+    """The online teacher loop (``--reward preference``), restored from ``OUT/feedback`` when a run resumes."""
     from rlaif.reward import OnlineFeedback, RewardModel, RewardModelConfig, load_reward_model, make_teacher
     labeller = make_teacher(config.teacher, task=config.task, cache=out / "feedback" / "labels.jsonl",
                             seed=config.seed, mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
@@ -298,7 +298,7 @@ def run(config: TrainPolicyConfig) -> dict:
     replay = replay_for(config, out / "replay_scratch")
     logger = make_logger(config.logger, out / "logs", "train_policy",
                          run_name=f"train_policy-{config.task}-{config.reward}-{config.seed}")
-    feedback = make_feedback(config, out) if config.reward == "online" else None
+    feedback = make_feedback(config, out) if config.reward == "preference" else None
     loop = LoopConfig(total_steps=config.total_steps, seed_steps=config.seed_frames // config.action_repeat,
                       eval_every_steps=max(1, config.eval_every // config.action_repeat),
                       update_every=config.update_every, batch_size=config.batch_size, workers=config.workers,

@@ -113,6 +113,6 @@ def test_unsupervised_pretraining_is_refused_for_drqv2_before_any_work(tmp_path)
     with pytest.raises(ValueError, match="needs --agent sac"):
         TrainPolicyConfig(out=str(tmp_path / "a"), agent="drqv2", reward="env", unsup_frames=1000)
     assert not (tmp_path / "a").exists()
-    config = TrainPolicyConfig(out=str(tmp_path / "b"), agent="sac", reward="online", teacher="oracle",
+    config = TrainPolicyConfig(out=str(tmp_path / "b"), agent="sac", reward="preference", teacher="oracle",
                                seed_frames=1000, unsup_frames=3000)
     assert config.feedback_config().first_query == 4000 // config.action_repeat  # after both phases

@@ -212,7 +212,7 @@ def teacher():
     server.shutdown()
 
 
-ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "online", "--teacher", "remote", "--remote-model", "t",
+ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "preference", "--teacher", "remote", "--remote-model", "t",
           "--frames", "800", "--seed-frames", "200", "--feedback-every", "200", "--feedback-pairs", "8",
           "--feedback-budget", "24", "--segment", "20", "--teacher-batch", "4", "--heldout-pairs", "16",
           "--action-repeat", "4", "--eval-every", "400", "--image-size", "32", "--hidden-dim", "32",
@@ -321,11 +321,11 @@ def test_online_arguments_are_checked_before_any_work(tmp_path):
     from recipes.train_policy import TrainPolicyConfig
 
     with pytest.raises(ValueError, match="--teacher criticgpt needs --critic-run"):
-        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", teacher="criticgpt")
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="criticgpt")
     with pytest.raises(ValueError, match="teacher must be one of"):
-        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", teacher="human")
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="human")
     with pytest.raises(ValueError, match="comes before one segment"):
-        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", feedback_start=20, segment=25)
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", feedback_start=20, segment=25)
     with pytest.raises(ValueError, match="--teacher remote needs --endpoint"):
-        TrainPolicyConfig(out=str(tmp_path / "a"), reward="online", teacher="remote")
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="remote")
     assert not (tmp_path / "a").exists()

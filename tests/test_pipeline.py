@@ -174,7 +174,7 @@ def test_cpu_preset_wires_the_online_critic_row(tmp_path):
 
     config = PipelineConfig(preset="cpu", out=str(tmp_path / "run"))
     [cmp] = stage_configs(config, tmp_path / "run", _BY_NAME["compare-rewards"])
-    assert "online" in cmp.rewards and cmp.online_teachers == ("criticgpt",)
+    assert "preference" in cmp.rewards and cmp.online_teachers == ("criticgpt",)
     assert cmp.critic_run == str(tmp_path / "run" / "critic") and cmp.segment % cmp.segment_stride == 0
     assert "finetune" in _BY_NAME["compare-rewards"].inputs  # a new critic makes the policy stage stale
 

@@ -255,7 +255,7 @@ def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
     rm = _reward_model(tmp_path / "rm")
     liv = _liv(tmp_path / "liv")
     out = tmp_path / "cmp"
-    args = ["--tasks", "reach", "--seeds", "0,1", "--rewards", "env,reward_model,liv,online", "--reward-models",
+    args = ["--tasks", "reach", "--seeds", "0,1", "--rewards", "env,reward_model,liv,preference", "--reward-models",
             f"oracle={rm}", "--liv", liv, "--frames", "200", "--seed-frames", "100", "--eval-every", "200",
             "--eval-episodes", "1", "--image-size", "32", "--hidden-dim", "16", "--batch-size", "8", "--no-progress",
             "--online-teachers", "oracle", "--feedback-every", "50", "--feedback-pairs", "4", "--feedback-budget", "8",
