@@ -134,6 +134,9 @@ class TrainPolicyConfig:
     reward_accuracy: float = cfg(0.97, "online: training accuracy that ends an update (PEBBLE: 0.97)")
     reward_fit_frames: Optional[int] = cfg(None, "online: train on windows of this many consecutive segment frames "
                                                  "(SURF's temporal crop; cheaper in proportion); unset: whole segments")
+    reward_normalise: bool = cfg(False, "online: standardise the agent's reward (mean 0, std 1 over the labelled "
+                                        "frames, refitted each round); the raw tanh ensemble is 20-1500x smaller "
+                                        "than the dense reward")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
@@ -219,7 +222,7 @@ class TrainPolicyConfig:
                               frame_stride=self.segment_stride,
                               selection=self.selection, max_epochs=self.reward_epochs,
                               target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs,
-                              fit_frames=self.reward_fit_frames)
+                              fit_frames=self.reward_fit_frames, normalise=self.reward_normalise)
 
     # env steps, the unit of the collector
     @property

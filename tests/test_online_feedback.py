@@ -138,6 +138,36 @@ def test_rounds_spend_the_budget_refit_relabel_and_restore(tmp_path):
     assert load_reward_model(tmp_path / "fb" / "state" / "reward_model").config.ensemble_size == 2
 
 
+def test_normalised_reward_is_standardised_on_the_labelled_frames_keeps_order_and_resumes(tmp_path):
+    torch.manual_seed(0)
+    rb = _replay(episodes=8)
+    config = FeedbackConfig(first_query=10, every=10, pairs_per_query=8, budget=8, segment=5, max_epochs=5,
+                            heldout_pairs=0, batch_size=8, lr=3e-3, normalise=True)
+
+    def make():
+        return OnlineFeedback(config, CriticLabeller(OracleBackend(), cache=tmp_path / "labels.jsonl"), tmp_path / "fb",
+                              model=RewardModel(RewardModelConfig(channels=4, hidden=16, ensemble_size=2)), seed=1)
+
+    fb = make()
+    assert fb.reward(torch.zeros(2, 3, 32, 32, dtype=torch.uint8)).shape == (2, 1)  # identity before any round
+    record = fb.query(rb, 10)
+    frames = torch.cat([fb.labelled["segment_0", "pixels"], fb.labelled["segment_1", "pixels"]]).flatten(0, 1)
+    r = fb.reward(frames)
+    assert abs(float(r.mean())) < 1e-4 and abs(float(r.std()) - 1.0) < 1e-3  # the 80 labelled frames, all drawn
+    raw = fb.model.predict(frames)
+    assert record["reward_norm"] == fb.norm and fb.norm["scale"] == pytest.approx(float(raw.std()), rel=1e-5)
+    torch.testing.assert_close(r, (raw - fb.norm["loc"]) / fb.norm["scale"])
+    rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
+    torch.testing.assert_close(rows["reward"], torch.where(rows["first"], torch.zeros(len(rb), 1),
+                                                           fb.reward(rows["pixels"])))  # the relabel is normalised
+    fb.save()
+    restored = make()
+    assert restored.load() and restored.norm == fb.norm
+    torch.testing.assert_close(restored.reward(rows["pixels"]), fb.reward(rows["pixels"]))
+    final = fb.save_final(tmp_path / "final")
+    assert json.loads((final / "model.json").read_text())["reward_norm"] == fb.norm
+
+
 def test_feedback_config_refuses_bad_schedules():
     with pytest.raises(ValueError, match="comes before one segment"):
         FeedbackConfig(first_query=10, segment=25)

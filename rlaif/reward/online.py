@@ -83,6 +83,12 @@ class FeedbackConfig:
     lr: float = 3e-4
     heldout_pairs: int = 128
     """Fresh replay pairs per round on which the updated reward model is scored against the ground truth."""
+    normalise: bool = False
+    """Standardise the reward the agent gets (the replay's relabels and new transitions) to mean 0 and standard
+    deviation 1 over the labelled segments' frames, refitted after every update. The Bradley-Terry fit fixes a
+    reward only up to its scale, and the tanh-bounded ensemble's per-frame rewards come out 20-1500x smaller than
+    Meta-World's dense reward (standard deviation 0.004-0.3 against ~6), too small beside SAC's entropy bonus.
+    Query selection and the agreements are unchanged by it (a positive affine map keeps every ordering)."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -177,6 +183,8 @@ class OnlineFeedback:
         self.optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
         self.rounds: list[dict] = []
         self.labelled: TensorDict | None = None
+        self.norm = {"loc": 0.0, "scale": 1.0}
+        """The affine map ``(raw - loc) / scale`` of :meth:`reward` (identity unless ``config.normalise``)."""
 
     # ------------------------------------------------------------ schedule
     @property
@@ -189,9 +197,24 @@ class OnlineFeedback:
                 and step >= self.config.first_query + len(self.rounds) * self.config.every)
 
     def reward(self, pixels: torch.Tensor) -> torch.Tensor:
-        """The current reward of frames ``[..., 3, H, W]``: ``[..., 1]``."""
+        """The current reward of frames ``[..., 3, H, W]``: ``[..., 1]`` (standardised with :attr:`norm`)."""
         with torch.no_grad():
-            return self.model.predict(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*pixels.shape[:-3], 1)
+            raw = self.model.predict(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*pixels.shape[:-3], 1)
+        return (raw - self.norm["loc"]) / self.norm["scale"]
+
+    def fit_norm(self, max_frames: int = 4096) -> dict:
+        """Refit :attr:`norm` to the labelled segments' frames (at most ``max_frames``, drawn without
+        replacement by a seeded generator): the raw reward's mean and standard deviation there."""
+        if not self.config.normalise or self.labelled is None:
+            return self.norm
+        frames = torch.cat([self.labelled["segment_0", "pixels"], self.labelled["segment_1", "pixels"]])
+        frames = frames.reshape(-1, *frames.shape[-3:])
+        gen = torch.Generator().manual_seed(self.seed * 31 + len(self.rounds))
+        frames = frames[torch.randperm(frames.shape[0], generator=gen)[:max_frames]]
+        with torch.no_grad():
+            raw = torch.cat([self.model.predict(frames[i:i + 512]) for i in range(0, frames.shape[0], 512)])
+        self.norm = {"loc": float(raw.mean()), "scale": max(float(raw.std()), 1e-6)}
+        return self.norm
 
     # --------------------------------------------------------------- query
     def _draw(self, replay, n: int, generator: torch.Generator) -> TensorDict:
@@ -226,6 +249,7 @@ class OnlineFeedback:
         fit = train_on_labels(self.model, self.optim, self.labelled, max_epochs=cfg.max_epochs,
                               target_accuracy=cfg.target_accuracy, batch_size=cfg.batch_size,
                               generator=torch.Generator().manual_seed(self.seed * 7 + n_round), crop=cfg.fit_frames)
+        self.fit_norm()
         relabelled = replay.relabel(lambda rows: self.reward(rows.get(replay.frame_key)))
         heldout, heldout_pairs = float("nan"), 0
         if cfg.heldout_pairs:
@@ -246,6 +270,7 @@ class OnlineFeedback:
             "fit_epochs": fit["epochs"], "fit_loss": fit["loss"], "fit_accuracy": fit["train_accuracy"],
             "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
             "label_mean": float(label[~answered["abstained"]].mean()) if bool((~answered["abstained"]).any()) else None,
+            "reward_norm": dict(self.norm),
         }
         self.rounds.append(record)
         with open(self.root / "rounds.jsonl", "a") as f:
@@ -266,7 +291,8 @@ class OnlineFeedback:
         """Write the reward model, its optimizer and the finished rounds (``root/state``, atomically)."""
         def write(tmp: Path) -> None:
             save_reward_model(tmp / "reward_model", self.model, extra={"online": asdict(self.config),
-                                                                       "critic": self.labeller.backend.name},
+                                                                       "critic": self.labeller.backend.name,
+                                                                       "reward_norm": self.norm},
                               frames=self.frames)
             torch.save(self.optim.state_dict(), tmp / "optimizer.pt")
             (tmp / "rounds.json").write_text(json.dumps(self.rounds))
@@ -292,6 +318,7 @@ class OnlineFeedback:
                                      "preference": t["preference"], "truth": t["truth"]},
                                     batch_size=[t["preference"].shape[0]]))
         self.labelled = torch.cat(parts) if parts else None
+        self.norm = json.loads((state / "reward_model" / "model.json").read_text()).get("reward_norm", self.norm)
         # rounds.jsonl is a log: keep the rounds this state holds (a kill after a round's line, before its save)
         atomic_write_text(self.root / "rounds.jsonl", "".join(json.dumps(r) + "\n" for r in self.rounds))
         return True
@@ -300,4 +327,5 @@ class OnlineFeedback:
         """The final reward model, usable as ``rlaif train-policy --reward reward_model --reward-model PATH``."""
         return save_reward_model(path, self.model, extra={"online": asdict(self.config),
                                                           "critic": self.labeller.backend.name,
-                                                          "labels": self.labels_used}, frames=self.frames)
+                                                          "labels": self.labels_used, "reward_norm": self.norm},
+                                 frames=self.frames)
