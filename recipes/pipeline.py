@@ -93,7 +93,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # on the 12 + 4 split (README, D8 against W8 over 2 seeds, the same backbones: the verdict right after the
         # binary prompt, both orders, 0.829 / 0.761 on the held-out tasks against 0.709 / 0.707 after the analysis;
         # W8 itself was a tie with the previous preset W3, whose centred targets are dropped with it)
-        "finetune": {"vision_steps": 500, "vision_weighting": "positions", "lm_steps": 400, "mm_steps": 500,
+        # the vision targets centred per task again, with the positions weighting (README, D9 against D8 over 2
+        # seeds, session 11: held-out tasks both orders 0.822 / 0.817 against 0.829 / 0.761, the mean +0.025 and
+        # the seed spread 0.005 against 0.068; plate-slide-side 0.917 / 0.873 against 0.892 / 0.930)
+        "finetune": {"vision_steps": 500, "vision_weighting": "positions", "vision_centre": True,
+                     "lm_steps": 400, "mm_steps": 500,
                      "epochs": 4.0, "tokens_per_frame": 1, "lm_transcript": True, "mm_align": 1.0,
                      "binary_share": 1.0},
         # every non-tie pair of every column but Train (400 of its ~3,600)
