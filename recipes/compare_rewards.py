@@ -90,8 +90,8 @@ class CompareRewardsConfig:
                                  "--reward-epochs)")
     online_fit_frames: Optional[int] = cfg(None, "online: SURF's temporal crop of each segment in the reward "
                                                  "update, frames (train-policy's --reward-fit-frames)")
-    online_normalise: bool = cfg(False, "online: standardise the learnt reward the agent gets (train-policy's "
-                                        "--reward-normalise)")
+    reward_normalise: bool = cfg(False, "standardise every learnt reward the agents get (liv, reward_model, "
+                                        "preference rows; train-policy's --reward-normalise)")
     workers: int = cfg(1, "policy runs at a time, one process each (a run uses --threads threads)")
     first_seed_only: tuple[str, ...] = cfg((), "rewards run on the first seed only, by their results.json name "
                                                 "(e.g. critic-offline,oracle-online: rows the comparison needs once)")
@@ -173,19 +173,19 @@ def _liv(config: CompareRewardsConfig, out: Path, task: str) -> str:
 def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str, dict]]:
     """(label, train-policy overrides) of every reward row of a task."""
     rows = []
+    # only when set, so the runs made before the option resume as they were
+    norm = {"reward_normalise": True} if config.reward_normalise else {}
     for r in config.rewards:
         if r == "reward_model":
             for name, path in _reward_models(config, out, task).items():
-                rows.append((f"reward_model ({name})", {"reward": r, "reward_model": path}))
+                rows.append((f"reward_model ({name})", {"reward": r, "reward_model": path, **norm}))
         elif r == "liv":
-            rows.append(("liv (compact)", {"reward": r, "liv": _liv(config, out, task)}))
+            rows.append(("liv (compact)", {"reward": r, "liv": _liv(config, out, task), **norm}))
         elif r == "preference":
             schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
                         "feedback_budget": config.feedback_budget, "segment": config.segment,
                         "segment_stride": config.segment_stride, "unsup_frames": config.unsup_frames,
-                        "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames}
-            if config.online_normalise:  # only when set, so the runs made before the option resume as they were
-                schedule["reward_normalise"] = True
+                        "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames, **norm}
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,

@@ -134,9 +134,10 @@ class TrainPolicyConfig:
     reward_accuracy: float = cfg(0.97, "online: training accuracy that ends an update (PEBBLE: 0.97)")
     reward_fit_frames: Optional[int] = cfg(None, "online: train on windows of this many consecutive segment frames "
                                                  "(SURF's temporal crop; cheaper in proportion); unset: whole segments")
-    reward_normalise: bool = cfg(False, "online: standardise the agent's reward (mean 0, std 1 over the labelled "
-                                        "frames, refitted each round); the raw tanh ensemble is 20-1500x smaller "
-                                        "than the dense reward")
+    reward_normalise: bool = cfg(False, "standardise a learnt reward (mean 0, std 1): preference over the labelled "
+                                        "frames, refitted each round; reward_model / liv with the reward_norm "
+                                        "saved beside them (over their training frames). Raw, these rewards were "
+                                        "measured 15-1500x smaller than the dense reward")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
@@ -170,6 +171,9 @@ class TrainPolicyConfig:
         if self.unsup_frames and self.agent != "sac":
             raise ValueError("--unsup-frames (PEBBLE's state-entropy pre-training) needs --agent sac: the entropy "
                              "is estimated on the stored states, which the drqv2 replay does not keep")
+        if self.reward_normalise and self.reward not in ("reward_model", "liv", "preference"):
+            raise ValueError(f"--reward-normalise standardises a learnt reward (reward_model, liv, preference); "
+                             f"--reward {self.reward} is the env's own: leave the flag out")
         apply_preset(self, PRESETS)
         if self.reward == "preference":
             self._check_feedback()
@@ -191,7 +195,12 @@ class TrainPolicyConfig:
                      "preference": ("model.json", self.reward_model) if self.reward_model else None}.get(self.reward)
         if meta_file is None:
             return
-        frames = json.loads((Path(meta_file[1]) / meta_file[0]).read_text()).get("frames")
+        meta = json.loads((Path(meta_file[1]) / meta_file[0]).read_text())
+        if self.reward_normalise and self.reward != "preference" and not meta.get("reward_norm"):
+            raise ValueError(f"--reward-normalise: {Path(meta_file[1]) / meta_file[0]} has no reward_norm (the "
+                             "reward's mean and std over its training frames); it was saved before rewards could "
+                             "be standardised: retrain it, or leave out --reward-normalise")
+        frames = meta.get("frames")
         check_frames(frames, image_size=self.image_size, camera=self.camera, source=f"--{self.reward.replace('_', '-')} "
                                                                                    f"{meta_file[1]}")
 
@@ -240,6 +249,7 @@ def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
     path = config.reward_model if config.reward == "reward_model" else config.liv if config.reward == "liv" else None
     reward = "env" if config.reward == "preference" else config.reward  # preference: the replay is labelled, not the env
     return PolicyEnvConfig(config.task, reward=reward, reward_path=path, pixels=config.pixels_needed,
+                           reward_normalise=config.reward_normalise and reward in ("reward_model", "liv"),
                            image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
                            frame_stack=config.frame_stack if config.agent == "drqv2" else None)
 

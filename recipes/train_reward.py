@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 from recipes._config import cfg, require_dir, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
-from rlaif.reward import RewardModel, RewardModelConfig, save_reward_model
+from rlaif.reward import RewardModel, RewardModelConfig, fit_reward_norm, save_reward_model
 from rlaif.reward.labeller import CriticLabeller, OracleBackend, make_teacher
 from rlaif.reward.liv import LIVReward, save_liv, train_liv
 from rlaif.reward.pairs import frames_with_info, sample_segment_pairs
@@ -135,8 +135,9 @@ def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, va
         goal = get_task(config.task).goal
         encoder, text = train_liv(train_eps, [goal] * len(train_eps), steps=config.liv_steps, seed=config.seed)
         liv_text = LIVReward.from_text(encoder, text, goal)
+        norm = fit_reward_norm(liv_text.rewards, torch.cat([ep["pixels"] for ep in train_eps]), seed=config.seed)
         save_liv(out / "liv", liv_text, extra={"task": config.task, "goal_text": goal, "episodes": len(train_eps),
-                                               "frames": frames_contract(config)})
+                                               "frames": frames_contract(config), "reward_norm": norm})
         finals = torch.stack([ep["pixels"][-1] for ep in train_eps if bool(ep["next", "success"].any())])
         liv_image = LIVReward.from_goal_frames(encoder, finals)
         rewards["LIV compact (text goal)"] = lambda f: liv_text.rewards(f["pixels"])
@@ -192,8 +193,10 @@ def run(config: TrainRewardConfig) -> dict:
             if k != "epoch":
                 logger.log_scalar(k, v, step=epoch)
         save_reward_checkpoint(ckpt, epoch, model, optim, history)
-    save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"]},
-                      frames=frames_contract(config))
+    # the standardisation --reward-normalise applies: the reward's mean and std over the training episodes' frames
+    norm = fit_reward_norm(model.predict, torch.cat([ep["pixels"] for ep in train_eps]), seed=config.seed)
+    save_reward_model(out / "reward_model", model, extra={"task": config.task, "critic": labelled["critic"],
+                                                          "reward_norm": norm}, frames=frames_contract(config))
     quality = _reward_quality(config, model, train_eps, val_eps, val, out)
     metrics = {
         "task": config.task,

@@ -14,6 +14,7 @@ from rlaif.reward import (
     RewardModel,
     RewardModelConfig,
     RewardModelTransform,
+    fit_reward_norm,
     load_reward_model,
     save_reward_model,
 )
@@ -238,3 +239,40 @@ def test_transform_on_an_env_without_pixels_says_what_to_do():
     env = TransformedEnv(make_metaworld_env("reach", from_pixels=False, seed=0), RewardModelTransform(RewardModel()))
     with pytest.raises(KeyError, match="from_pixels=True"):
         env.rollout(2)
+
+
+# ------------------------------------------------------------ standardised rewards
+def test_fit_reward_norm_is_the_mean_and_std_over_the_frames_and_seeded():
+    frames = torch.randint(0, 256, (50, 3, 4, 4), dtype=torch.uint8)
+    def brightness(px):
+        return px.float().mean((-1, -2, -3))
+
+    values = brightness(frames)
+    norm = fit_reward_norm(brightness, frames, chunk=7)  # chunked: the same statistics
+    assert norm == pytest.approx({"loc": float(values.mean()), "scale": float(values.std())}, rel=1e-5)
+    assert fit_reward_norm(brightness, frames.reshape(5, 10, 3, 4, 4)) == pytest.approx(norm)  # leading dims flattened
+    sub = fit_reward_norm(brightness, frames, max_frames=10, seed=3)
+    assert sub == fit_reward_norm(brightness, frames, max_frames=10, seed=3) and sub != norm
+    assert fit_reward_norm(lambda px: torch.zeros(px.shape[0]), frames)["scale"] == 1e-6  # a constant is not /0
+    with pytest.raises(ValueError, match="no frames"):
+        fit_reward_norm(brightness, frames[:0])
+
+
+def test_a_normalised_policy_env_standardises_the_reward_with_the_saved_norm(tmp_path):
+    from rlaif.agents import PolicyEnvConfig, make_policy_env, make_reward_transform
+
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=2))
+    save_reward_model(tmp_path / "plain", model)
+    with pytest.raises(ValueError, match="no reward_norm"):
+        make_reward_transform("reward_model", str(tmp_path / "plain"), normalise=True)
+    with pytest.raises(ValueError, match="standardises a learnt reward"):
+        PolicyEnvConfig("reach", reward="sparse", reward_normalise=True)
+    save_reward_model(tmp_path / "normed", model, extra={"reward_norm": {"loc": 0.25, "scale": 0.02}})
+    env = make_policy_env(PolicyEnvConfig("reach", reward="reward_model", reward_path=str(tmp_path / "normed"),
+                                          image_size=32, frame_stack=None, reward_normalise=True), seed=0)
+    check_env_specs(env)
+    td = env.rollout(4)
+    raw = model.eval().predict(td["next", "pixels"])
+    torch.testing.assert_close(td["next", "reward"], (raw - 0.25) / 0.02, atol=1e-3, rtol=1e-4)
+    assert not torch.allclose(td["next", "reward"], raw)

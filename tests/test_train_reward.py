@@ -1,4 +1,5 @@
 import json
+import math
 import os
 import signal
 import subprocess
@@ -41,6 +42,10 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
     assert liv.rewards(torch.zeros(3, 3, 32, 32, dtype=torch.uint8)).shape == (3,)
     model = load_reward_model(tmp_path / "ref" / "reward_model")
     assert model.config.ensemble_size == 2
+    # --reward-normalise's statistics are saved with both rewards: over the training frames, so a real spread
+    for meta in ("reward_model/model.json", "liv/liv.json"):
+        norm = json.loads((tmp_path / "ref" / meta).read_text())["reward_norm"]
+        assert math.isfinite(norm["loc"]) and 1e-6 < norm["scale"] < 2.0, meta  # both rewards lie in [-1, 1]
 
     out = tmp_path / "killed"
     proc = _run(out, 4)

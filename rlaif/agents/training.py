@@ -27,6 +27,7 @@ Example (the loop ``rlaif train-policy`` runs, without its logging and checkpoin
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,17 +57,27 @@ class PolicyEnvConfig:
     camera: str = "corner2"
     frame_stack: Optional[int] = 3
     """Frames stacked into ``pixels_stack`` for a pixel agent; ``None`` for a state agent."""
+    reward_normalise: bool = False
+    """``reward_model`` / ``liv``: standardise the reward with the ``reward_norm`` saved beside it (its mean and
+    std over the frames it was trained on), TorchRL's ``RewardScaling`` after the reward transform."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
             raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {self.reward!r}")
         if self.reward in ("reward_model", "liv") and not self.reward_path:
             raise ValueError(f"reward {self.reward!r} needs reward_path (its saved directory)")
+        if self.reward_normalise and self.reward not in ("reward_model", "liv"):
+            raise ValueError(f"reward_normalise standardises a learnt reward (reward_model or liv), not {self.reward!r}")
 
 
-def make_reward_transform(reward: str, path: str | None = None):
-    """The transform that writes the training reward, or ``None`` for the env's own dense reward."""
-    from torchrl.envs import SuccessReward
+def make_reward_transform(reward: str, path: str | None = None, *, normalise: bool = False):
+    """The transform that writes the training reward, or ``None`` for the env's own dense reward.
+
+    ``normalise`` (``reward_model`` / ``liv``): follow it with ``RewardScaling(loc, scale, standard_normal=True)``
+    from the ``reward_norm`` its ``model.json`` / ``liv.json`` holds (written by ``rlaif train-reward`` and
+    :func:`~rlaif.reward.liv.train_task_liv`: the reward's mean and std over its training frames).
+    """
+    from torchrl.envs import Compose, RewardScaling, SuccessReward
 
     from rlaif.reward import RewardModelTransform, load_reward_model
     from rlaif.reward.liv import load_liv
@@ -78,7 +89,17 @@ def make_reward_transform(reward: str, path: str | None = None):
     if reward not in ("reward_model", "liv"):
         raise ValueError(f"reward must be one of {', '.join(REWARDS)}, got {reward!r}")
     model = load_reward_model(path) if reward == "reward_model" else load_liv(path)
-    return RewardModelTransform(model.eval())
+    transform = RewardModelTransform(model.eval())
+    if not normalise:
+        return transform
+    meta = Path(path) / ("model.json" if reward == "reward_model" else "liv.json")
+    norm = json.loads(meta.read_text()).get("reward_norm")
+    if not norm:
+        raise ValueError(f"{meta} has no reward_norm (the reward's mean and std over its training frames): it was "
+                         "saved before rewards could be standardised. Retrain it (`rlaif train-reward`; "
+                         "`rlaif compare-rewards` retrains a LIV whose directory is deleted) or leave out "
+                         "--reward-normalise")
+    return Compose(transform, RewardScaling(norm["loc"], norm["scale"], standard_normal=True))
 
 
 def make_policy_env(config: PolicyEnvConfig, *, seed: int, pixels: bool | None = None, reward: bool = True):
@@ -95,7 +116,7 @@ def make_policy_env(config: PolicyEnvConfig, *, seed: int, pixels: bool | None =
     base = make_metaworld_env(config.task, from_pixels=pixels, image_size=config.image_size,
                               action_repeat=config.action_repeat, camera=config.camera, seed=seed)
     transforms = [StepCounter()]
-    rt = make_reward_transform(config.reward, config.reward_path) if reward else None
+    rt = make_reward_transform(config.reward, config.reward_path, normalise=config.reward_normalise) if reward else None
     if rt is not None:
         transforms.append(rt)
     if config.frame_stack:

@@ -5,7 +5,8 @@ from rlaif.reward.liv import LIVEncoder, LIVReward, TextEncoder, train_liv
 from rlaif.reward.liv_official import LIVCLIP, LIVCLIPConfig, OfficialLIVReward, load_liv_official
 from rlaif.reward.loss import PreferenceLoss
 from rlaif.reward.online import ORACLE_KEYS, FeedbackConfig, OnlineFeedback
-from rlaif.reward.model import RewardModel, RewardModelConfig, RewardNet, load_reward_model, save_reward_model
+from rlaif.reward.model import (RewardModel, RewardModelConfig, RewardNet, fit_reward_norm, load_reward_model,
+                                save_reward_model)
 from rlaif.reward.transform import RewardModelTransform
 
 __all__ = [
@@ -30,6 +31,7 @@ __all__ = [
     "RewardModelTransform",
     "RewardNet",
     "TextEncoder",
+    "fit_reward_norm",
     "load_liv_official",
     "load_reward_model",
     "save_reward_model",

@@ -195,6 +195,7 @@ def train_task_liv(store, task: str, path, *, steps: int = 300, seed: int = 0):
     import random
 
     from rlaif.envs import get_task
+    from rlaif.reward.model import fit_reward_norm
     from rlaif.reward.pairs import frames_with_info
 
     ids = sorted(m.episode_id for m in store.metas() if m.task == get_task(task).name)
@@ -206,5 +207,7 @@ def train_task_liv(store, task: str, path, *, steps: int = 300, seed: int = 0):
     encoder, text = train_liv(episodes, [goal] * len(episodes), steps=steps, seed=seed)
     frames = {"image_size": store.settings["image_size"][0], "camera": store.settings["camera"],
               "frame_stride": store.settings["frame_stride"]}
-    return save_liv(path, LIVReward.from_text(encoder, text, goal),
-                    extra={"task": task, "goal_text": goal, "episodes": len(episodes), "frames": frames})
+    reward = LIVReward.from_text(encoder, text, goal)
+    norm = fit_reward_norm(reward.rewards, torch.cat([ep["pixels"] for ep in episodes]), seed=seed)
+    return save_liv(path, reward, extra={"task": task, "goal_text": goal, "episodes": len(episodes), "frames": frames,
+                                         "reward_norm": norm})

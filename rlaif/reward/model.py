@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -13,7 +14,8 @@ from tensordict.nn import EnsembleModule, TensorDictModule, TensorDictModuleBase
 from torch import nn
 
 __all__ = [
-    "check_frames", "RewardModelConfig", "RewardNet", "RewardModel", "save_reward_model", "load_reward_model"]
+    "check_frames", "RewardModelConfig", "RewardNet", "RewardModel", "save_reward_model", "load_reward_model",
+    "fit_reward_norm"]
 
 
 @dataclass
@@ -195,6 +197,26 @@ class RewardModel(TensorDictModuleBase):
 
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
+
+
+def fit_reward_norm(reward_fn: Callable[[torch.Tensor], torch.Tensor], frames: torch.Tensor, *,
+                    max_frames: int = 4096, seed: int = 0, chunk: int = 512) -> dict[str, float]:
+    """The standardisation of a frame reward: ``{"loc": mean, "scale": std}`` of ``reward_fn`` (frames
+    ``[n, 3, H, W]`` -> rewards ``[n]`` or ``[n, 1]``) over ``frames`` ``[..., 3, H, W]``, at most ``max_frames``
+    of them drawn without replacement by a generator seeded with ``seed``.
+
+    Saved with a reward as ``reward_norm`` (:func:`save_reward_model`, :func:`~rlaif.reward.liv.save_liv`) and
+    applied by ``rlaif train-policy --reward-normalise`` as ``(reward - loc) / scale`` (TorchRL's
+    ``RewardScaling(loc, scale, standard_normal=True)``).
+    """
+    frames = frames.reshape(-1, *frames.shape[-3:])
+    if frames.shape[0] == 0:
+        raise ValueError("fit_reward_norm got no frames: the reward's standardisation needs the frames it is fit on")
+    gen = torch.Generator().manual_seed(seed)
+    frames = frames[torch.randperm(frames.shape[0], generator=gen)[:max_frames]]
+    with torch.no_grad():
+        raw = torch.cat([reward_fn(frames[i:i + chunk]).reshape(-1) for i in range(0, frames.shape[0], chunk)])
+    return {"loc": float(raw.mean()), "scale": max(float(raw.std()), 1e-6) if raw.numel() > 1 else 1.0}
 
 
 def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None = None,

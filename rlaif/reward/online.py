@@ -38,7 +38,7 @@ import torch
 from tensordict import TensorDict
 
 from rlaif.reward.labeller import CriticLabeller, OracleBackend
-from rlaif.reward.model import RewardModel, load_reward_model, save_reward_model
+from rlaif.reward.model import RewardModel, fit_reward_norm, load_reward_model, save_reward_model
 from rlaif.reward.training import agreement, label_agreement, preference_epoch
 from rlaif.utils.io import atomic_dir, atomic_save_tensors, atomic_write_text
 
@@ -202,18 +202,16 @@ class OnlineFeedback:
             raw = self.model.predict(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*pixels.shape[:-3], 1)
         return (raw - self.norm["loc"]) / self.norm["scale"]
 
-    def fit_norm(self, max_frames: int = 4096) -> dict:
-        """Refit :attr:`norm` to the labelled segments' frames (at most ``max_frames``, drawn without
-        replacement by a seeded generator): the raw reward's mean and standard deviation there."""
-        if not self.config.normalise or self.labelled is None:
-            return self.norm
+    def labelled_norm(self, max_frames: int = 4096) -> dict:
+        """The raw reward's mean and standard deviation over the labelled segments' frames (at most
+        ``max_frames``, drawn without replacement by a generator seeded per round)."""
         frames = torch.cat([self.labelled["segment_0", "pixels"], self.labelled["segment_1", "pixels"]])
-        frames = frames.reshape(-1, *frames.shape[-3:])
-        gen = torch.Generator().manual_seed(self.seed * 31 + len(self.rounds))
-        frames = frames[torch.randperm(frames.shape[0], generator=gen)[:max_frames]]
-        with torch.no_grad():
-            raw = torch.cat([self.model.predict(frames[i:i + 512]) for i in range(0, frames.shape[0], 512)])
-        self.norm = {"loc": float(raw.mean()), "scale": max(float(raw.std()), 1e-6)}
+        return fit_reward_norm(self.model.predict, frames, max_frames=max_frames, seed=self.seed * 31 + len(self.rounds))
+
+    def fit_norm(self) -> dict:
+        """Refit :attr:`norm` to :meth:`labelled_norm` (when ``config.normalise``; else it stays the identity)."""
+        if self.config.normalise and self.labelled is not None:
+            self.norm = self.labelled_norm()
         return self.norm
 
     # --------------------------------------------------------------- query
@@ -324,8 +322,11 @@ class OnlineFeedback:
         return True
 
     def save_final(self, path: str | Path) -> Path:
-        """The final reward model, usable as ``rlaif train-policy --reward reward_model --reward-model PATH``."""
+        """The final reward model, usable as ``rlaif train-policy --reward reward_model --reward-model PATH``
+        (with ``--reward-normalise``: its ``reward_norm``, the mean and std over the labelled frames, is saved
+        whether or not this run standardised its reward)."""
+        norm = self.labelled_norm() if not self.config.normalise and self.labelled is not None else self.norm
         return save_reward_model(path, self.model, extra={"online": asdict(self.config),
                                                           "critic": self.labeller.backend.name,
-                                                          "labels": self.labels_used, "reward_norm": self.norm},
+                                                          "labels": self.labels_used, "reward_norm": norm},
                                  frames=self.frames)
