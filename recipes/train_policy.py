@@ -136,8 +136,8 @@ class TrainPolicyConfig:
                                                  "(SURF's temporal crop; cheaper in proportion); unset: whole segments")
     reward_normalise: bool = cfg(False, "standardise a learnt reward (mean 0, std 1): preference over the labelled "
                                         "frames, refitted each round; reward_model / liv with the reward_norm "
-                                        "saved beside them (over their training frames). Raw, these rewards were "
-                                        "measured 15-1500x smaller than the dense reward")
+                                        "saved beside them (over their training frames). Raw, they were measured "
+                                        "to vary 10-3000x less than the dense reward (bench_reward_scale.py)")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
