@@ -46,7 +46,8 @@ import torch
 
 from recipes._config import apply_preset, cfg, start_run
 from rlaif.agents import (
-    AGENTS, REWARDS, LoopConfig, PolicyEnvConfig, make_agent, make_policy_env, make_policy_replay, train_policy_loop,
+    AGENTS, REWARDS, LoopConfig, PolicyEnvConfig, make_agent, make_policy_env, make_policy_replay, saved_reward_norm,
+    train_policy_loop,
 )
 from rlaif.envs import get_task
 from rlaif.utils.logging import LOGGERS, make_logger
@@ -195,12 +196,9 @@ class TrainPolicyConfig:
                      "preference": ("model.json", self.reward_model) if self.reward_model else None}.get(self.reward)
         if meta_file is None:
             return
-        meta = json.loads((Path(meta_file[1]) / meta_file[0]).read_text())
-        if self.reward_normalise and self.reward != "preference" and not meta.get("reward_norm"):
-            raise ValueError(f"--reward-normalise: {Path(meta_file[1]) / meta_file[0]} has no reward_norm (the "
-                             "reward's mean and std over its training frames); it was saved before rewards could "
-                             "be standardised: retrain it, or leave out --reward-normalise")
-        frames = meta.get("frames")
+        if self.reward_normalise and self.reward != "preference":
+            saved_reward_norm(self.reward, meta_file[1])  # refused before any work when it has none
+        frames = json.loads((Path(meta_file[1]) / meta_file[0]).read_text()).get("frames")
         check_frames(frames, image_size=self.image_size, camera=self.camera, source=f"--{self.reward.replace('_', '-')} "
                                                                                    f"{meta_file[1]}")
 

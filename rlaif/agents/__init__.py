@@ -16,7 +16,7 @@ from rlaif.agents.sac import SACAgent, make_sac_agent
 from rlaif.agents.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from rlaif.agents.training import (
     AGENTS, REWARDS, DrQV2Agent, PolicyEnvConfig, PolicyEnvFactory, make_agent, make_policy_collector, make_policy_env,
-    make_policy_replay, make_reward_transform,
+    make_policy_replay, make_reward_transform, saved_reward_norm,
 )
 from rlaif.agents.loop import LoopConfig, train_policy_loop
 
@@ -36,6 +36,7 @@ __all__ = [
     "make_policy_replay",
     "make_reward_transform",
     "save_checkpoint",
+    "saved_reward_norm",
     "train_policy_loop",
     "Actor",
     "Critic",

@@ -35,8 +35,8 @@ from typing import Optional
 
 import torch
 
-__all__ = ["REWARDS", "AGENTS", "PolicyEnvConfig", "make_reward_transform", "make_policy_env", "PolicyEnvFactory",
-           "make_policy_collector", "DrQV2Agent", "make_agent", "make_policy_replay"]
+__all__ = ["REWARDS", "AGENTS", "PolicyEnvConfig", "make_reward_transform", "saved_reward_norm", "make_policy_env",
+           "PolicyEnvFactory", "make_policy_collector", "DrQV2Agent", "make_agent", "make_policy_replay"]
 
 REWARDS = ("env", "sparse", "reward_model", "liv")
 AGENTS = ("drqv2", "sac")
@@ -92,6 +92,13 @@ def make_reward_transform(reward: str, path: str | None = None, *, normalise: bo
     transform = RewardModelTransform(model.eval())
     if not normalise:
         return transform
+    norm = saved_reward_norm(reward, path)
+    return Compose(transform, RewardScaling(norm["loc"], norm["scale"], standard_normal=True))
+
+
+def saved_reward_norm(reward: str, path: str) -> dict:
+    """The ``reward_norm`` saved beside a ``reward_model`` / ``liv`` reward (its mean and std over its training
+    frames); ``ValueError`` naming the file and the fix when it has none."""
     meta = Path(path) / ("model.json" if reward == "reward_model" else "liv.json")
     norm = json.loads(meta.read_text()).get("reward_norm")
     if not norm:
@@ -99,7 +106,7 @@ def make_reward_transform(reward: str, path: str | None = None, *, normalise: bo
                          "saved before rewards could be standardised. Retrain it (`rlaif train-reward`; "
                          "`rlaif compare-rewards` retrains a LIV whose directory is deleted) or leave out "
                          "--reward-normalise")
-    return Compose(transform, RewardScaling(norm["loc"], norm["scale"], standard_normal=True))
+    return norm
 
 
 def make_policy_env(config: PolicyEnvConfig, *, seed: int, pixels: bool | None = None, reward: bool = True):
