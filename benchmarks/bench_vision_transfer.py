@@ -14,9 +14,11 @@ scores, per variant,
   features, trajectory 2 minus trajectory 1) on the training pairs, the
   held-out tasks' pairs and every per-task set.
 
-The named baseline is ``preset`` (the cpu preset's vision pretraining: 500 steps
-since session 5; the committed ``vision_transfer_steps.json`` / ``_objective.json``
-predate that and name the 1500-step recipe ``preset``, each record says its steps); the
+The named baseline is ``preset``, the cpu preset's vision pretraining: since session 13
+the D9 recipe (500 steps, positions weighting, targets centred per task). Older
+committed files name the recipe of their day ``preset`` (``vision_transfer_steps.json`` /
+``_objective.json`` the 1500-step rule-weighted one, sessions 6-8's files the 500-step
+rule-weighted one, now ``rule``); each record says its settings. The
 ``ratio`` columns are each variant's held-out-task probe accuracy and success
 balanced accuracy over the baseline's, from the same run.
 
@@ -48,7 +50,10 @@ from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
 
 VARIANTS = {
-    "preset": {"steps": 500},
+    "preset": {"steps": 500, "weighting": "positions", "centre": True},
+    "rule": {"steps": 500},
+    "preset250": {"steps": 250, "weighting": "positions", "centre": True},
+    "preset1000": {"steps": 1000, "weighting": "positions", "centre": True},
     "steps1500": {"steps": 1500},
     "steps6000": {"steps": 6000},
     "uniform": {"steps": 1500, "weighting": "uniform"},
@@ -72,9 +77,12 @@ VARIANTS = {
     "positions": {"steps": 500, "weighting": "positions"},
     "ens3": {"steps": 500, "members": 3},
     "ens3-centred": {"steps": 500, "members": 3, "centre": True},
+    "preset-views": {"steps": 500, "weighting": "positions", "centre": True, "extra": True},
+    "preset-views1000": {"steps": 1000, "weighting": "positions", "centre": True, "extra": True},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
-augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining, ``centre``: targets
+augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
+other cameras' views of the same training episodes: ``preset-views``), ``centre``: targets
 centred per task, ``adversary``: the weight of a gradient-reversed task classifier (the success head's
 figures of a ``centre`` variant are relative to each task's mean, so only its probe columns compare), ``ema``: the
 returned encoder is the moving average of its iterates with that decay, ``size``:
@@ -157,7 +165,10 @@ def main() -> None:
         if not extra:
             parser.error("the variants with extra=True need --extra-stores")
         refuse = set(TEST_TASKS) | set(meta.get("test_tasks", []))
-        extra_episodes, extra_tasks = extra_vision_episodes(extra, store.settings, refuse)
+        fitted_ids = [e for e, h in zip(train_ids, held.tolist()) if not h]
+        extra_episodes, extra_tasks = extra_vision_episodes(extra, store.settings, refuse,
+                                                            own_tasks={m.task for m in store.metas()},
+                                                            fitted=fitted_ids)
         extra_frames, extra_targets, extra_owner = vision_targets(extra_episodes, with_episode=True)
         for t in extra_tasks:
             task_index.setdefault(t, len(task_index))
@@ -237,7 +248,8 @@ def main() -> None:
     print_table(["variant", "min", "success bal. (held-out ep.)", "success bal. (held-out tasks)",
                  "progress R2 (ep.)", "progress R2 (tasks)", "probe train", "probe held-out tasks",
                  "probe ratio vs preset"], rows)
-    write_json(args.name, {"dataset": args.dataset, "train_tasks": meta.get("train_tasks"),
+    write_json(args.name, {"dataset": args.dataset, "store": data["train"].manifest["store"]["settings"],
+                           "seed": args.seed, "train_tasks": meta.get("train_tasks"),
                            "heldout_tasks": meta.get("test_tasks"), "baseline": "preset", "variants": records})
 
 

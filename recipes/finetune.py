@@ -86,8 +86,10 @@ class FinetuneConfig:
     vision_colour: float = cfg(0.0, "compact: strength of the random colour augmentation of the vision "
                                     "pretraining (permuted channels, gains; 0 = shifts only)")
     vision_extra_stores: tuple[str, ...] = cfg((), "compact: more trajectory stores (`rlaif collect`, same "
-                                                   "camera/size/stride) whose frames join the vision pretraining "
-                                                   "only; a store holding a test task is refused")
+                                                   "size/stride, any camera) whose frames join the vision "
+                                                   "pretraining only: other tasks, or other views of the training "
+                                                   "episodes (of the dataset's own tasks only the fitted training "
+                                                   "episodes are taken); a store holding a test task is refused")
     vision_centre: bool = cfg(False, "compact: centre the vision targets per task (only within-task differences "
                                      "are fitted; a pair verdict compares two trajectories of one task)")
     vision_adversary: float = cfg(0.0, "compact: weight of a gradient-reversed task classifier on the vision "

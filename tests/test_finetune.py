@@ -369,6 +369,28 @@ def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference,
     assert proc.returncode == 2 and "other settings" in proc.stderr and "image_size" in proc.stderr
 
 
+def test_an_extra_store_may_be_another_view_of_the_fitted_training_episodes_only(tmp_path):
+    """Another camera's store is accepted; of the dataset's own tasks it gives only the fitted episodes (another
+    view of a held-out episode would leak it into the vision checks), of other tasks every episode."""
+    from rlaif.critic.backbone import extra_vision_episodes
+
+    base = RecordingSettings(image_size=32, frame_stride=10)
+    view = tmp_path / "corner3"
+    plan = plan_episodes(("door-open", "drawer-open"), 2, (0.0, 1.0), seed=1)
+    collect_episodes(str(view), plan, settings=RecordingSettings(camera="corner3", image_size=32, frame_stride=10),
+                     progress=False)
+    from rlaif.collect import TrajectoryStore
+
+    ids = TrajectoryStore(view).episode_ids()
+    door = sorted(e for e in ids if e.startswith("door-open"))
+    episodes, tasks = extra_vision_episodes([str(view)], base.to_dict(), {"reach"}, own_tasks={"door-open"},
+                                            fitted={door[0]})
+    assert tasks.count("door-open") == 1 and tasks.count("drawer-open") == 2 and len(episodes) == 3
+    assert episodes[tasks.index("door-open")]["frames", "pixels"].shape[-1] == 32
+    with pytest.raises(ValueError, match=r"image_size.*the camera may differ"):
+        extra_vision_episodes([str(view)], RecordingSettings(image_size=48, frame_stride=10).to_dict(), set())
+
+
 def test_per_task_accuracy_splits_a_column_by_task():
     from types import SimpleNamespace
 

@@ -19,7 +19,7 @@ from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
 from rlaif.utils.io import atomic_dir
 
 __all__ = ["BackboneRecipe", "build_compact_backbone", "check_extra_vision_stores", "extra_vision_episodes",
-           "vision_refused_tasks"]
+           "vision_refused_tasks", "VIEW_FREE"]
 
 
 @dataclass
@@ -44,11 +44,16 @@ class BackboneRecipe:
     mm_train_lm: bool = False
 
 
+VIEW_FREE = ("camera",)
+"""Recording settings an extra vision store may differ in from the dataset's store: another camera is another view
+of the same kind of frames (same size, stride and action repeat)."""
+
+
 def check_extra_vision_stores(roots, settings: dict, refuse: Iterable[str]) -> list[tuple[object, list]]:
     """Open the trajectory stores ``roots`` and check, before any work, that they were recorded like the
-    dataset's store (``settings``: camera, image size, frame stride) and hold none of the tasks in ``refuse``
-    (the dataset's test tasks and the registry's). Returns ``(store, episode metas)`` per root; raises
-    ``ValueError`` saying what is wrong and what to do."""
+    dataset's store (``settings``: image size, frame stride, action repeat; the camera may differ, see
+    :data:`VIEW_FREE`) and hold none of the tasks in ``refuse`` (the dataset's test tasks and the registry's).
+    Returns ``(store, episode metas)`` per root; raises ``ValueError`` saying what is wrong and what to do."""
     from rlaif.collect import TrajectoryStore
 
     refuse, out = set(refuse), []
@@ -57,12 +62,12 @@ def check_extra_vision_stores(roots, settings: dict, refuse: Iterable[str]) -> l
             store = TrajectoryStore(root)
         except FileNotFoundError as exc:
             raise ValueError(f"extra vision store {root}: {exc}; record it with `rlaif collect`") from exc
-        if store.settings != settings:
-            diff = {k: (settings.get(k), store.settings.get(k)) for k in sorted(set(settings) | set(store.settings))
-                    if settings.get(k) != store.settings.get(k)}
+        diff = {k: (settings.get(k), store.settings.get(k)) for k in sorted(set(settings) | set(store.settings))
+                if k not in VIEW_FREE and settings.get(k) != store.settings.get(k)}
+        if diff:
             raise ValueError(f"extra vision store {root} was recorded with other settings than the dataset's "
-                             f"store (dataset, extra): {diff}; record it with the same camera, image size and "
-                             "frame stride")
+                             f"store (dataset, extra): {diff}; record it with the same image size, frame stride "
+                             "and action repeat (the camera may differ)")
         metas = store.metas()
         bad = sorted({m.task for m in metas} & refuse)
         if bad:
@@ -72,13 +77,20 @@ def check_extra_vision_stores(roots, settings: dict, refuse: Iterable[str]) -> l
     return out
 
 
-def extra_vision_episodes(roots, settings: dict, refuse: Iterable[str]) -> tuple[list, list[str]]:
-    """Every episode of the stores ``roots`` and its task, checked by :func:`check_extra_vision_stores`: frames
-    for the vision pretraining only (no pairs, no text). The encoder may see other tasks, the way CLIP saw
-    other images; never the tasks the critic is scored on."""
+def extra_vision_episodes(roots, settings: dict, refuse: Iterable[str], *, own_tasks: Iterable[str] = (),
+                          fitted: Iterable[str] = ()) -> tuple[list, list[str]]:
+    """The episodes of the stores ``roots`` that join the vision pretraining, and their tasks, checked by
+    :func:`check_extra_vision_stores`: frames only (no pairs, no text). The encoder may see other tasks, the way
+    CLIP saw other images; never the tasks the critic is scored on.
+
+    An extra store may also hold the dataset's own tasks (``own_tasks``), typically the same episodes seen from
+    another camera (episode ids derive from the collection seed, task and index). Of those tasks only the
+    episodes whose id is in ``fitted`` (the training episodes the vision stage fits) are taken: another view of
+    a held-out or evaluation episode would leak it into the features its checks read."""
+    own, fitted = set(own_tasks), set(fitted)
     checked = check_extra_vision_stores(roots, settings, refuse)
-    return ([store.load(m.episode_id) for store, metas in checked for m in metas],
-            [m.task for _, metas in checked for m in metas])
+    keep = [(store, m) for store, metas in checked for m in metas if m.task not in own or m.episode_id in fitted]
+    return [store.load(m.episode_id) for store, m in keep], [m.task for _, m in keep]
 
 
 def vision_refused_tasks(train) -> set[str]:
@@ -114,8 +126,10 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     tasks = [store.meta(e).task for e in episode_ids]
     owner_task = [tasks[o] for o in owner.tolist()]
     if recipe.vision_extra_stores:
+        own = {m.task for m in store.metas()}  # every task of the dataset's store, its evaluation sets' too
+        fitted_ids = [e for e, h in zip(episode_ids, held.tolist()) if not h]
         episodes, extra_tasks = extra_vision_episodes(recipe.vision_extra_stores, store.settings,
-                                                      vision_refused_tasks(train))
+                                                      vision_refused_tasks(train), own_tasks=own, fitted=fitted_ids)
         extra_frames, extra_targets, extra_owner = vision_targets(episodes, with_episode=True)
         frames, targets = torch.cat([frames, extra_frames]), torch.cat([targets, extra_targets])
         fit = torch.cat([fit, torch.ones(len(extra_frames), dtype=torch.bool)])
