@@ -67,6 +67,8 @@ class CompareRewardsConfig:
     eval_every: Optional[int] = cfg(None, "frames between evaluations; preset cpu 5000, paper 10000")
     eval_episodes: int = cfg(10, "episodes per evaluation")
     image_size: Optional[int] = cfg(None, "frame side of the reward models (and of drqv2's pixels); preset cpu 64, paper 84")
+    camera: Optional[str] = cfg(None, "Meta-World camera of every policy env and of the episodes the oracle reward "
+                                      "models and LIVs learn from (default: the --critic-run's, else corner2)")
     hidden_dim: Optional[int] = cfg(None, "policy MLP width; preset cpu 256, paper 1024")
     batch_size: Optional[int] = cfg(None, "replay batch; preset cpu 128, paper 256")
     action_repeat: Optional[int] = cfg(None, "Meta-World steps per env step; preset cpu 2, paper 2")
@@ -127,6 +129,10 @@ class CompareRewardsConfig:
                              f"NAME-offline); got {odd}")
         if self.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if self.camera is None:  # the critic's view (runs that predate the field were corner2), or the default
+            spec = Path(self.critic_run or "") / "critic.json"
+            self.camera = (json.loads(spec.read_text()).get("camera") if self.critic_run and spec.exists()
+                           else None) or "corner2"
 
 
 def _reward_models(config: CompareRewardsConfig, out: Path, task: str) -> dict[str, str]:
@@ -143,7 +149,7 @@ def _reward_models(config: CompareRewardsConfig, out: Path, task: str) -> dict[s
 
     root = out / "reward" / f"{task}_oracle"
     if not (root / "reward_model" / "model.json").exists() or not (root / "metrics.json").exists():
-        train_reward(TrainRewardConfig(out=str(root), task=task, image_size=config.image_size,
+        train_reward(TrainRewardConfig(out=str(root), task=task, image_size=config.image_size, camera=config.camera,
                                        episodes=config.reward_episodes, epochs=config.reward_epochs,
                                        workers=1, progress=config.progress))
     return {"oracle": str(root / "reward_model")}
@@ -165,7 +171,7 @@ def _liv(config: CompareRewardsConfig, out: Path, task: str) -> str:
     if not store_root.exists():
         store_root = out / "liv" / f"{task}_trajectories"
         specs = plan_episodes([task], config.reward_episodes, (0.0, 0.25, 0.5, 0.75, 1.0), 0)
-        collect_episodes(str(store_root), specs, settings=RecordingSettings("corner2", config.image_size, 5, 1),
+        collect_episodes(str(store_root), specs, settings=RecordingSettings(config.camera, config.image_size, 5, 1),
                          workers=1, progress=config.progress)
     return str(train_task_liv(TrajectoryStore(store_root), task, target, steps=config.liv_steps, seed=0))
 
@@ -282,7 +288,7 @@ def run(config: CompareRewardsConfig) -> dict:
         out=str(run_dir(task, label, seed)), task=task, agent=config.agent, preset=config.preset, seed=seed,
         frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
         eval_episodes=config.eval_episodes, image_size=config.image_size, hidden_dim=config.hidden_dim,
-        batch_size=config.batch_size, action_repeat=config.action_repeat, device=config.device,
+        batch_size=config.batch_size, action_repeat=config.action_repeat, camera=config.camera, device=config.device,
         threads=config.threads, progress=config.progress, **overrides)
         for seed in config.seeds for task in config.tasks for label, overrides in rows[task]
         if _runs_on(config, label, seed) and not (run_dir(task, label, seed) / "metrics.json").exists()]

@@ -30,10 +30,10 @@ from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 from rlaif.envs import TEST_TASKS, TRAIN_TASKS
 
 PRESETS = {
-    "cpu": dict(episodes_per_task=30, image_size=64, store_frame_stride=5, workers=2, segment_length=250,
+    "cpu": dict(camera="corner2", episodes_per_task=30, image_size=64, store_frame_stride=5, workers=2, segment_length=250,
                 frame_stride=10, num_frames=8, pairs_per_task=300, test_pairs_per_task=100, hard_pairs_per_task=30,
                 analysis_style="grounded"),
-    "paper": dict(episodes_per_task=100, image_size=224, store_frame_stride=5, workers=8, segment_length=250,
+    "paper": dict(camera="corner2", episodes_per_task=100, image_size=224, store_frame_stride=5, workers=8, segment_length=250,
                   frame_stride=10, num_frames=8, pairs_per_task=1500, test_pairs_per_task=None,
                   hard_pairs_per_task=300, analysis_style="simulator"),
 }
@@ -54,6 +54,8 @@ class DatasetRecipeConfig:
     # collection (used only when the store has to be collected)
     episodes_per_task: Optional[int] = cfg(None, "episodes collected per task")
     qualities: tuple[float, ...] = cfg((0.0, 0.25, 0.5, 0.75, 1.0), "policy quality levels, cycled over episodes")
+    camera: Optional[str] = cfg(None, "Meta-World camera of the collected episodes; the critic, its reward models "
+                                      "and the policy's env then see the tasks from it")
     image_size: Optional[int] = cfg(None, "frame side of the collected episodes")
     store_frame_stride: Optional[int] = cfg(None, "frames kept every k steps when collecting")
     workers: Optional[int] = cfg(None, "collection processes")
@@ -90,6 +92,10 @@ class DatasetRecipeConfig:
             get_task(base)
             if base not in (*self.train_tasks, *self.test_tasks):
                 raise ValueError(f"per-task set {name!r}: {base!r} is neither a train nor a test task")
+        from rlaif.envs.metaworld import CAMERAS
+
+        if self.camera not in CAMERAS:
+            raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {self.camera!r}")
         if self.analysis_style not in ANALYSIS_STYLES:
             raise ValueError(f"analysis_style must be one of {ANALYSIS_STYLES}, got {self.analysis_style!r}")
         for k in ("episodes_per_task", "image_size", "store_frame_stride", "workers", "frame_stride", "num_frames",
@@ -106,7 +112,7 @@ def run(config: DatasetRecipeConfig) -> dict:
     tasks = tuple(config.train_tasks) + tuple(config.test_tasks)
     store = Path(config.store) if config.store else out / "trajectories"
     if not config.store:
-        settings = RecordingSettings("corner2", config.image_size, config.store_frame_stride, 1)
+        settings = RecordingSettings(config.camera, config.image_size, config.store_frame_stride, 1)
         specs = plan_episodes(tasks, config.episodes_per_task, config.qualities, config.seed)
         collect_episodes(str(store), specs, settings=settings, workers=config.workers, progress=config.progress)
     elif not (store / "store.json").exists():

@@ -156,11 +156,12 @@ def build_backbone(config: FinetuneConfig, train: InstructionDataset, out: Path)
     return build_compact_backbone(train, path, recipe, progress=config.progress)
 
 
-def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None) -> CriticSpec:
+def critic_spec(config: FinetuneConfig, out: Path, frames_shape=None, camera=None) -> CriticSpec:
     path = config.llava_dir if config.backbone == "llava" else str(config.backbone_dir or out / "backbone")
     return CriticSpec(backbone=config.backbone, path=str(Path(path).resolve()), tokens_per_frame=config.tokens_per_frame,
                       lora_rank=config.lora_rank, lora_alpha=config.lora_alpha, lora_dropout=config.lora_dropout,
-                      dtype=config.dtype, seed=config.seed, frames_shape=frames_shape)
+                      dtype=config.dtype, seed=config.seed, frames_shape=frames_shape,
+                      camera=camera)
 
 
 
@@ -200,7 +201,8 @@ def run(config: FinetuneConfig) -> dict:
             build_backbone(config, train, out)
         if world > 1:
             dist.barrier()
-    spec = critic_spec(config, out, frames_shape=train.manifest["segment_frames_shape"])
+    spec = critic_spec(config, out, frames_shape=train.manifest["segment_frames_shape"],
+                       camera=train.manifest["store"]["settings"]["camera"])
     if rank == 0:
         (out / "critic.json").write_text(json.dumps(asdict(spec), indent=2))
     critic = build_critic(spec, device=config.device)

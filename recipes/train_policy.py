@@ -210,6 +210,10 @@ class TrainPolicyConfig:
         if self.teacher == "criticgpt" and not (self.critic_run and (Path(self.critic_run) / "critic.json").exists()):
             raise ValueError(f"--teacher criticgpt needs --critic-run DIR, a `rlaif finetune` output directory "
                              f"(with critic.json); got {self.critic_run!r}")
+        if self.teacher == "criticgpt":
+            from rlaif.critic.checkpoint import check_critic_camera
+
+            check_critic_camera(self.critic_run, self.camera, where="--camera")
         if self.teacher == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--teacher remote needs --endpoint URL and --remote-model NAME")
         from rlaif.critic.backend import VERDICT_MODES

@@ -27,7 +27,7 @@ import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import torch
 from tqdm.auto import tqdm
 
-from recipes._config import cfg, require_dir, start_run
+from recipes._config import InputError, cfg, require_dir, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
 from rlaif.reward import RewardModel, RewardModelConfig, fit_reward_norm, save_reward_model
@@ -52,6 +52,8 @@ class TrainRewardConfig:
     episodes: int = cfg(24, "episodes collected for the task")
     qualities: tuple[float, ...] = cfg((0.0, 0.25, 0.5, 0.75, 1.0), "policy quality levels of the collection")
     image_size: int = cfg(64, "frame side; train the policy's env at the same size")
+    camera: Optional[str] = cfg(None, "Meta-World camera of the collected episodes (default: the critic run's with "
+                                      "--critic criticgpt, else corner2); train the policy's env with the same")
     store_frame_stride: int = cfg(5, "frames kept every k steps when collecting")
     workers: int = cfg(2, "collection processes")
     val_fraction: float = cfg(0.25, "share of episodes held out for validation pairs")
@@ -101,7 +103,7 @@ def _episodes(config: TrainRewardConfig, out: Path):
     store_root = Path(config.store) if config.store else out / "trajectories"
     if not config.store:
         specs = plan_episodes([config.task], config.episodes, config.qualities, config.seed)
-        settings = RecordingSettings("corner2", config.image_size, config.store_frame_stride, 1)
+        settings = RecordingSettings(config.camera, config.image_size, config.store_frame_stride, 1)
         collect_episodes(str(store_root), specs, settings=settings, workers=config.workers, progress=config.progress)
     store = TrajectoryStore(store_root)
     ids = sorted(m.episode_id for m in store.metas() if m.task == get_task(config.task).name)
@@ -150,8 +152,11 @@ def _reward_quality(config: TrainRewardConfig, model: RewardModel, train_eps, va
 
 
 def frames_contract(config) -> dict:
-    """The frames the reward is trained on (saved with it; other frames are refused where it is used)."""
-    return {"image_size": config.image_size, "camera": "corner2", "frame_stride": config.store_frame_stride}
+    """The frames the reward is trained on, its store's (saved with it; other frames are refused where it is
+    used)."""
+    settings = TrajectoryStore(Path(config.store) if config.store else Path(config.out) / "trajectories").settings
+    return {"image_size": int(settings["image_size"][0]), "camera": settings["camera"],
+            "frame_stride": int(settings["frame_stride"])}
 
 
 def run(config: TrainRewardConfig) -> dict:
@@ -159,6 +164,20 @@ def run(config: TrainRewardConfig) -> dict:
                                                        "OUT/store), or leave --store out to collect here")
     if config.critic == "criticgpt":
         require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
+    if config.camera is None:  # the critic's view, or the registry's default camera
+        saved = json.loads((Path(config.critic_run) / "critic.json").read_text()) if config.critic == "criticgpt" else {}
+        config.camera = saved.get("camera") or "corner2"
+    if config.critic == "criticgpt":
+        from rlaif.critic.checkpoint import check_critic_camera
+
+        try:
+            if config.store:
+                check_critic_camera(config.critic_run, TrajectoryStore(config.store).settings["camera"],
+                                    where="the camera of --store")
+            else:
+                check_critic_camera(config.critic_run, config.camera, where="--camera")
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
     out = start_run(config, resumes="checkpoint")
     train_eps, val_eps = _episodes(config, out)
     train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))

@@ -49,6 +49,7 @@ def test_unknown_file_fields_are_refused(tmp_path, capsys):
     (["train-reward", "--store", "{tmp}/none"], "--store {tmp}/none: no store.json there"),
     (["train-reward", "--critic", "criticgpt", "--critic-run", "{tmp}/none"], "--critic-run {tmp}/none: no critic.json"),
     (["collect", "--tasks", "reac"], "unknown Meta-World task 'reac'. Closest valid names: reach"),
+    (["dataset", "--camera", "corner9"], "camera must be one of corner, corner2"),
 ])
 def test_missing_inputs_are_refused_before_any_work(tmp_path, capsys, argv, message):
     from recipes.cli import main

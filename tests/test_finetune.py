@@ -75,6 +75,13 @@ def test_finetune_writes_fraction_checkpoints(reference):
     assert backbone["captions"] > 0 and backbone["caption_check_loss_own_video"] > 0
     assert (reference / "backbone" / "projector.safetensors").exists()  # stage-1 projector starts fine-tuning
     assert len(_losses(reference)) == 8
+    # the critic records the camera of its frames, and refuses to be shown another one
+    from rlaif.critic.checkpoint import check_critic_camera
+
+    assert json.loads((reference / "critic.json").read_text())["camera"] == "corner2"
+    check_critic_camera(reference, "corner2", where="--camera")
+    with pytest.raises(ValueError, match=r"fine-tuned on corner2 frames but --camera is 'topview'"):
+        check_critic_camera(reference, "topview", where="--camera")
 
 
 def test_ddp_two_processes_match_one(reference, dataset, tmp_path):

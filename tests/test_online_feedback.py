@@ -358,4 +358,11 @@ def test_online_arguments_are_checked_before_any_work(tmp_path):
         TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", feedback_start=20, segment=25)
     with pytest.raises(ValueError, match="--teacher remote needs --endpoint"):
         TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="remote")
+    critic = tmp_path / "critic"  # a critic fine-tuned on another view than the env's
+    critic.mkdir()
+    (critic / "critic.json").write_text(json.dumps({"backbone": "compact", "path": "x", "camera": "corner3"}))
+    with pytest.raises(ValueError, match=r"fine-tuned on corner3 frames but --camera is 'corner2'"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="criticgpt", critic_run=str(critic))
+    TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="criticgpt", critic_run=str(critic),
+                      camera="corner3")  # the same view is accepted
     assert not (tmp_path / "a").exists()

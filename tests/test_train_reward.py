@@ -46,6 +46,9 @@ def test_train_reward_recipe_and_resume_after_sigkill(tmp_path):
     for meta in ("reward_model/model.json", "liv/liv.json"):
         norm = json.loads((tmp_path / "ref" / meta).read_text())["reward_norm"]
         assert math.isfinite(norm["loc"]) and 1e-6 < norm["scale"] < 2.0, meta  # both rewards lie in [-1, 1]
+        # the frames the reward must be shown are its store's
+        frames = json.loads((tmp_path / "ref" / meta).read_text())["frames"]
+        assert frames == {"image_size": 32, "camera": "corner2", "frame_stride": 5}, meta
 
     out = tmp_path / "killed"
     proc = _run(out, 4)
@@ -71,3 +74,11 @@ def test_train_reward_rejects_bad_arguments(tmp_path):
     assert proc.wait(timeout=60) != 0 and "critic must be 'oracle', 'criticgpt' or 'remote'" in proc.stderr.read()
     proc = _run(tmp_path, 1, extra=["--critic", "criticgpt"])
     assert proc.wait(timeout=60) != 0 and "needs --critic-run DIR" in proc.stderr.read()
+    critic = tmp_path / "critic"  # a critic of another view: refused before any collection
+    critic.mkdir()
+    (critic / "critic.json").write_text(json.dumps({"backbone": "compact", "path": "x", "camera": "corner3"}))
+    proc = _run(tmp_path / "cam", 1, extra=["--critic", "criticgpt", "--critic-run", str(critic), "--camera",
+                                            "corner2"])
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 2 and "fine-tuned on corner3 frames but --camera is 'corner2'" in err, err
+    assert "Traceback" not in err and not (tmp_path / "cam").exists()
