@@ -129,6 +129,10 @@ class CompareRewardsConfig:
                              f"NAME-offline); got {odd}")
         if self.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if self.camera is not None:
+            from rlaif.envs.metaworld import check_camera
+
+            check_camera(self.camera)
         if self.camera is None:  # the critic's view (runs that predate the field were corner2), or the default
             spec = Path(self.critic_run or "") / "critic.json"
             self.camera = (json.loads(spec.read_text()).get("camera") if self.critic_run and spec.exists()

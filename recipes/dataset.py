@@ -92,10 +92,9 @@ class DatasetRecipeConfig:
             get_task(base)
             if base not in (*self.train_tasks, *self.test_tasks):
                 raise ValueError(f"per-task set {name!r}: {base!r} is neither a train nor a test task")
-        from rlaif.envs.metaworld import CAMERAS
+        from rlaif.envs.metaworld import check_camera
 
-        if self.camera not in CAMERAS:
-            raise ValueError(f"camera must be one of {', '.join(CAMERAS)}, got {self.camera!r}")
+        check_camera(self.camera)
         if self.analysis_style not in ANALYSIS_STYLES:
             raise ValueError(f"analysis_style must be one of {ANALYSIS_STYLES}, got {self.analysis_style!r}")
         for k in ("episodes_per_task", "image_size", "store_frame_stride", "workers", "frame_stride", "num_frames",

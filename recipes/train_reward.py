@@ -95,6 +95,10 @@ class TrainRewardConfig:
             raise ValueError(f"critic_verdict must be one of {', '.join(VERDICT_MODES)}, got {self.critic_verdict!r}")
         if self.critic == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--critic remote needs --endpoint and --remote-model")
+        if self.camera is not None:
+            from rlaif.envs.metaworld import check_camera
+
+            check_camera(self.camera)
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
 

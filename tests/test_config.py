@@ -49,7 +49,9 @@ def test_unknown_file_fields_are_refused(tmp_path, capsys):
     (["train-reward", "--store", "{tmp}/none"], "--store {tmp}/none: no store.json there"),
     (["train-reward", "--critic", "criticgpt", "--critic-run", "{tmp}/none"], "--critic-run {tmp}/none: no critic.json"),
     (["collect", "--tasks", "reac"], "unknown Meta-World task 'reac'. Closest valid names: reach"),
-    (["dataset", "--camera", "corner9"], "camera must be one of corner, corner2"),
+    (["dataset", "--camera", "corner9"], "unknown camera 'corner9'; valid cameras: corner, corner2"),
+    (["train-reward", "--camera", "corner9"], "unknown camera 'corner9'"),
+    (["compare-rewards", "--camera", "corner9"], "unknown camera 'corner9'"),
 ])
 def test_missing_inputs_are_refused_before_any_work(tmp_path, capsys, argv, message):
     from recipes.cli import main

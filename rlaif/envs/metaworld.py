@@ -15,7 +15,7 @@ from rlaif.envs.gl import select_gl_backend
 from rlaif.envs.render import FrameRenderer, RenderConfig
 from rlaif.envs.tasks import get_task
 
-__all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "make_metaworld_env"]
+__all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "check_camera", "make_metaworld_env"]
 
 INFO_KEYS: tuple[str, ...] = (
     "near_object",
@@ -29,6 +29,13 @@ INFO_KEYS: tuple[str, ...] = (
 
 CAMERAS: tuple[str, ...] = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 """Cameras of every Meta-World v3 model."""
+
+
+def check_camera(camera: str) -> str:
+    """``camera`` if it is one of :data:`CAMERAS`, else ``ValueError`` listing them (checked before any work)."""
+    if camera not in CAMERAS:
+        raise ValueError(f"unknown camera {camera!r}; valid cameras: {', '.join(CAMERAS)}")
+    return camera
 
 OBS_DIM = 39
 ACTION_DIM = 4
@@ -113,8 +120,7 @@ class MetaWorldEnv(EnvBase):
         device: torch.device | str = "cpu",
     ) -> None:
         self.task = get_task(task)
-        if camera not in CAMERAS:
-            raise ValueError(f"unknown camera {camera!r}; valid cameras: {', '.join(CAMERAS)}")
+        check_camera(camera)
         if int(action_repeat) < 1:
             raise ValueError(f"action_repeat must be >= 1, got {action_repeat!r}")
         self.camera = camera
