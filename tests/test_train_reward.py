@@ -82,3 +82,17 @@ def test_train_reward_rejects_bad_arguments(tmp_path):
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 2 and "fine-tuned on corner3 frames but --camera is 'corner2'" in err, err
     assert "Traceback" not in err and not (tmp_path / "cam").exists()
+
+
+def test_a_reward_trained_on_a_store_keeps_that_stores_camera(tmp_path):
+    """The saved frames contract is the store's recording (a corner3 store gives a corner3 reward), so a policy env
+    with another camera is refused where the reward is used."""
+    from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
+
+    store = tmp_path / "store"
+    collect_episodes(str(store), plan_episodes(("reach",), 6, (0.0, 0.5, 1.0), seed=0),
+                     settings=RecordingSettings(camera="corner3", image_size=32, frame_stride=5), progress=False)
+    proc = _run(tmp_path / "out", 1, extra=["--store", str(store), "--liv-steps", "0"])
+    assert proc.wait(timeout=300) == 0, proc.stderr.read()
+    frames = json.loads((tmp_path / "out" / "reward_model" / "model.json").read_text())["frames"]
+    assert frames == {"image_size": 32, "camera": "corner3", "frame_stride": 5}
