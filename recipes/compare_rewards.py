@@ -129,14 +129,15 @@ class CompareRewardsConfig:
                              f"NAME-offline); got {odd}")
         if self.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {self.workers}")
-        if self.camera is not None:
-            from rlaif.envs.metaworld import check_camera
+        from rlaif.envs.metaworld import check_camera
 
-            check_camera(self.camera)
-        if self.camera is None:  # the critic's view (runs that predate the field were corner2), or the default
-            spec = Path(self.critic_run or "") / "critic.json"
-            self.camera = (json.loads(spec.read_text()).get("camera") if self.critic_run and spec.exists()
-                           else None) or "corner2"
+        if self.camera is None:  # the critic's view, or the default
+            self.camera = "corner2"
+            if self.critic_run and (Path(self.critic_run) / "critic.json").exists():
+                from rlaif.critic.checkpoint import critic_camera
+
+                self.camera = critic_camera(self.critic_run)
+        check_camera(self.camera)
 
 
 def _reward_models(config: CompareRewardsConfig, out: Path, task: str) -> dict[str, str]:

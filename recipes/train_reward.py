@@ -168,12 +168,10 @@ def run(config: TrainRewardConfig) -> dict:
                                                        "OUT/store), or leave --store out to collect here")
     if config.critic == "criticgpt":
         require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
-    if config.camera is None:  # the critic's view, or the registry's default camera
-        saved = json.loads((Path(config.critic_run) / "critic.json").read_text()) if config.critic == "criticgpt" else {}
-        config.camera = saved.get("camera") or "corner2"
     if config.critic == "criticgpt":
-        from rlaif.critic.checkpoint import check_critic_camera
+        from rlaif.critic.checkpoint import check_critic_camera, critic_camera
 
+        config.camera = config.camera or critic_camera(config.critic_run)  # the critic's view by default
         try:
             if config.store:
                 check_critic_camera(config.critic_run, TrajectoryStore(config.store).settings["camera"],
@@ -182,6 +180,7 @@ def run(config: TrainRewardConfig) -> dict:
                 check_critic_camera(config.critic_run, config.camera, where="--camera")
         except ValueError as exc:
             raise InputError(str(exc)) from exc
+    config.camera = config.camera or "corner2"
     out = start_run(config, resumes="checkpoint")
     train_eps, val_eps = _episodes(config, out)
     train = sample_segment_pairs(train_eps, config.train_pairs, config.segment_frames, random.Random(config.seed))

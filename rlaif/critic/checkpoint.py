@@ -20,7 +20,7 @@ from rlaif.critic.lora import LoRAConfig
 from rlaif.critic.model import CriticGPT
 from rlaif.utils.io import atomic_dir
 
-__all__ = ["CriticSpec", "build_critic", "check_critic_camera", "save_trainable", "load_trainable", "load_run_critic"]
+__all__ = ["CriticSpec", "build_critic", "check_critic_camera", "critic_camera", "save_trainable", "load_trainable", "load_run_critic"]
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -110,11 +110,16 @@ def load_run_critic(run_dir: str | Path, checkpoint: str = "frac_1", *,
     return critic
 
 
+def critic_camera(run_dir: str | Path) -> str:
+    """The camera the critic of ``run_dir`` was fine-tuned on (``corner2`` for runs that predate the field)."""
+    return json.loads((Path(run_dir) / "critic.json").read_text()).get("camera") or "corner2"
+
+
 def check_critic_camera(run_dir: str | Path, camera: str, *, where: str) -> None:
     """Refuse (``ValueError``, before any work) to show the critic of ``run_dir`` frames from another camera than
     the one it was fine-tuned on: its verdicts on another view are not what Table 1 measured. ``where`` names the
     caller's camera setting, for the message."""
-    saved = json.loads((Path(run_dir) / "critic.json").read_text()).get("camera") or "corner2"
+    saved = critic_camera(run_dir)
     if saved != camera:
         raise ValueError(f"the critic at {run_dir} was fine-tuned on {saved} frames but {where} is {camera!r}; "
                          f"show it {saved} frames (or fine-tune a critic on {camera} frames)")
