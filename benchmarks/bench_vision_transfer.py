@@ -44,7 +44,7 @@ from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_targets, weights_for,
 )
-from rlaif.critic.backbone import extra_vision_episodes  # noqa: E402
+from rlaif.critic.backbone import extra_vision_episodes, fitted_pairs  # noqa: E402
 from rlaif.critic.diagnostics import feature_probe  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
@@ -79,6 +79,9 @@ VARIANTS = {
     "ens3-centred": {"steps": 500, "members": 3, "centre": True},
     "preset-views": {"steps": 500, "weighting": "positions", "centre": True, "extra": True},
     "preset-views1000": {"steps": 1000, "weighting": "positions", "centre": True, "extra": True},
+    "preset-bt": {"steps": 500, "weighting": "positions", "centre": True, "pairs": 1.0},
+    "preset-bt3": {"steps": 500, "weighting": "positions", "centre": True, "pairs": 3.0},
+    "preset-bt1000": {"steps": 1000, "weighting": "positions", "centre": True, "pairs": 1.0},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
@@ -91,7 +94,9 @@ a larger size needs a dataset whose store was recorded at least that large, e.g.
 ``weighting: positions``: the hand, gripper and object positions (the same robot in every task) weighted 4x and
 success and progress 1x, the rule weighting turned round; ``members``: that many encoders pretrained with
 different seeds (``seed + 1000 * j``), their pooled features concatenated for the probe and their heads' figures
-averaged (a seed ensemble, against the vision stage's seed spread)."""
+averaged (a seed ensemble, against the vision stage's seed spread); ``pairs``: the weight of a Bradley–Terry
+objective on the training pairs whose two episodes are both fitted (``pretrain_vision(pairs=...)``: the critic's
+own question joins the pretraining; the probe is still fitted afresh on the frozen features)."""
 
 DEFAULT_SIZE = 64
 
@@ -206,13 +211,18 @@ def main() -> None:
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
                 x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
                 grp = torch.cat([grp, extra_groups])
+        bt = None
+        if v.get("pairs"):  # training pairs of fitted episodes only: no held-out episode enters the pretraining
+            bt_frames, bt_verdicts = fitted_pairs(data["train"], (e for e, h in zip(train_ids, held.tolist()) if not h))
+            bt = (resize(bt_frames, size), bt_verdicts)
         for j in range(v.get("members", 1)):
             encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
             if v["steps"]:
                 _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed + 1000 * j, weights=weights,
                                           colour=v.get("colour", 0.0), groups=grp,
                                           centre_groups=v.get("centre", False), adversary=v.get("adversary", 0.0),
-                                          ema=v.get("ema", 0.0), progress=False)
+                                          ema=v.get("ema", 0.0), pairs=bt, pair_weight=v.get("pairs", 1.0),
+                                          progress=False)
                 checks.append((evaluate_vision(encoder, head, resize(frames[~fit], size), targets[~fit]),
                                evaluate_vision(encoder, head, resize(test_frames, size), test_targets)))
             else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful

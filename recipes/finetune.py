@@ -96,6 +96,8 @@ class FinetuneConfig:
                                        "features (DANN: features from which the task cannot be read)")
     vision_members: int = cfg(1, "compact: vision encoders pretrained from different seeds (seed + 1000 j) and "
                                  "concatenated into one frozen tower (a seed ensemble; 1 = a single encoder)")
+    vision_pairs: float = cfg(0.0, "compact: weight of a Bradley–Terry objective on the training pairs' verdicts "
+                                   "in the vision pretraining (pairs of fitted episodes only; 0 = off)")
     vocab_size: int = cfg(2048, "compact: BPE vocabulary size")
     lm_dim: int = cfg(128, "compact: LM width")
     lm_layers: int = cfg(4, "compact: LM layers")
@@ -118,8 +120,9 @@ class FinetuneConfig:
                              f"got {self.vision_weighting!r}")
         if self.vision_members < 1:
             raise ValueError(f"vision_members must be >= 1, got {self.vision_members}")
-        if self.vision_colour < 0:
-            raise ValueError(f"vision_colour must be >= 0, got {self.vision_colour}")
+        for k in ("vision_colour", "vision_pairs"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"{k} must be >= 0, got {getattr(self, k)}")
         if not 0.0 <= self.vision_holdout < 1.0:
             raise ValueError(f"vision_holdout must be in [0, 1), got {self.vision_holdout}")
         if not 0.0 <= self.binary_share <= 1.0:

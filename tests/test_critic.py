@@ -444,6 +444,32 @@ def test_pretrain_vision_centres_targets_per_task_and_reverses_the_task_gradient
         pretrain_vision(enc, frames, targets, steps=1, weights=torch.ones(2), ema=1.5, progress=False)
 
 
+def test_pretrain_vision_with_pairs_fits_the_verdict_and_refuses_ties():
+    from rlaif.critic.compact import CompactVisionEncoder, pretrain_vision
+
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 255, (16, 3, 16, 16), dtype=torch.uint8, generator=g)
+    targets = torch.randn(16, 2, generator=g)
+    dark = torch.randint(0, 60, (12, 1, 4, 3, 16, 16), dtype=torch.uint8, generator=g)
+    pair_frames = torch.cat([dark, dark + 180], 1)  # trajectory 2 bright: the better one
+    verdicts = torch.full((12,), 2)
+    after = {}
+    for use in (False, True):
+        torch.manual_seed(1)
+        e = CompactVisionEncoder(channels=8, dim=16)
+        curve, _ = pretrain_vision(e, frames, targets, steps=2, batch_size=4, weights=torch.ones(2),
+                                   pairs=(pair_frames, verdicts) if use else None, pair_batch=4, progress=False)
+        assert len(curve) == 2 and all(l == l for l in curve)
+        after[use] = next(e.parameters()).detach().clone()
+    assert not torch.equal(after[False], after[True])  # the pair loss's gradient reaches the encoder
+    with pytest.raises(ValueError, match="no ties"):
+        pretrain_vision(CompactVisionEncoder(channels=8, dim=16), frames, targets, steps=1, weights=torch.ones(2),
+                        pairs=(pair_frames, torch.zeros(12, dtype=torch.long)), progress=False)
+    with pytest.raises(ValueError, match="no ties"):
+        pretrain_vision(CompactVisionEncoder(channels=8, dim=16), frames, targets, steps=1, weights=torch.ones(2),
+                        pairs=(pair_frames[:, 0], verdicts), progress=False)
+
+
 def test_a_vision_ensemble_concatenates_its_members_and_its_head_averages_theirs(tmp_path):
     from rlaif.critic.compact import (CompactVisionEncoder, VisionEnsemble, VisionHead, build_vision_encoder,
                                       load_vision_head)

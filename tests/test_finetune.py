@@ -346,6 +346,7 @@ def test_truncated_adapters_name_the_file_and_the_fix(reference, tmp_path):
 def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference, dataset, tmp_path):
     from rlaif.collect import TrajectoryStore
     from rlaif.critic.compact import vision_targets
+    from rlaif.data.dataset import InstructionDataset
 
     settings = RecordingSettings(image_size=32, frame_stride=10)
     other = tmp_path / "other"
@@ -353,7 +354,7 @@ def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference,
                      progress=False)
     out = tmp_path / "aux"
     _finetune(out, dataset, "--epochs", "0.5", "--vision-extra-stores", str(other), "--vision-colour", "0.5",
-              "--vision-centre", "--vision-adversary", "0.5")
+              "--vision-centre", "--vision-adversary", "0.5", "--vision-pairs", "1")
     store = TrajectoryStore(other)
     n_extra = len(vision_targets(store.load(e) for e in store.episode_ids())[0])
     base = json.loads((reference / "backbone" / "backbone.json").read_text())
@@ -361,6 +362,10 @@ def test_vision_pretraining_takes_extra_stores_and_refuses_test_tasks(reference,
     assert n_extra > 0 and got["vision_frames"] == base["vision_frames"] + n_extra
     assert got["recipe"]["vision_colour"] == 0.5 and got["recipe"]["vision_extra_stores"] == [str(other)]
     assert got["recipe"]["vision_centre"] is True and got["recipe"]["vision_adversary"] == 0.5
+    # the pair objective takes decided training pairs of fitted episodes only (none with a held-out episode)
+    decided = sum(e["verdict"] != 0 for e in InstructionDataset(dataset, "train", check_videos=False).entries)
+    assert got["recipe"]["vision_pairs"] == 1.0 and 0 < got["vision_pairs"] <= decided
+    assert base["vision_pairs"] == 0
     assert got["vision_heldout"]["episodes"] == base["vision_heldout"]["episodes"]  # held out of the dataset only
 
     # the dataset's test task (reach) in an extra store, or another recording, is refused before any work
@@ -432,6 +437,8 @@ def test_a_seed_ensemble_of_vision_encoders_is_one_frozen_tower(reference, datas
     assert proc.returncode != 0 and "vision_members must be >= 1" in proc.stderr
     proc = _finetune(tmp_path / "bad2", dataset, "--vision-weighting", "position", check=False)
     assert proc.returncode != 0 and "vision_weighting must be one of ['positions', 'rule', 'uniform']" in proc.stderr
+    proc = _finetune(tmp_path / "bad3", dataset, "--vision-pairs", "-1", check=False)
+    assert proc.returncode != 0 and "vision_pairs must be >= 0, got -1.0" in proc.stderr
 
 
 def test_binary_judgements_join_the_epoch_beside_the_critiques(reference, dataset, tmp_path):

@@ -19,7 +19,7 @@ from rlaif.critic.model import CriticGPT, VideoProjector, mlp2x_gelu
 from rlaif.utils.io import atomic_dir
 
 __all__ = ["BackboneRecipe", "build_compact_backbone", "check_extra_vision_stores", "extra_vision_episodes",
-           "vision_refused_tasks", "VIEW_FREE"]
+           "fitted_pairs", "vision_refused_tasks", "VIEW_FREE"]
 
 
 @dataclass
@@ -37,6 +37,7 @@ class BackboneRecipe:
     vision_centre: bool = False
     vision_adversary: float = 0.0
     vision_members: int = 1
+    vision_pairs: float = 0.0
     tokens_per_frame: int = 1
     lm_transcript: bool = True
     mm_steps: int = 500
@@ -100,6 +101,19 @@ def vision_refused_tasks(train) -> set[str]:
     return set(TEST_TASKS) | set(train.manifest["config"].get("test_tasks", []))
 
 
+def fitted_pairs(train, fitted: Iterable[str]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The training split's decided pairs whose two episodes are both among ``fitted`` (the vision pretraining's
+    episodes, so that its held-out episodes stay unseen): uint8 frames ``(P, 2, K, 3, H, W)`` and verdicts ``(P,)``
+    in {1, 2}, for :func:`~rlaif.critic.compact.pretrain_vision`'s ``pairs``."""
+    fitted = set(fitted)
+    keep = [i for i, e in enumerate(train.entries) if e["verdict"] != 0 and all(x in fitted for x in e["episodes"])]
+    if not keep:
+        raise ValueError("no decided training pair has both its episodes in the vision pretraining; "
+                         "lower --vision-holdout or build the dataset with more pairs")
+    return (torch.stack([train[i]["frames"] for i in keep]),
+            torch.tensor([int(train.entries[i]["verdict"]) for i in keep]))
+
+
 def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, progress: bool = True) -> Path:
     """Tokenizer, LM (text pretraining), vision encoder (god's-eye pretraining) and stage-1 projector from the
     training split ``train`` (an :class:`~rlaif.data.InstructionDataset`) alone, written atomically to ``path``
@@ -137,6 +151,9 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
     index = {t: i for i, t in enumerate(sorted(set(owner_task)))}
     groups = torch.tensor([index[t] for t in owner_task])  # each frame's task
     weights = weights_for(recipe.vision_weighting, targets.shape[1])
+    pairs = None
+    if recipe.vision_pairs:  # the critic's own question (Bradley–Terry on the verdict) joins the pretraining
+        pairs = fitted_pairs(train, (e for e, h in zip(episode_ids, held.tolist()) if not h))
     members, heads, member_checks = [], [], []
     for j in range(recipe.vision_members):  # member j from seed + 1000 j; one member is the plain encoder
         member = CompactVisionEncoder(channels=sizes.vision_channels, dim=sizes.vision_dim)
@@ -144,7 +161,7 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
                                              seed=recipe.seed + 1000 * j, weights=weights,
                                              colour=recipe.vision_colour, groups=groups[fit],
                                              centre_groups=recipe.vision_centre, adversary=recipe.vision_adversary,
-                                             progress=progress)
+                                             pairs=pairs, pair_weight=recipe.vision_pairs, progress=progress)
         vision_losses = curve if j == 0 else [a + b for a, b in zip(vision_losses, curve)]
         members.append(member)
         heads.append(member_head)
@@ -176,7 +193,7 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
                "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
                "stage1_check_align_loss": mm["check_align_loss"],
                "stage1_train_lm": mm["train_lm"],
-               "vision_frames": int(fit.sum()), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
+               "vision_frames": int(fit.sum()), "vision_pairs": 0 if pairs is None else len(pairs[1]), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
                "vocab": len(tokenizer), "sizes": sizes.__dict__}
 
     def write(tmp: Path) -> None:

@@ -309,7 +309,9 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
                     steps: int = 1500, batch_size: int = 64, lr: float = 2e-3, seed: int = 0,
                     weights: torch.Tensor | None = None, colour: float = 0.0,
                     groups: torch.Tensor | None = None, centre_groups: bool = False, adversary: float = 0.0,
-                    ema: float = 0.0, progress: bool = True) -> tuple[list[float], VisionHead]:
+                    ema: float = 0.0, pairs: tuple[torch.Tensor, torch.Tensor] | None = None,
+                    pair_weight: float = 1.0, pair_batch: int = 8,
+                    progress: bool = True) -> tuple[list[float], VisionHead]:
     """Fit ``encoder`` + a linear head to standardised ``targets`` (weighted MSE); returns the loss curve and head.
 
     ``weights`` over the targets (default :func:`vision_target_weights`). Light
@@ -330,6 +332,12 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     ``ema > 0``: the encoder and head returned are the exponential moving average of the iterates with that
     decay (``torch.optim.swa_utils.AveragedModel``), not the last iterate, whose noise a short one-cycle
     schedule leaves large.
+
+    ``pairs = (frames, verdicts)``: training pairs, uint8 ``(P, 2, K, 3, H, W)`` and their ground-truth verdicts
+    ``(P,)`` in {1, 2} (ties left out), add the critic's own question to the objective: each step also draws
+    ``pair_batch`` pairs and fits a Bradley–Terry head ``P(2 better) = sigmoid(w . (f2 - f1))`` on the per-frame
+    pooled features (the linear probe's form), weighted ``pair_weight`` against the target loss. Each pair's two
+    trajectories are swapped at random, so that the order cannot be a cue.
     """
     g = torch.Generator().manual_seed(seed)
     weights = vision_target_weights() if weights is None else weights
@@ -351,6 +359,15 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
     if adversary:
         task_head = nn.Linear(encoder.hidden_size, int(groups.max()) + 1)
         params += list(task_head.parameters())
+    pair_head = None
+    if pairs is not None:
+        pair_frames, verdicts = pairs
+        if (pair_frames.dim() != 6 or pair_frames.shape[1] != 2 or verdicts.shape != (len(pair_frames),)
+                or not bool(((verdicts == 1) | (verdicts == 2)).all()) or not len(verdicts)):
+            raise ValueError("pairs must be uint8 frames (P, 2, K, 3, H, W) and verdicts (P,) in {1, 2} (no ties); "
+                             f"got {tuple(pair_frames.shape)} and {tuple(verdicts.shape)}")
+        pair_head = nn.Linear(pair_frames.shape[2] * encoder.hidden_size, 1, bias=False)
+        params += list(pair_head.parameters())
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     averaged = None
@@ -374,6 +391,17 @@ def pretrain_vision(encoder: CompactVisionEncoder, frames: torch.Tensor, targets
         if task_head is not None:  # the classifier learns the task; the reversed gradient unlearns it
             ramp = 2.0 / (1.0 + math.exp(-10.0 * step / max(1, steps))) - 1.0
             total = loss + F.cross_entropy(task_head(_GradReverse.apply(pooled, adversary * ramp)), groups[idx])
+        if pair_head is not None:
+            pick = torch.randint(len(verdicts), (pair_batch,), generator=g)
+            swap = torch.rand(pair_batch, generator=g) < 0.5
+            shown = pair_frames[pick]
+            shown = torch.where(swap[:, None, None, None, None, None], shown.flip(1), shown)
+            flat = shown.flatten(0, 2)
+            flat = shifts(flat, torch.randint(0, 9, (len(flat), 1, 1, 2), generator=g))
+            f = encoder(random_colour(flat, colour, g)).mean((1, 2)).reshape(*shown.shape[:3], -1)
+            second = (verdicts[pick] == 2) ^ swap
+            total = total + pair_weight * F.binary_cross_entropy_with_logits(
+                pair_head((f[:, 1] - f[:, 0]).flatten(1)).squeeze(1), second.float())
         opt.zero_grad(set_to_none=True)
         total.backward()
         opt.step()
