@@ -22,6 +22,9 @@ rule-weighted one, now ``rule``); each record says its settings. The
 ``ratio`` columns are each variant's held-out-task probe accuracy and success
 balanced accuracy over the baseline's, from the same run.
 
+``--encoder-tasks`` / ``--probe-tasks`` restrict the encoder's pretraining episodes / the probe's training pairs
+to some of the training tasks (the same held-out tasks are scored): which of the two needs more tasks.
+
     python benchmarks/bench_vision_transfer.py --dataset runs/ds_val [--variants preset,steps6000]
 """
 
@@ -79,6 +82,7 @@ VARIANTS = {
     "ens3-centred": {"steps": 500, "members": 3, "centre": True},
     "preset-views": {"steps": 500, "weighting": "positions", "centre": True, "extra": True},
     "preset-views1000": {"steps": 1000, "weighting": "positions", "centre": True, "extra": True},
+    "preset-wide": {"steps": 500, "weighting": "positions", "centre": True, "channels": 64},
     "preset-bt": {"steps": 500, "weighting": "positions", "centre": True, "pairs": 1.0},
     "preset-bt3": {"steps": 500, "weighting": "positions", "centre": True, "pairs": 3.0},
     "preset-bt1000": {"steps": 1000, "weighting": "positions", "centre": True, "pairs": 1.0},
@@ -137,6 +141,11 @@ def main() -> None:
     parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out")
     parser.add_argument("--extra-stores", default="", help="comma-separated trajectory stores of other tasks, "
                         "for the variants with extra=True (the finetune flag --vision-extra-stores)")
+    parser.add_argument("--encoder-tasks", default="", help="comma-separated training tasks whose episodes the "
+                        "encoder is pretrained on (default: all of the dataset's): with --probe-tasks, which of "
+                        "the two needs more training tasks")
+    parser.add_argument("--probe-tasks", default="", help="comma-separated training tasks whose pairs the linear "
+                        "probe is fitted on (default: all of the dataset's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="vision_transfer", help="results/<name>.json")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -155,6 +164,14 @@ def main() -> None:
     store = TrajectoryStore(data["train"].manifest["store"]["root"])
     torch.manual_seed(args.seed)
     train_ids = episodes_of(data["train"])
+    subsets = {}
+    for flag, value in (("--encoder-tasks", args.encoder_tasks), ("--probe-tasks", args.probe_tasks)):
+        chosen = [t for t in value.split(",") if t]
+        wrong = sorted(set(chosen) - set(meta["train_tasks"]))
+        if wrong:
+            parser.error(f"{flag}: {wrong} are not training tasks of {args.dataset} ({meta['train_tasks']})")
+        subsets[flag] = set(chosen or meta["train_tasks"])
+    train_ids = [e for e in train_ids if store.meta(e).task in subsets["--encoder-tasks"]]
     frames, targets, owner = vision_targets((store.load(e) for e in train_ids), with_episode=True)
     g = torch.Generator().manual_seed(args.seed)
     held = torch.zeros(len(train_ids), dtype=torch.bool)
@@ -185,6 +202,7 @@ def main() -> None:
     work = os.path.join(args.work, f"{args.name}.jsonl")
     os.makedirs(args.work, exist_ok=True)
     key = {"dataset": os.path.abspath(args.dataset), "extra_stores": [os.path.abspath(r) for r in extra],
+           "encoder_tasks": sorted(subsets["--encoder-tasks"]), "probe_tasks": sorted(subsets["--probe-tasks"]),
            "seed": args.seed, "holdout": args.holdout}
     done = {}
     if os.path.exists(work):
@@ -239,7 +257,8 @@ def main() -> None:
         for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own
             ids = [i for i, e in enumerate(data["test"].entries) if e["task"] == task]
             evals[f"test:{task}"] = (feats["test"][ids], [data["test"].entries[i] for i in ids])
-        probe = feature_probe(feats["train"], data["train"].entries, evals)
+        probe_ids = [i for i, e in enumerate(data["train"].entries) if e["task"] in subsets["--probe-tasks"]]
+        probe = feature_probe(feats["train"][probe_ids], [data["train"].entries[i] for i in probe_ids], evals)
         record = {"variant": name, **v, "size": size, "pretrain_seconds": seconds, "heldout_episodes": heldout,
                   "heldout_tasks": transfer, "probe": probe, "key": key}
         records.append(record)
@@ -259,6 +278,7 @@ def main() -> None:
                  "progress R2 (ep.)", "progress R2 (tasks)", "probe train", "probe held-out tasks",
                  "probe ratio vs preset"], rows)
     write_json(args.name, {"dataset": args.dataset, "store": data["train"].manifest["store"]["settings"],
+                           "encoder_tasks": key["encoder_tasks"], "probe_tasks": key["probe_tasks"],
                            "seed": args.seed, "train_tasks": meta.get("train_tasks"),
                            "heldout_tasks": meta.get("test_tasks"), "baseline": "preset", "variants": records})
 
