@@ -122,6 +122,23 @@ def resize(frames: torch.Tensor, size: int) -> torch.Tensor:
     return torch.cat(out).reshape(*lead, 3, size, size)
 
 
+def load_validation(path: str, parser: argparse.ArgumentParser):
+    """A validation dataset's ``(config, splits, {split: InstructionDataset}, its TrajectoryStore)``."""
+    if not os.path.exists(os.path.join(path, "dataset.json")):
+        parser.error(f"{path} has no dataset.json: build a validation dataset with `rlaif dataset` first")
+    meta = json.loads(open(os.path.join(path, "dataset.json")).read())["config"]
+    splits = ["train", "test", *meta.get("per_task_sets", [])]
+    data = {s: InstructionDataset(path, s, check_videos=False) for s in splits}
+    return meta, splits, data, TrajectoryStore(data["train"].manifest["store"]["root"])
+
+
+def heldout_mask(n: int, share: float, seed: int) -> torch.Tensor:
+    """Which of ``n`` training episodes are held out of the pretraining (the same draw for a seed everywhere)."""
+    held = torch.zeros(n, dtype=torch.bool)
+    held[torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:int(round(share * n))]] = True
+    return held
+
+
 def episodes_of(ds: InstructionDataset) -> list[str]:
     return sorted({e for entry in ds.entries for e in entry["episodes"]})
 
@@ -158,10 +175,7 @@ def main() -> None:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown or names[0] != "preset":
         parser.error(f"variants must start with the baseline 'preset' and be among {sorted(VARIANTS)}; got {names}")
-    meta = json.loads(open(os.path.join(args.dataset, "dataset.json")).read())["config"]
-    splits = ["train", "test", *meta.get("per_task_sets", [])]
-    data = {s: InstructionDataset(args.dataset, s, check_videos=False) for s in splits}
-    store = TrajectoryStore(data["train"].manifest["store"]["root"])
+    meta, splits, data, store = load_validation(args.dataset, parser)
     torch.manual_seed(args.seed)
     train_ids = episodes_of(data["train"])
     subsets = {}
@@ -173,9 +187,7 @@ def main() -> None:
         subsets[flag] = set(chosen or meta["train_tasks"])
     train_ids = [e for e in train_ids if store.meta(e).task in subsets["--encoder-tasks"]]
     frames, targets, owner = vision_targets((store.load(e) for e in train_ids), with_episode=True)
-    g = torch.Generator().manual_seed(args.seed)
-    held = torch.zeros(len(train_ids), dtype=torch.bool)
-    held[torch.randperm(len(train_ids), generator=g)[:int(round(args.holdout * len(train_ids)))]] = True
+    held = heldout_mask(len(train_ids), args.holdout, args.seed)
     fit = ~held[owner]
     train_tasks = [store.meta(e).task for e in train_ids]
     task_index: dict[str, int] = {}
