@@ -43,21 +43,9 @@ from bench_vision_transfer import (  # noqa: E402
 from rlaif.critic.compact import (  # noqa: E402
     VISION_TARGETS, CompactVisionEncoder, pretrain_vision, vision_targets, weights_for,
 )
-from rlaif.critic.diagnostics import accuracy_record, feature_probe  # noqa: E402
+from rlaif.critic.diagnostics import _non_tie, feature_probe, verdict_record  # noqa: E402
 
 READERS = ("linear", "pooled", "head", "head-sp", "linear-wd", "mlp")
-
-
-@torch.no_grad()
-def head_outputs(encoder: CompactVisionEncoder, head, frames: torch.Tensor, batch: int = 512) -> torch.Tensor:
-    """``(N, 2, K, 3, H, W)`` uint8 -> ``(N, 2, K, 1, T)``: the head's standardised prediction of every target."""
-    flat = frames.flatten(0, 2)
-    out = torch.cat([head(encoder(flat[i:i + batch]).mean((1, 2))) for i in range(0, len(flat), batch)])
-    return out.reshape(*frames.shape[:3], 1, -1)
-
-
-def _non_tie(entries) -> list[int]:
-    return [i for i, e in enumerate(entries) if e["verdict"] in (1, 2)]
 
 
 def mlp_reader(train: torch.Tensor, entries, evals: dict, *, steps: int = 600, seed: int = 0) -> dict:
@@ -86,20 +74,14 @@ def mlp_reader(train: torch.Tensor, entries, evals: dict, *, steps: int = 600, s
         ids = _non_tie(ents)
         with torch.no_grad():
             s = score((feats[ids].float().mean(3).flatten(2) - mean) / std).squeeze(-1)
-        said = torch.where(s[:, 1] > s[:, 0], 2, 1)
-        truth = torch.tensor([ents[i]["verdict"] for i in ids])
-        right = (said == truth).tolist()
-        out[name] = accuracy_record(sum(right), len(ids))
-        tasks = [ents[i].get("task") for i in ids]
-        if len(set(tasks)) > 1:
-            out[name]["per_task"] = {t: accuracy_record(sum(r for r, u in zip(right, tasks) if u == t), tasks.count(t))
-                                     for t in sorted(set(tasks))}
+        out[name] = verdict_record(torch.where(s[:, 1] > s[:, 0], 2, 1), ents, ids)
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataset", required=True, help="a validation dataset (its test split: held-out training tasks)")
+    parser.add_argument("--dataset", required=True,
+                        help="a validation dataset (its test split: held-out training tasks)")
     parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out of pretraining")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="probe_readers", help="results/<name>.json")
@@ -125,7 +107,7 @@ def main() -> None:
     pretrain_seconds = time.perf_counter() - start
     pairs = {s: torch.stack([d[i]["frames"] for i in range(len(d))]) for s, d in data.items()}
     feats = {s: pair_features(encoder, f) for s, f in pairs.items()}
-    heads = {s: head_outputs(encoder, head, f) for s, f in pairs.items()}
+    heads = {s: pair_features(encoder, f, head=head) for s, f in pairs.items()}
     sp = [VISION_TARGETS.index("success"), VISION_TARGETS.index("progress")]
     inputs = {"linear": feats, "pooled": {s: f.mean(2, keepdim=True) for s, f in feats.items()},
               "head": heads, "head-sp": {s: h[..., sp] for s, h in heads.items()}, "linear-wd": feats, "mlp": feats}

@@ -144,10 +144,12 @@ def episodes_of(ds: InstructionDataset) -> list[str]:
 
 
 @torch.no_grad()
-def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: int = 512) -> torch.Tensor:
-    """``(N, 2, K, 3, H, W)`` uint8 -> ``(N, 2, K, 1, C)`` pooled features (the probe's input layout)."""
+def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: int = 512, head=None) -> torch.Tensor:
+    """``(N, 2, K, 3, H, W)`` uint8 -> ``(N, 2, K, 1, C)`` pooled features (the probe's input layout); with a
+    :class:`~rlaif.critic.compact.VisionHead` ``head``, its standardised predictions of the targets instead."""
     flat = frames.flatten(0, 2)
-    out = torch.cat([encoder(flat[i:i + batch]).mean((1, 2)) for i in range(0, len(flat), batch)])
+    read = (lambda x: x) if head is None else head
+    out = torch.cat([read(encoder(flat[i:i + batch]).mean((1, 2))) for i in range(0, len(flat), batch)])
     return out.reshape(*frames.shape[:3], 1, -1)
 
 

@@ -444,7 +444,7 @@ def test_pretrain_vision_centres_targets_per_task_and_reverses_the_task_gradient
         pretrain_vision(enc, frames, targets, steps=1, weights=torch.ones(2), ema=1.5, progress=False)
 
 
-def test_pretrain_vision_with_pairs_fits_the_verdict_and_refuses_ties():
+def test_pretrain_vision_pair_loss_reaches_the_encoder_and_refuses_ties():
     from rlaif.critic.compact import CompactVisionEncoder, pretrain_vision
 
     g = torch.Generator().manual_seed(0)
@@ -457,9 +457,10 @@ def test_pretrain_vision_with_pairs_fits_the_verdict_and_refuses_ties():
     for use in (False, True):
         torch.manual_seed(1)
         e = CompactVisionEncoder(channels=8, dim=16)
-        curve, _ = pretrain_vision(e, frames, targets, steps=2, batch_size=4, weights=torch.ones(2),
+        # one step: both runs draw the same target batch, so only the pair loss's gradient can tell them apart
+        curve, _ = pretrain_vision(e, frames, targets, steps=1, batch_size=4, weights=torch.ones(2),
                                    pairs=(pair_frames, verdicts) if use else None, pair_batch=4, progress=False)
-        assert len(curve) == 2 and all(l == l for l in curve)
+        assert len(curve) == 1 and all(l == l for l in curve)
         after[use] = next(e.parameters()).detach().clone()
     assert not torch.equal(after[False], after[True])  # the pair loss's gradient reaches the encoder
     with pytest.raises(ValueError, match="no ties"):

@@ -193,7 +193,8 @@ def build_compact_backbone(train, path: str | Path, recipe: BackboneRecipe, *, p
                "caption_check_loss_other_video": mm["check_loss_other_video"], "captions": mm["captions"],
                "stage1_check_align_loss": mm["check_align_loss"],
                "stage1_train_lm": mm["train_lm"],
-               "vision_frames": int(fit.sum()), "vision_pairs": 0 if pairs is None else len(pairs[1]), "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
+               "vision_frames": int(fit.sum()), "vision_pairs": 0 if pairs is None else len(pairs[1]),
+               "vision_episodes": len(episode_ids) - n_held, "lm_texts": len(texts),
                "vocab": len(tokenizer), "sizes": sizes.__dict__}
 
     def write(tmp: Path) -> None:

@@ -44,7 +44,8 @@ from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
 
-__all__ = ["accuracy_record", "frame_oracle_scores", "vision_scores", "feature_probe", "frame_reader_probe",
+__all__ = ["accuracy_record", "verdict_record", "frame_oracle_scores", "vision_scores", "feature_probe",
+           "frame_reader_probe",
            "binding_scores",
            "verdict_source", "run_diagnostics", "diagnostics_lines"]
 
@@ -57,6 +58,18 @@ def accuracy_record(correct: int, n: int, **extra) -> dict:
 
 def _non_tie(entries: Sequence[dict]) -> list[int]:
     return [i for i, e in enumerate(entries) if e["verdict"] != 0]
+
+
+def verdict_record(said: torch.Tensor, entries: Sequence[dict], ids: Sequence[int]) -> dict:
+    """:func:`accuracy_record` of verdicts ``said`` for ``entries[ids]``, with ``per_task`` when they span tasks."""
+    truth = torch.tensor([entries[i]["verdict"] for i in ids])
+    right = (said == truth).tolist()
+    out = accuracy_record(sum(right), len(ids))
+    tasks = [entries[i].get("task") for i in ids]
+    if len(set(tasks)) > 1:  # which task a split's ceiling is lost on
+        out["per_task"] = {t: accuracy_record(sum(r for r, u in zip(right, tasks) if u == t), tasks.count(t))
+                           for t in sorted(set(tasks))}
+    return out
 
 
 # ------------------------------------------------------------ frame oracle
@@ -123,14 +136,7 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
             continue
         with torch.no_grad():
             said = torch.where((_pair_features(feats[ids]) / std) @ w > 0, 2, 1)
-        truth = torch.tensor([entries[i]["verdict"] for i in ids])
-        out[name] = accuracy_record(int((said == truth).sum()), len(ids))
-        tasks = [entries[i].get("task") for i in ids]
-        if len(set(tasks)) > 1:  # which task a split's ceiling is lost on
-            right = (said == truth).tolist()
-            out[name]["per_task"] = {
-                t: accuracy_record(sum(r for r, u in zip(right, tasks) if u == t), tasks.count(t))
-                for t in sorted(set(tasks))}
+        out[name] = verdict_record(said, entries, ids)
     return out
 
 
