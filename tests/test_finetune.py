@@ -306,7 +306,7 @@ class _PositionBiasedCritic:
 def test_order_swapping_cancels_position_bias(verdict):
     from tensordict import TensorDict
 
-    from rlaif.critic.backend import CriticGPTBackend, _combine
+    from rlaif.critic.backend import CriticGPTBackend, _combine, likeliest_preference
     from rlaif.reward.labeller import CriticLabeller
 
     pix = torch.zeros(3, 2, 4, 3, 8, 8, dtype=torch.uint8)
@@ -327,6 +327,12 @@ def test_order_swapping_cancels_position_bias(verdict):
         assert not b["abstained"].any()
         if verdict in ("scored", "direct"):
             assert b["preference"].tolist() == [0.5] * 3
+    # the distribution behind the labels (what bench_segment_labels reads the critic's confidence from)
+    _, dist = swapped.backend.distribution(pairs)
+    assert dist.shape == (3, 3)
+    assert [likeliest_preference(r) for r in dist] == b["preference"].tolist()  # no NaN row: both orders seen
+    if verdict in ("scored", "direct"):
+        assert torch.allclose(dist[:, 0], dist[:, 2]) and torch.allclose(dist.sum(-1), torch.ones(3))
     hard = _combine(torch.tensor([[1.0, 0, 0], [float("nan")] * 3]), torch.tensor([[1.0, 0, 0], [0, 0, 1.0]]),
                     hard=True)
     assert hard.tolist() == [[1.0, 0, 0], [0, 0, 1.0]]

@@ -17,7 +17,7 @@ from rlaif.data.templates import ANSWER_PREFIX, INSTRUCTIONS, QUESTIONS, VIDEO_T
 from rlaif.envs.tasks import get_task
 from rlaif.reward.labeller import ABSTAIN, Label
 
-__all__ = ["CriticGPTBackend", "critic_prompt", "VERDICT_MODES"]
+__all__ = ["CriticGPTBackend", "critic_prompt", "likeliest_preference", "VERDICT_MODES"]
 
 VERDICT_MODES = {"generate": None, "scored": (0, 1, 2), "binary": (1, 2), "direct": (1, 2)}
 """How the verdict is read: parsed from the reply, the choices scored after the reply's analysis, or (direct)
@@ -25,7 +25,7 @@ scored right after the binary judgement prompt, with nothing generated."""
 _OUTCOMES = (0.0, 0.5, 1.0)  # preference values: segment 0 better, tie, segment 1 better
 
 
-def _outcome(row: torch.Tensor) -> float:
+def likeliest_preference(row: torch.Tensor) -> float:
     """The likeliest preference of a (segment 0, tie, segment 1) distribution; both segments equally likely
     and ahead of a tie (a pure position bias, averaged over both orders) is a tie."""
     if abs(float(row[0] - row[2])) < 1e-6 and float(row[0]) >= float(row[1]):
@@ -126,7 +126,16 @@ class CriticGPTBackend:
         return x
 
     def label(self, pairs: TensorDictBase, hashes: Sequence[str], segment_keys: tuple, pixels_key) -> list[Label]:
-        n = len(hashes)
+        replies, dist = self.distribution(pairs, segment_keys, pixels_key)
+        return [Label(ABSTAIN if bool(torch.isnan(row).any()) else likeliest_preference(row), reply)
+                for reply, row in zip(replies, dist)]
+
+    def distribution(self, pairs: TensorDictBase, segment_keys: tuple = ("segment_0", "segment_1"),
+                     pixels_key="pixels") -> tuple[list[str], torch.Tensor]:
+        """The critic's replies and, per pair, its distribution over (segment 0 better, comparable, segment 1
+        better), both orders combined with ``swap`` (a NaN row: no verdict). :meth:`label` takes the likeliest;
+        the probabilities say how sure the critic is (``benchmarks/bench_segment_labels.py`` reads them)."""
+        n = pairs.shape[0]
         if "task" in pairs.keys():
             tasks = pairs.get("task")
             tasks = tasks.tolist() if hasattr(tasks, "tolist") else [tasks] * n
@@ -136,7 +145,7 @@ class CriticGPTBackend:
             raise ValueError("CriticGPTBackend needs the task: pass task=... or put a 'task' entry in the pair batch")
         frames = torch.stack([self._frames(pairs.get((segment_keys[0], pixels_key))),
                               self._frames(pairs.get((segment_keys[1], pixels_key)))], 1)  # (N, 2, K, 3, H, W)
-        labels: list[Label] = []
+        all_replies, dists = [], []
         for s in range(0, n, self.batch_size):
             sl = slice(s, s + self.batch_size)
             prompts = [critic_prompt(t, binary=self.verdict == "direct") for t in tasks[sl]]
@@ -146,10 +155,9 @@ class CriticGPTBackend:
                 dist = _combine(dist, dist_swapped.flip(-1), hard=self.verdict == "generate")
                 replies = [f"[trajectory 1 = segment 0]\n{a}\n[trajectory 1 = segment 1]\n{b}"
                            for a, b in zip(replies, replies_swapped)]
-            for reply, row in zip(replies, dist):
-                pref = ABSTAIN if bool(torch.isnan(row).any()) else _outcome(row)
-                labels.append(Label(pref, reply))
-        return labels
+            all_replies += replies
+            dists.append(dist)
+        return all_replies, torch.cat(dists) if dists else torch.zeros(0, 3)
 
     def _judge(self, prompts: list[str], frames: torch.Tensor) -> tuple[list[str], torch.Tensor]:
         """Replies and, per pair, a distribution over (segment 0 better, tie, segment 1 better); a NaN row is
