@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,19 +33,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_table, write_json  # noqa: E402
 
 
-def load_run_replay(run: Path):
-    """The replay of a SAC preference run's latest checkpoint, and the run's config."""
+def load_run_replay(run: Path, scratch: Path):
+    """The replay of a SAC preference run's latest checkpoint (memory-mapped under ``scratch``), and the run's
+    config."""
     from rlaif.agents.checkpoint import latest_checkpoint
     from rlaif.agents.training import make_policy_replay
 
+    if not (run / "config.json").exists():
+        raise SystemExit(f"{run}: no config.json; pass a `rlaif train-policy` output directory as --run")
     config = json.loads((run / "config.json").read_text())
     ckpt = latest_checkpoint(run / "checkpoint")
     if ckpt is None or config.get("agent") != "sac" or config.get("reward") != "preference":
         raise SystemExit(f"{run}: need a `rlaif train-policy --agent sac --reward preference` run with a checkpoint "
                          f"(found agent={config.get('agent')!r}, reward={config.get('reward')!r}, checkpoint={ckpt})")
     meta = json.loads((ckpt / "replay" / "replay.json").read_text())
-    replay = make_policy_replay("sac", meta["capacity"], streams=meta["streams"], frames=True,
-                                scratch=run / "bench_scratch")
+    replay = make_policy_replay("sac", meta["capacity"], streams=meta["streams"], frames=True, scratch=scratch)
     replay.loads(ckpt / "replay")
     return replay, config
 
@@ -102,7 +105,8 @@ def main(argv=None) -> int:
     from rlaif.critic.backend import likeliest_preference
     from rlaif.reward.labeller import make_teacher
 
-    replay, config = load_run_replay(args.run)
+    scratch = tempfile.TemporaryDirectory(prefix="bench_segment_labels_")
+    replay, config = load_run_replay(args.run, Path(scratch.name))
     task = config["task"]
     critic = make_teacher("criticgpt", task=task, critic_run=args.critic_run, critic_verdict=args.critic_verdict,
                           critic_swap=not args.no_swap, batch_size=16)
