@@ -53,15 +53,12 @@ def load_run_replay(run: Path, scratch: Path):
 
 
 def draw(replay, n: int, length: int, frames: int, action_repeat: int, seed: int):
-    from rlaif.reward.online import ORACLE_KEYS, ORACLE_REDUCE
+    from rlaif.reward.online import draw_segment_pairs
 
     if length % frames:
         raise SystemExit(f"segment length {length} is not a multiple of --frames {frames}")
-    pairs = replay.sample_segments(n, length, generator=torch.Generator().manual_seed(seed), extra_keys=ORACLE_KEYS,
-                                   stride=length // frames, reduce=ORACLE_REDUCE)
-    for seg in ("segment_0", "segment_1"):
-        pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] / action_repeat
-    return pairs
+    return draw_segment_pairs(replay, n, length, stride=length // frames,
+                              generator=torch.Generator().manual_seed(seed), env_reward_scale=1.0 / action_repeat)
 
 
 def reasons(pairs) -> list[str]:

@@ -42,7 +42,8 @@ from rlaif.reward.model import RewardModel, fit_reward_norm, load_reward_model, 
 from rlaif.reward.training import agreement, label_agreement, preference_epoch
 from rlaif.utils.io import atomic_dir, atomic_save_tensors, atomic_write_text
 
-__all__ = ["ORACLE_KEYS", "SELECTIONS", "FeedbackConfig", "OnlineFeedback", "select_pairs", "train_on_labels"]
+__all__ = ["ORACLE_KEYS", "SELECTIONS", "FeedbackConfig", "OnlineFeedback", "draw_segment_pairs", "select_pairs",
+           "train_on_labels"]
 
 ORACLE_KEYS = ("env_reward", "success", ("info", "obj_to_target"), ("info", "grasp_success"),
                ("info", "near_object"))
@@ -122,6 +123,19 @@ def _member_probabilities(model: RewardModel, pairs: TensorDict, chunk: int = 64
             r1 = model.fast_members(sub["segment_1", "pixels"]).squeeze(-1).sum(-1)
             out.append(torch.sigmoid(r1 - r0))
     return torch.cat(out, 1)
+
+
+def draw_segment_pairs(replay, n: int, segment: int, *, stride: int, generator: torch.Generator,
+                       env_reward_scale: float = 1.0) -> TensorDict:
+    """``n`` query candidates from ``replay`` as the online rounds draw them: pairs of ``segment``-step segments
+    (``FrameReplay.sample_segments``) with a frame every ``stride`` steps and the oracle's god's-eye keys
+    (:data:`ORACLE_KEYS`, reduced per frame by :data:`ORACLE_REDUCE`), the stored ``env_reward`` multiplied by
+    ``env_reward_scale`` (``1 / action_repeat``: one step's reward, as the rule expects)."""
+    pairs = replay.sample_segments(n, segment, generator=generator, extra_keys=ORACLE_KEYS, stride=stride,
+                                   reduce=ORACLE_REDUCE)
+    for seg in ("segment_0", "segment_1"):
+        pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] * env_reward_scale
+    return pairs
 
 
 def select_pairs(model: RewardModel, candidates: TensorDict, n: int, method: str) -> torch.Tensor:
@@ -216,11 +230,8 @@ class OnlineFeedback:
 
     # --------------------------------------------------------------- query
     def _draw(self, replay, n: int, generator: torch.Generator) -> TensorDict:
-        pairs = replay.sample_segments(n, self.config.segment, generator=generator, extra_keys=ORACLE_KEYS,
-                                       stride=self.config.frame_stride, reduce=ORACLE_REDUCE)
-        for seg in ("segment_0", "segment_1"):
-            pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] * self.env_reward_scale
-        return pairs
+        return draw_segment_pairs(replay, n, self.config.segment, stride=self.config.frame_stride,
+                                  generator=generator, env_reward_scale=self.env_reward_scale)
 
     def query(self, replay, step: int) -> dict:
         """One round: draw, select, ask, refit, relabel ``replay``. Returns (and appends to ``rounds.jsonl``)
