@@ -179,7 +179,7 @@ def end_to_end(frames_after_seed: int, size: int, batch: int, seed_frames: int) 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         total = seed_frames + frames_after_seed
-        cmd = [sys.executable, "-m", "recipes.cli", "train-policy", "--out", str(out), "--agent", "drqv2",
+        cmd = [sys.executable, "-m", "rlaif_recipes.cli", "train-policy", "--out", str(out), "--agent", "drqv2",
                "--reward", "env", "--preset", "paper", "--frames", str(total), "--seed-frames", str(seed_frames),
                "--image-size", str(size), "--batch-size", str(batch), "--eval-every", str(10 * total),
                "--eval-episodes", "1", "--frames-per-batch", "10", "--no-eval-video", "--no-progress",

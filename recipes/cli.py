@@ -10,19 +10,19 @@ import importlib
 import sys
 from typing import Sequence
 
-from recipes._config import InputError, parse_config
+from rlaif_recipes._config import InputError, parse_config
 
 COMMANDS = {
-    "collect": ("recipes.collect", "record graded-quality Meta-World episodes into a trajectory store"),
-    "dataset": ("recipes.dataset", "build the critic's instruction dataset (collects trajectories if needed)"),
-    "finetune": ("recipes.finetune", "fine-tune the CriticGPT video critic (LoRA + projector; torchrun for DDP)"),
-    "evaluate-critic": ("recipes.evaluate_critic", "Table 1: judgement accuracy of critic checkpoints per split"),
-    "evaluate-tasks": ("recipes.evaluate_tasks", "Table 1 of a critic on Meta-World tasks of your choice it never saw"),
-    "train-reward": ("recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
-    "train-policy": ("recipes.train_policy", "train DrQ-v2 (pixels) or SAC (state) with the env, sparse, reward-model or LIV reward"),
-    "compare-rewards": ("recipes.compare_rewards", "tasks x seeds x rewards (CPU: SAC on state; paper: DrQ-v2): success table and plots"),
-    "pipeline": ("recipes.pipeline", "the whole paper in one resumable run directory (--preset cpu | paper | smoke)"),
-    "report": ("recipes.report", "RUN_DIR: the HTML + markdown report of a pipeline run"),
+    "collect": ("rlaif_recipes.collect", "record graded-quality Meta-World episodes into a trajectory store"),
+    "dataset": ("rlaif_recipes.dataset", "build the critic's instruction dataset (collects trajectories if needed)"),
+    "finetune": ("rlaif_recipes.finetune", "fine-tune the CriticGPT video critic (LoRA + projector; torchrun for DDP)"),
+    "evaluate-critic": ("rlaif_recipes.evaluate_critic", "Table 1: judgement accuracy of critic checkpoints per split"),
+    "evaluate-tasks": ("rlaif_recipes.evaluate_tasks", "Table 1 of a critic on Meta-World tasks of your choice it never saw"),
+    "train-reward": ("rlaif_recipes.train_reward", "fit a pixel reward model to critic preferences (PEBBLE loss)"),
+    "train-policy": ("rlaif_recipes.train_policy", "train DrQ-v2 (pixels) or SAC (state) with the env, sparse, reward-model or LIV reward"),
+    "compare-rewards": ("rlaif_recipes.compare_rewards", "tasks x seeds x rewards (CPU: SAC on state; paper: DrQ-v2): success table and plots"),
+    "pipeline": ("rlaif_recipes.pipeline", "the whole paper in one resumable run directory (--preset cpu | paper | smoke)"),
+    "report": ("rlaif_recipes.report", "RUN_DIR: the HTML + markdown report of a pipeline run"),
 }
 
 

@@ -14,7 +14,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 
 import rlaif  # noqa: F401  (selects the headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, start_run
+from rlaif_recipes._config import cfg, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS, get_task
 from rlaif.utils import contact_sheet, write_video, write_png

@@ -6,7 +6,7 @@ scale (300K frames; a GPU).
 
 For each task: a reward model per ``--reward-models name=DIR`` entry (``DIR``
 may contain ``{task}``); with none given, an oracle-labelled one is trained
-here by ``recipes.train_reward.run`` (``OUT/reward/TASK_oracle``). The LIV
+here by ``rlaif_recipes.train_reward.run`` (``OUT/reward/TASK_oracle``). The LIV
 row uses a compact LIV trained on the same task's episodes (``OUT/liv/TASK``)
 unless ``--liv DIR`` is given. Then ``rlaif train-policy`` runs for every
 (task, reward, seed) into ``OUT/runs/TASK/REWARD/seedS``; a run with a
@@ -33,8 +33,8 @@ from typing import Optional
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 
-from recipes._config import apply_preset, cfg, require_dir, start_run
-from recipes.train_policy import TrainPolicyConfig
+from rlaif_recipes._config import apply_preset, cfg, require_dir, start_run
+from rlaif_recipes.train_policy import TrainPolicyConfig
 from rlaif.agents import REWARDS
 from rlaif.envs import get_task
 
@@ -150,7 +150,7 @@ def _reward_models(config: CompareRewardsConfig, out: Path, task: str) -> dict[s
                 raise SystemExit(f"--reward-models {name}={path}: no reward model there (model.json missing)")
             models[name] = path
         return models
-    from recipes.train_reward import TrainRewardConfig, run as train_reward
+    from rlaif_recipes.train_reward import TrainRewardConfig, run as train_reward
 
     root = out / "reward" / f"{task}_oracle"
     if not (root / "reward_model" / "model.json").exists() or not (root / "metrics.json").exists():
@@ -231,7 +231,7 @@ def _runs_on(config: CompareRewardsConfig, label: str, seed: int) -> bool:
 
 def _train_one(policy_config: TrainPolicyConfig) -> str:
     """One policy run (the body of a worker process)."""
-    from recipes.train_policy import run as train_policy
+    from rlaif_recipes.train_policy import run as train_policy
 
     train_policy(policy_config)
     return policy_config.out

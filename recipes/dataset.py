@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import apply_preset, cfg, start_run
+from rlaif_recipes._config import apply_preset, cfg, start_run
 from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
 from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 from rlaif.envs import TEST_TASKS, TRAIN_TASKS

@@ -26,7 +26,7 @@ from typing import Optional
 import rlaif  # noqa: F401
 import torch
 
-from recipes._config import cfg, require_dir, start_run
+from rlaif_recipes._config import cfg, require_dir, start_run
 from rlaif.critic.checkpoint import CriticSpec, build_critic, load_trainable
 from rlaif.critic.training import FRACTIONS
 from rlaif.critic.evaluate import (TABLE1_COLUMNS, judge_direct, judge_split, judge_swapped, missing_direct,

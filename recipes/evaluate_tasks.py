@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, start_run
+from rlaif_recipes._config import cfg, start_run
 from rlaif.envs.tasks import get_task
 from rlaif.utils import atomic_write_text
 
@@ -75,7 +75,7 @@ def critic_dataset_manifest(critic_run: Path) -> dict:
 
 
 def run(config: EvaluateTasksConfig) -> dict:
-    from recipes.evaluate_critic import EvaluateCriticConfig, run as evaluate
+    from rlaif_recipes.evaluate_critic import EvaluateCriticConfig, run as evaluate
     from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
     from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 

@@ -12,7 +12,7 @@ Writes ``OUT/checkpoints/frac_0.125|0.25|0.5|1/`` (adapters + projector,
 safetensors; Table 1's rows), ``OUT/state/`` (resume: trainable weights,
 optimizer, scheduler, step), ``OUT/metrics.json``, TorchRL CSV logs. A killed run
 resumes from its last state. Data parallel: ``torchrun --nproc-per-node N -m
-recipes.cli finetune ...`` (gloo on CPU, nccl on GPUs); the global batch is split
+rlaif_recipes.cli finetune ...`` (gloo on CPU, nccl on GPUs); the global batch is split
 over processes and the loss is averaged over the whole batch's answer tokens,
 so N processes compute the same update as one.
 """
@@ -31,7 +31,7 @@ import rlaif  # noqa: F401  (headless GL backend first)
 import torch
 import torch.distributed as dist
 
-from recipes._config import InputError, cfg, require_dir, start_run
+from rlaif_recipes._config import InputError, cfg, require_dir, start_run
 from rlaif.critic import CompactConfig
 from rlaif.critic.backbone import BackboneRecipe, build_compact_backbone, check_extra_vision_stores, vision_refused_tasks
 from rlaif.critic.checkpoint import CriticSpec, build_critic

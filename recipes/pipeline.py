@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from recipes._config import cfg, config_to_dict
+from rlaif_recipes._config import cfg, config_to_dict
 from rlaif.pipeline import (
     Manifest, Stage, join_overrides, launch_torchrun, run_stages, settings_without, stage_state, tree_digest,
 )
@@ -62,19 +62,19 @@ __all__ = ["PipelineConfig", "STAGES", "PRESETS", "run", "tree_digest", "stage_s
 
 
 STAGES: tuple[Stage, ...] = (
-    Stage("dataset", "recipes.dataset", "dataset", (), ("dataset.json", "card.md"),
+    Stage("dataset", "rlaif_recipes.dataset", "dataset", (), ("dataset.json", "card.md"),
           "collect graded trajectories and build the instruction dataset"),
-    Stage("finetune", "recipes.finetune", "critic", ("dataset",), ("critic.json", "checkpoints/frac_1"),
+    Stage("finetune", "rlaif_recipes.finetune", "critic", ("dataset",), ("critic.json", "checkpoints/frac_1"),
           "fine-tune CriticGPT (frozen encoder + LM, LoRA + projector)"),
-    Stage("evaluate-critic", "recipes.evaluate_critic", "table1", ("dataset", "finetune"),
+    Stage("evaluate-critic", "rlaif_recipes.evaluate_critic", "table1", ("dataset", "finetune"),
           ("table1.json", "table1_binary.json", "table1_direct.json", "diagnostics.json"),
           "Table 1: the critic's accuracy per split, and the diagnostics of where it fails"),
-    Stage("train-reward", "recipes.train_reward", "reward", ("dataset", "finetune"),
+    Stage("train-reward", "rlaif_recipes.train_reward", "reward", ("dataset", "finetune"),
           ("{task}/reward_model/model.json", "{task}/liv/liv.json", "{task}/reward_quality.json"),
           "label segment pairs with the critic, train the reward model (PEBBLE loss), Figure 5"),
-    Stage("compare-rewards", "recipes.compare_rewards", "policy", ("finetune", "train-reward"),
+    Stage("compare-rewards", "rlaif_recipes.compare_rewards", "policy", ("finetune", "train-reward"),
           ("results.json", "success_curves.png"), "train policies with sparse / LIV / critic reward, Figures 3-4"),
-    Stage("report", "recipes.report", "report", ("dataset", "evaluate-critic", "train-reward", "compare-rewards"),
+    Stage("report", "rlaif_recipes.report", "report", ("dataset", "evaluate-critic", "train-reward", "compare-rewards"),
           ("report.html", "report.md"), "write the HTML + markdown report"),
 )
 _BY_NAME = {s.name: s for s in STAGES}
@@ -290,7 +290,7 @@ def _check_paper_requirements(config: PipelineConfig, todo: list[Stage]) -> None
 
 def _run_stage(config: PipelineConfig, stage: Stage, configs: list[Any], run_dir: Path) -> None:
     if stage.name == "finetune" and config.finetune_procs > 1:
-        launch_torchrun(["recipes.cli", "finetune"], config.finetune_procs, config_to_dict(configs[0]),
+        launch_torchrun(["rlaif_recipes.cli", "finetune"], config.finetune_procs, config_to_dict(configs[0]),
                         run_dir / ".pipeline" / "finetune.json")
         return
     module = importlib.import_module(stage.module)

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Optional
 
 import rlaif  # noqa: F401  (headless GL backend first)
-from recipes._config import cfg
+from rlaif_recipes._config import cfg
 from rlaif.eval.report import DEFAULT_TITLE, write_report
 
 POSITIONAL = "run"  # `rlaif report RUN_DIR`

@@ -44,7 +44,7 @@ import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 import torch
 
-from recipes._config import apply_preset, cfg, start_run
+from rlaif_recipes._config import apply_preset, cfg, start_run
 from rlaif.agents import (
     AGENTS, REWARDS, LoopConfig, PolicyEnvConfig, make_agent, make_policy_env, make_policy_replay, saved_reward_norm,
     train_policy_loop,

@@ -27,7 +27,7 @@ import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import torch
 from tqdm.auto import tqdm
 
-from recipes._config import InputError, cfg, require_dir, start_run
+from rlaif_recipes._config import InputError, cfg, require_dir, start_run
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
 from rlaif.envs import get_task
 from rlaif.reward import RewardModel, RewardModelConfig, fit_reward_norm, save_reward_model

@@ -25,7 +25,7 @@ def cli_refusal(capsys, *argv):
     """Run ``rlaif ARGV`` in this process (the CLI's own ``main``: parsing, config checks, the recipe's input
     checks) and return ``(exit status, stderr)``. Costs no interpreter start-up, unlike a subprocess; each test
     that uses it also runs one case through a real process."""
-    from recipes.cli import main
+    from rlaif_recipes.cli import main
 
     try:
         code = main(list(argv))

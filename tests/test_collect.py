@@ -89,7 +89,7 @@ def test_rerun_with_other_arguments_is_refused(tmp_path):
 
 
 def _cli(out, **kw):
-    cmd = [sys.executable, "-m", "recipes.cli", "collect", "--out", str(out), *CLI_ARGS]
+    cmd = [sys.executable, "-m", "rlaif_recipes.cli", "collect", "--out", str(out), *CLI_ARGS]
     return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, **kw)
 
 

@@ -6,7 +6,7 @@ from typing import Optional
 
 import pytest
 
-from recipes._config import InputError, cfg, parse_config, start_run
+from rlaif_recipes._config import InputError, cfg, parse_config, start_run
 
 
 @dataclass
@@ -54,7 +54,7 @@ def test_unknown_file_fields_are_refused(tmp_path, capsys):
     (["compare-rewards", "--camera", "corner9"], "unknown camera 'corner9'"),
 ])
 def test_missing_inputs_are_refused_before_any_work(tmp_path, capsys, argv, message):
-    from recipes.cli import main
+    from rlaif_recipes.cli import main
 
     out = tmp_path / "out"
     argv = [a.format(tmp=tmp_path) for a in argv] + ["--out", str(out)]

@@ -117,7 +117,7 @@ def test_rebuild_with_other_config_is_refused(built, store):
 def test_sigkill_then_resume_builds_the_same_dataset(built, store, tmp_path):
     ref_out, _ = built
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "recipes.cli", "dataset", "--store", str(store), "--out", str(out),
+    args = [sys.executable, "-m", "rlaif_recipes.cli", "dataset", "--store", str(store), "--out", str(out),
             "--pairs-per-task", "12", "--test-pairs-per-task", "12", "--hard-pairs-per-task", "4", "--segment-length", "250", "--frame-stride", "10",
             "--num-frames", "6", "--no-progress", "--train-tasks", ",".join(TRAIN), "--test-tasks", ",".join(TEST),
             "--per-task-sets", "plate-slide-side,button-press-topdown-wall", "--video-scale", "1"]
@@ -211,7 +211,7 @@ def test_bad_segment_index_and_unknown_split(broken):
 
 def test_recipe_collects_then_builds(tmp_path):
     out = tmp_path / "ds"
-    args = [sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), "--train-tasks", "plate-slide-side",
+    args = [sys.executable, "-m", "rlaif_recipes.cli", "dataset", "--out", str(out), "--train-tasks", "plate-slide-side",
             "--test-tasks", "reach", "--per-task-sets", "plate-slide-side", "--episodes-per-task", "6",
             "--image-size", "32", "--pairs-per-task", "4", "--test-pairs-per-task", "4", "--hard-pairs-per-task", "2",
             "--workers", "1", "--no-progress"]
@@ -230,7 +230,7 @@ def test_overwrite_as_the_error_advises_keeps_the_collected_store(store, tmp_pat
     dataset's own files and keeps the trajectories the build collected into OUT/trajectories."""
     out = tmp_path / "ds"
     shutil.copytree(store, out / "trajectories")  # what `rlaif dataset` without --store collects there
-    base = [sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), "--pairs-per-task", "4",
+    base = [sys.executable, "-m", "rlaif_recipes.cli", "dataset", "--out", str(out), "--pairs-per-task", "4",
             "--test-pairs-per-task", "4", "--hard-pairs-per-task", "2", "--segment-length", "250", "--frame-stride",
             "10", "--num-frames", "6", "--no-progress", "--train-tasks", ",".join(TRAIN), "--test-tasks",
             ",".join(TEST), "--per-task-sets", "plate-slide-side", "--episodes-per-task", "8", "--image-size", "32",
@@ -259,7 +259,7 @@ def test_bad_arguments_are_refused_before_any_collection(tmp_path, capsys):
     ]
     for i, (extra, message) in enumerate(cases):
         if i == 0:  # through a real process once: the exit status and message a shell sees
-            proc = subprocess.run([sys.executable, "-m", "recipes.cli", "dataset", "--out", str(out), *extra],
+            proc = subprocess.run([sys.executable, "-m", "rlaif_recipes.cli", "dataset", "--out", str(out), *extra],
                                   capture_output=True, text=True, timeout=120)
             code, err = proc.returncode, proc.stderr
         else:

@@ -91,7 +91,7 @@ def test_replay_stored_returns_every_row_or_a_uniform_subset():
 
 def test_train_policy_with_unsupervised_pretraining_resets_the_critic_once(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "recipes.cli", "train-policy", "--out", str(out), "--task", "reach", "--agent", "sac",
+    cmd = [sys.executable, "-m", "rlaif_recipes.cli", "train-policy", "--out", str(out), "--task", "reach", "--agent", "sac",
            "--reward", "env", "--frames", "600", "--seed-frames", "100", "--unsup-frames", "200",
            "--action-repeat", "2", "--eval-every", "600", "--hidden-dim", "32", "--batch-size", "16",
            "--eval-episodes", "1", "--frames-per-batch", "25", "--no-progress", "--no-eval-video"]
@@ -108,7 +108,7 @@ def test_train_policy_with_unsupervised_pretraining_resets_the_critic_once(tmp_p
 
 
 def test_unsupervised_pretraining_is_refused_for_drqv2_before_any_work(tmp_path):
-    from recipes.train_policy import TrainPolicyConfig
+    from rlaif_recipes.train_policy import TrainPolicyConfig
 
     with pytest.raises(ValueError, match="needs --agent sac"):
         TrainPolicyConfig(out=str(tmp_path / "a"), agent="drqv2", reward="env", unsup_frames=1000)

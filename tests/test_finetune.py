@@ -38,9 +38,9 @@ def dataset(tmp_path_factory):
 def _finetune(out, dataset, *extra, torchrun=0, check=True):
     if torchrun:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(torchrun), "--master-port",
-               str(29500 + os.getpid() % 1000), "-m", "recipes.cli", "finetune"]
+               str(29500 + os.getpid() % 1000), "-m", "rlaif_recipes.cli", "finetune"]
     else:
-        cmd = [sys.executable, "-m", "recipes.cli", "finetune"]
+        cmd = [sys.executable, "-m", "rlaif_recipes.cli", "finetune"]
     proc = subprocess.run(cmd + ["--out", str(out), "--dataset", str(dataset), *TINY, *extra],
                           capture_output=True, text=True)
     if check:
@@ -100,7 +100,7 @@ def test_ddp_two_processes_match_one(reference, dataset, tmp_path):
 def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path):
     out = tmp_path / "killed"
     shutil.copytree(reference / "backbone", out / "backbone")
-    cmd = [sys.executable, "-m", "recipes.cli", "finetune", "--out", str(out), "--dataset", str(dataset), *TINY,
+    cmd = [sys.executable, "-m", "rlaif_recipes.cli", "finetune", "--out", str(out), "--dataset", str(dataset), *TINY,
            "--epochs", "2", "--save-every", "2"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -123,7 +123,7 @@ def test_sigkill_then_resume_matches_uninterrupted(reference, dataset, tmp_path)
 
 def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
     out = tmp_path / "eval"
-    cmd = [sys.executable, "-m", "recipes.cli", "evaluate-critic", "--out", str(out), "--runs", str(reference),
+    cmd = [sys.executable, "-m", "rlaif_recipes.cli", "evaluate-critic", "--out", str(out), "--runs", str(reference),
            "--dataset", str(dataset), "--max-pairs", "3", "--train-max-pairs", "3", "--diagnostic-pairs", "3",
            "--max-new-tokens", "8", "--fractions", "0.5,1", "--no-progress"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -201,7 +201,7 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
 
 
 def test_evaluate_tasks_scores_unseen_tasks_and_refuses_training_ones(reference, tmp_path):
-    base = [sys.executable, "-m", "recipes.cli", "evaluate-tasks", "--critic-run", str(reference),
+    base = [sys.executable, "-m", "rlaif_recipes.cli", "evaluate-tasks", "--critic-run", str(reference),
             "--episodes-per-task", "4", "--pairs-per-task", "6", "--hard-pairs-per-task", "2", "--workers", "1",
             "--no-progress"]
     refused = subprocess.run(base + ["--tasks", "plate-slide-side", "--out", str(tmp_path / "no")],

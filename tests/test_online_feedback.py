@@ -125,7 +125,7 @@ def test_rounds_spend_the_budget_refit_relabel_and_restore(tmp_path):
     assert len(open(tmp_path / "labels.jsonl").readlines()) == 12
     # the replay now holds the model's reward of each stored frame
     rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
-    want = torch.where(rows["first"], torch.zeros(len(rb), 1), fb.reward(rows["pixels"]))
+    want = torch.where(rows["first"], torch.zeros(len(rb), 1), fb.reward(rows))
     torch.testing.assert_close(rows["reward"], want)
     # the refit learnt the labels: later episodes (more reward, or success) get more reward
     fb.save()
@@ -133,7 +133,7 @@ def test_rounds_spend_the_budget_refit_relabel_and_restore(tmp_path):
                               tmp_path / "fb", model=RewardModel(RewardModelConfig(channels=4, hidden=16,
                                                                                    ensemble_size=2)), seed=3)
     assert restored.load() and restored.labels_used == 12 and restored.labelled.shape == (12,)
-    torch.testing.assert_close(restored.reward(rows["pixels"]), fb.reward(rows["pixels"]))
+    torch.testing.assert_close(restored.reward(rows), fb.reward(rows))
     assert [json.loads(x)["round"] for x in open(tmp_path / "fb" / "rounds.jsonl")] == [0, 1]
     assert load_reward_model(tmp_path / "fb" / "state" / "reward_model").config.ensemble_size == 2
 
@@ -149,21 +149,21 @@ def test_normalised_reward_is_standardised_on_the_labelled_frames_keeps_order_an
                               model=RewardModel(RewardModelConfig(channels=4, hidden=16, ensemble_size=2)), seed=1)
 
     fb = make()
-    assert fb.reward(torch.zeros(2, 3, 32, 32, dtype=torch.uint8)).shape == (2, 1)  # identity before any round
+    assert fb.reward(TensorDict({"pixels": torch.zeros(2, 3, 32, 32, dtype=torch.uint8)}, [2])).shape == (2, 1)  # identity before any round
     record = fb.query(rb, 10)
     frames = torch.cat([fb.labelled["segment_0", "pixels"], fb.labelled["segment_1", "pixels"]]).flatten(0, 1)
-    r = fb.reward(frames)
+    r = fb.reward(TensorDict({"pixels": frames}, [frames.shape[0]]))
     assert abs(float(r.mean())) < 1e-4 and abs(float(r.std()) - 1.0) < 1e-3  # the 80 labelled frames, all drawn
     raw = fb.model.predict(frames)
     assert record["reward_norm"] == fb.norm and fb.norm["scale"] == pytest.approx(float(raw.std()), rel=1e-5)
     torch.testing.assert_close(r, (raw - fb.norm["loc"]) / fb.norm["scale"])
     rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
     torch.testing.assert_close(rows["reward"], torch.where(rows["first"], torch.zeros(len(rb), 1),
-                                                           fb.reward(rows["pixels"])))  # the relabel is normalised
+                                                           fb.reward(rows)))  # the relabel is normalised
     fb.save()
     restored = make()
     assert restored.load() and restored.norm == fb.norm
-    torch.testing.assert_close(restored.reward(rows["pixels"]), fb.reward(rows["pixels"]))
+    torch.testing.assert_close(restored.reward(rows), fb.reward(rows))
     final = fb.save_final(tmp_path / "final")
     assert json.loads((final / "model.json").read_text())["reward_norm"] == fb.norm
 
@@ -250,7 +250,7 @@ ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "preference", "--teac
 
 
 def _cmd(out, endpoint):
-    return [sys.executable, "-m", "recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE]
+    return [sys.executable, "-m", "rlaif_recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE]
 
 
 class _FailingTeacher(_Teacher):
@@ -348,7 +348,7 @@ def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teac
 
 
 def test_online_arguments_are_checked_before_any_work(tmp_path):
-    from recipes.train_policy import TrainPolicyConfig
+    from rlaif_recipes.train_policy import TrainPolicyConfig
 
     with pytest.raises(ValueError, match="--teacher criticgpt needs --critic-run"):
         TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="criticgpt")

@@ -12,14 +12,14 @@ import time
 import pytest
 from conftest import cli_refusal
 
-from recipes.pipeline import PipelineConfig, parse_overrides
+from rlaif_recipes.pipeline import PipelineConfig, parse_overrides
 from rlaif.pipeline import join_overrides as _join_overrides, tree_digest
 
 STAGES = ["dataset", "finetune", "evaluate-critic", "train-reward", "compare-rewards", "report"]
 
 
 def _pipeline(run_dir, *extra, timeout=600):
-    cmd = [sys.executable, "-m", "recipes.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir),
+    cmd = [sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir),
            "--no-progress", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
@@ -104,7 +104,7 @@ def test_changed_settings_rerun_that_stage_and_what_reads_it(run_dir):
 
 def test_a_killed_stage_resumes_keeping_its_finished_work(run_dir):
     first = run_dir / "policy" / "runs" / "reach" / "sparse" / "seed0" / "metrics.json"
-    args = [sys.executable, "-m", "recipes.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir),
+    args = [sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--preset", "smoke", "--out", str(run_dir),
             "--no-progress", "--force", "compare-rewards"]
     t0 = time.time_ns()
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -143,14 +143,14 @@ def test_bad_input_is_refused_at_the_boundary(tmp_path, capsys):
     ]
     for i, (extra, message) in enumerate(cases):
         if i == 0:  # through a real process once: the exit status and message a shell sees
-            proc = subprocess.run([sys.executable, "-m", "recipes.cli", "pipeline", "--out", str(tmp_path / "x"),
+            proc = subprocess.run([sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--out", str(tmp_path / "x"),
                                    *extra], capture_output=True, text=True, timeout=120)
             code, err = proc.returncode, proc.stderr
         else:
             code, err = cli_refusal(capsys, "pipeline", "--out", str(tmp_path / "x"), *extra)
         assert code != 0 and message in err, (extra, err[-1500:])
     if not __import__("torch").cuda.is_available():  # the paper preset needs a GPU: said before any work
-        proc = subprocess.run([sys.executable, "-m", "recipes.cli", "pipeline", "--preset", "paper", "--out",
+        proc = subprocess.run([sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--preset", "paper", "--out",
                                str(tmp_path / "p"), "--llava-dir", str(tmp_path)], capture_output=True, text=True,
                               timeout=120)
         assert proc.returncode != 0 and "torch sees none here" in proc.stderr
@@ -170,7 +170,7 @@ def test_overrides_parse_into_typed_fields():
 def test_cpu_preset_wires_the_online_critic_row(tmp_path):
     """The cpu preset's policy stage learns a reward online from the pipeline's own critic, before that critic
     exists (configs are built at planning time, inputs are checked when a stage runs)."""
-    from recipes.pipeline import _BY_NAME, stage_configs
+    from rlaif_recipes.pipeline import _BY_NAME, stage_configs
 
     config = PipelineConfig(preset="cpu", out=str(tmp_path / "run"))
     [cmp] = stage_configs(config, tmp_path / "run", _BY_NAME["compare-rewards"])

@@ -23,7 +23,7 @@ TINY = ["--task", "reach", "--image-size", "32", "--hidden-dim", "32", "--batch-
 
 
 def _cmd(command, out, *args):
-    return [sys.executable, "-m", "recipes.cli", command, "--out", str(out), *args]
+    return [sys.executable, "-m", "rlaif_recipes.cli", command, "--out", str(out), *args]
 
 
 def _run(command, out, *args, timeout=240):
@@ -147,7 +147,7 @@ def test_train_policy_resumes_after_sigkill(tmp_path):
 
 
 def test_train_policy_rejects_bad_arguments(tmp_path):
-    from recipes.train_policy import TrainPolicyConfig
+    from rlaif_recipes.train_policy import TrainPolicyConfig
 
     cases = [
         ({"reward": "reward_model"}, "needs --reward-model DIR"),
@@ -203,7 +203,7 @@ def test_the_comparison_summarises_online_feedback_per_row(tmp_path):
 
 
 def test_compare_rewards_workers_run_seed_by_seed_and_match_one_worker(tmp_path):
-    from recipes.compare_rewards import CompareRewardsConfig, run
+    from rlaif_recipes.compare_rewards import CompareRewardsConfig, run
 
     common = dict(tasks=("reach",), seeds=(0, 1), rewards=("env", "sparse"), frames=100, seed_frames=50,
                   eval_every=100, eval_episodes=1, hidden_dim=16, batch_size=8, progress=False)
@@ -372,7 +372,7 @@ def test_a_tampered_checkpoint_is_refused_not_executed(tmp_path):
 
 def test_a_reward_is_refused_on_frames_it_was_not_trained_on(tmp_path):
     """model.json / liv.json carry the frames' size and camera; a mismatch fails at the boundary, naming both."""
-    from recipes.train_policy import TrainPolicyConfig
+    from rlaif_recipes.train_policy import TrainPolicyConfig
     from rlaif.envs import make_metaworld_env
     from rlaif.reward import RewardModelTransform, load_reward_model
     from torchrl.envs import TransformedEnv

@@ -17,7 +17,7 @@ ARGS = ["--task", "reach", "--episodes", "6", "--image-size", "32", "--segment-f
 
 
 def _run(out, epochs, **kw):
-    return subprocess.Popen([sys.executable, "-m", "recipes.cli", "train-reward", "--out", str(out),
+    return subprocess.Popen([sys.executable, "-m", "rlaif_recipes.cli", "train-reward", "--out", str(out),
                              "--epochs", str(epochs), *ARGS, *kw.get("extra", [])],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 

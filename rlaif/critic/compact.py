@@ -20,7 +20,7 @@ have, with supervision that costs nothing:
    language and the answer format but has never seen a video.
 
 Both are then frozen and fine-tuned exactly as the paper's critic: LoRA on the
-LM's projections plus the trained projector (:mod:`recipes.finetune`).
+LM's projections plus the trained projector (:mod:`rlaif_recipes.finetune`).
 """
 
 from __future__ import annotations
