@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Optional
 
 import rlaif  # noqa: F401  (headless GL backend first)
-from rlaif_recipes._config import cfg
+from rlaif_recipes._config import InputError, cfg
 from rlaif.eval.report import DEFAULT_TITLE, write_report
 
 POSITIONAL = "run"  # `rlaif report RUN_DIR`
@@ -39,12 +39,11 @@ class ReportConfig:
     out: Optional[str] = cfg(None, "output directory; default RUN/report")
     title: str = cfg(DEFAULT_TITLE, "report title")
 
-    def __post_init__(self) -> None:
-        if not Path(self.run).is_dir():
-            raise ValueError(f"run directory {self.run} does not exist; pass the --out of `rlaif pipeline`")
-
 
 def run(config: ReportConfig) -> dict:
+    # checked here, not in the config: `rlaif pipeline --dry-run` builds this config before the run directory exists
+    if not Path(config.run).is_dir():
+        raise InputError(f"run directory {config.run} does not exist; pass the --out of `rlaif pipeline`")
     return write_report(config.run, config.out, title=config.title)
 
 

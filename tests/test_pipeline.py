@@ -157,6 +157,20 @@ def test_bad_input_is_refused_at_the_boundary(tmp_path, capsys):
         assert not (tmp_path / "p" / "dataset").exists()
 
 
+def test_dry_run_on_a_fresh_checkout_lists_every_stage_and_creates_nothing(tmp_path, capsys):
+    """`rlaif pipeline --dry-run` where no run exists yet: the default --out and a new one, from a bare folder."""
+    for extra in ([], ["--out", "runs/new"]):
+        proc = subprocess.run([sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--dry-run", *extra],
+                              cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        rows = [line.split() for line in proc.stdout.splitlines() if line.strip()]
+        assert [r[0] for r in rows] == STAGES and all(" ".join(r[2:]) == "never run" for r in rows), proc.stdout
+        assert list(tmp_path.iterdir()) == []  # nothing written, not even the run directory
+    # the report's own command still refuses a missing run directory, as a usage error
+    code, err = cli_refusal(capsys, "report", str(tmp_path / "nowhere"))
+    assert code == 2 and "run directory" in err and "does not exist" in err and "Traceback" not in err
+
+
 def test_overrides_parse_into_typed_fields():
     joined = _join_overrides(["compare-rewards.rewards=sparse", "env", "finetune.epochs=2.5",
                               "compare-rewards.reward_models=a=DIR"])
