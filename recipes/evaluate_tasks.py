@@ -1,7 +1,7 @@
 """``rlaif evaluate-tasks``: does a fine-tuned critic transfer to Meta-World tasks of your choice?
 
-For tasks that the critic never saw in training (refused otherwise: the
-critic's dataset manifest names its training tasks), this collects graded
+For tasks that the critic never saw in training (a task of the training split
+of the critic's dataset is refused, before any work), this collects graded
 episodes with the recording settings of the critic's own dataset
 (``OUT/trajectories``), builds pairs with the same rule, segment length,
 frames and analysis style (``OUT/dataset``, every task a test task), and
@@ -11,7 +11,7 @@ task in ``OUT/per_task.json`` / ``.md``). Every step resumes when rerun.
 
 Example::
 
-    rlaif evaluate-tasks --critic-run runs/pipeline/critic --tasks door-lock,window-close \\
+    rlaif evaluate-tasks --critic-run runs/pipeline/critic --tasks door-lock,door-unlock \\
         --out runs/transfer
 """
 
@@ -22,9 +22,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
-from rlaif_recipes._config import cfg, start_run
-from rlaif.envs.tasks import get_task
+from rlaif_recipes._config import InputError, cfg, start_run
+from rlaif.envs.tasks import ALL_TASKS, get_task
 from rlaif.utils import atomic_write_text
+
+
+DEFAULT_TASKS = ("door-lock", "door-unlock")
+"""Two tasks outside both of the registry's splits (:data:`rlaif.envs.TRAIN_TASKS`, :data:`rlaif.envs.TEST_TASKS`):
+no critic built with the default dataset saw them."""
 
 
 @dataclass
@@ -32,8 +37,8 @@ class EvaluateTasksConfig:
     """Table 1 of a fine-tuned critic on Meta-World tasks it never saw in training."""
 
     critic_run: str = cfg("runs/critic", "fine-tuning run directory (rlaif finetune --out)")
-    tasks: tuple[str, ...] = cfg(("door-lock", "window-close"), "Meta-World tasks to score (not the critic's "
-                                                                 "training tasks)")
+    tasks: tuple[str, ...] = cfg(DEFAULT_TASKS, "Meta-World tasks to score, none of the critic's training split "
+                                                "(default: two tasks outside both of the registry's splits)")
     out: str = cfg("runs/evaluate_tasks", "output directory")
     episodes_per_task: int = cfg(20, "graded episodes collected per task")
     pairs_per_task: int = cfg(80, "pairs per task in the Test column (ties are drawn and then excluded)")
@@ -64,32 +69,42 @@ def critic_dataset_manifest(critic_run: Path) -> dict:
     """The manifest of the dataset a fine-tuning run was trained on (its recording and pairing settings)."""
     config_path = critic_run / "config.json"
     if not config_path.exists() or not (critic_run / "critic.json").exists():
-        raise FileNotFoundError(f"{critic_run} is not a fine-tuning run (no config.json / critic.json); "
-                                f"train one with `rlaif finetune --out {critic_run}`")
+        raise InputError(f"{critic_run} is not a fine-tuning run (no config.json / critic.json); "
+                         f"train one with `rlaif finetune --out {critic_run}`")
     dataset = Path(json.loads(config_path.read_text())["dataset"])
     manifest = dataset / "dataset.json"
     if not manifest.exists():
-        raise FileNotFoundError(f"the critic's dataset {dataset} is gone ({manifest.name} missing): its recording "
-                                "and pairing settings are needed to build comparable pairs")
+        raise InputError(f"the critic's dataset {dataset} is gone ({manifest.name} missing): its recording "
+                         "and pairing settings are needed to build comparable pairs")
     return json.loads(manifest.read_text())
 
 
+def check_unseen(tasks: tuple[str, ...], critic_run: Path) -> dict:
+    """The critic's dataset manifest, once ``tasks`` are known to be none of its training tasks (:class:`InputError`
+    naming the training split otherwise); reads two JSON files, before any work."""
+    if not (critic_run / "checkpoints" / "frac_1" / "trainable.safetensors").exists():
+        raise InputError(f"{critic_run} has no final checkpoint (checkpoints/frac_1); finish it with "
+                         "`rlaif finetune` first")
+    manifest = critic_dataset_manifest(critic_run)
+    trained_on = set(manifest["config"]["train_tasks"])
+    seen = sorted(set(tasks) & trained_on)
+    if seen:
+        unseen = [t for t in dict.fromkeys((*DEFAULT_TASKS, *ALL_TASKS)) if t not in trained_on][:3]
+        raise InputError(f"{', '.join(seen)}: in the training split of this critic's dataset ({len(trained_on)} "
+                         f"tasks: {', '.join(sorted(trained_on))}); evaluate-tasks scores tasks the critic never "
+                         f"saw, e.g. {', '.join(unseen)}")
+    return manifest
+
+
 def run(config: EvaluateTasksConfig) -> dict:
+    tasks = tuple(get_task(t).name for t in config.tasks)
+    manifest = check_unseen(tasks, Path(config.critic_run))  # before the heavy imports and any collection
+
     from rlaif_recipes.evaluate_critic import EvaluateCriticConfig, run as evaluate
     from rlaif.collect import RecordingSettings, collect_episodes, plan_episodes
     from rlaif.data import DatasetConfig, PreferenceRule, build_dataset
 
     critic_run = Path(config.critic_run)
-    if not (critic_run / "checkpoints" / "frac_1" / "trainable.safetensors").exists():
-        raise FileNotFoundError(f"{critic_run} has no final checkpoint (checkpoints/frac_1); finish it with "
-                                "`rlaif finetune` first")
-    manifest = critic_dataset_manifest(critic_run)
-    trained_on = set(manifest["config"]["train_tasks"])
-    tasks = tuple(get_task(t).name for t in config.tasks)
-    seen = sorted(set(tasks) & trained_on)
-    if seen:
-        raise ValueError(f"{', '.join(seen)} were used to train this critic; evaluate-tasks scores transfer to "
-                         f"tasks it never saw (its training tasks: {', '.join(sorted(trained_on))})")
     out = start_run(config)
     settings = manifest["store"]["settings"]
     recording = RecordingSettings(settings["camera"], int(settings["image_size"][0]), int(settings["frame_stride"]),

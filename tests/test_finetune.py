@@ -206,7 +206,8 @@ def test_evaluate_tasks_scores_unseen_tasks_and_refuses_training_ones(reference,
             "--no-progress"]
     refused = subprocess.run(base + ["--tasks", "plate-slide-side", "--out", str(tmp_path / "no")],
                              capture_output=True, text=True)
-    assert refused.returncode != 0 and "were used to train this critic" in refused.stderr
+    assert refused.returncode == 2 and "in the training split of this critic's dataset" in refused.stderr
+    assert "Traceback" not in refused.stderr
     assert not (tmp_path / "no" / "trajectories").exists()  # refused before any collection
     typo = subprocess.run(base + ["--tasks", "buton-press", "--out", str(tmp_path / "typo")], capture_output=True,
                           text=True)
