@@ -276,3 +276,22 @@ def test_a_normalised_policy_env_standardises_the_reward_with_the_saved_norm(tmp
     raw = model.eval().predict(td["next", "pixels"])
     torch.testing.assert_close(td["next", "reward"], (raw - 0.25) / 0.02, atol=1e-3, rtol=1e-4)
     assert not torch.allclose(td["next", "reward"], raw)
+
+
+def test_float_frames_before_the_transform_say_what_to_change():
+    """TorchRL's ToTensorImage before RewardModelTransform turns the frames to float: the error names the fix, and
+    both fixes it names work."""
+    from torchrl.envs import ToTensorImage
+
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=2))
+    env = TransformedEnv(_env(), Compose(ToTensorImage(), RewardModelTransform(model)))
+    with pytest.raises(TypeError, match=r"'pixels' as torch.float32.*Append RewardModelTransform before that "
+                                        r"transform.*in_key on the uint8 frames"):
+        env.rollout(2)
+    for fixed in (Compose(RewardModelTransform(model), ToTensorImage()),
+                  Compose(ToTensorImage(in_keys=["pixels"], out_keys=["pixels_float"]), RewardModelTransform(model))):
+        td = TransformedEnv(_env(), fixed).rollout(2)
+        assert td["next", "reward"].shape == (2, 1) and torch.isfinite(td["next", "reward"]).all()
+    # the model itself, called on float frames, says the same
+    with pytest.raises(TypeError, match="raw uint8 frames.*before ToTensorImage"):
+        model.predict(torch.zeros(1, 3, 32, 32))

@@ -171,7 +171,9 @@ class RewardModel(TensorDictModuleBase):
     def _grouped(pixels: torch.Tensor, weights: list[torch.Tensor]) -> torch.Tensor:
         """Every member on ``pixels`` in one pass of grouped convolutions: ``[E, ..., 1]``."""
         if pixels.dtype != torch.uint8:
-            raise TypeError(f"RewardModel expects uint8 pixels, got {pixels.dtype}")
+            raise TypeError(f"RewardModel expects the env's raw uint8 frames [..., 3, H, W], got {pixels.dtype} "
+                            "pixels: give it the frames before any conversion (in a TransformedEnv, append "
+                            "RewardModelTransform before ToTensorImage, or let ToTensorImage write another key)")
         w0, b0, w2, b2, w4, b4, w6, b6, h1w, h1b, h3w, h3b = weights
         e = h1w.shape[0]
         lead = pixels.shape[:-3]

@@ -12,6 +12,18 @@ from torchrl.envs.transforms import Transform
 __all__ = ["RewardModelTransform"]
 
 
+def _reads_uint8_frames(model) -> bool:
+    """Whether ``model`` is one of rlaif's frame rewards, which read uint8 frames: a pixel
+    :class:`~rlaif.reward.RewardModel`, a saved reward with a frames contract, or a LIV reward."""
+    from rlaif.reward.liv import LIVReward
+    from rlaif.reward.liv_official import OfficialLIVReward
+    from rlaif.reward.model import RewardModel
+
+    if isinstance(model, RewardModel):
+        return getattr(model, "input", "pixels") == "pixels"
+    return bool(getattr(model, "frames", None)) or isinstance(model, (LIVReward, OfficialLIVReward))
+
+
 class RewardModelTransform(Transform):
     """Replace the env's reward by a reward model's prediction on the next frame.
 
@@ -31,7 +43,8 @@ class RewardModelTransform(Transform):
             has a ``predict(pixels)`` method (frames ``[N, 3, H, W]`` ->
             rewards ``[N, 1]``), as :class:`~rlaif.reward.RewardModel` does,
             that is called instead, sparing a TensorDict per step.
-        in_key: the frame key. Defaults to ``"pixels"``.
+        in_key: the frame key. Defaults to ``"pixels"``. rlaif's rewards read the env's uint8 frames: put this
+            transform before any that converts them (``ToTensorImage``), or point ``in_key`` at a key that keeps them.
         out_key: the reward key written. Defaults to ``"reward"``.
 
     Keyword Args:
@@ -64,6 +77,13 @@ class RewardModelTransform(Transform):
                            "make the env with from_pixels=True (make_metaworld_env(..., from_pixels=True)) "
                            "or pass in_key=<your frame key>")
         contract = getattr(self.reward_model, "frames", None)
+        if pixels.dtype != torch.uint8 and _reads_uint8_frames(self.reward_model):
+            raise TypeError(
+                f"RewardModelTransform read {self.in_keys[0]!r} as {pixels.dtype}, but "
+                f"{type(self.reward_model).__name__} reads the env's raw uint8 frames [..., 3, H, W] (0-255); a "
+                "transform before it converted them (e.g. ToTensorImage). Append RewardModelTransform before that "
+                f"transform, or have it write another key (ToTensorImage(in_keys=[{self.in_keys[0]!r}], "
+                "out_keys=['pixels_float'])) and keep in_key on the uint8 frames")
         if contract and contract.get("image_size") and tuple(pixels.shape[-2:]) != (contract["image_size"],) * 2:
             raise ValueError(f"the reward model was trained on {contract['image_size']}x{contract['image_size']} "
                              f"frames, but the env gives {pixels.shape[-2]}x{pixels.shape[-1]}; render at "
