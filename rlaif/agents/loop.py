@@ -165,7 +165,7 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
         do_eval()
         counters["next_eval"] = loop.eval_every_steps
     if feedback is not None and len(replay):
-        replay.relabel(lambda rows: feedback.reward(rows.get("pixels")))  # the saved reward model's labels
+        replay.relabel(feedback.reward)  # the saved reward model's labels
         if feedback.due(counters["steps"]):
             ask_teacher()  # a run killed during a round takes it up again before collecting
     if steps_left > 0:
@@ -185,7 +185,7 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
             counters["steps"] += steps
             counters["episodes_started"] += int((batch["step_count"] == 0).sum())
             if feedback is not None:
-                batch.set(("next", "reward"), feedback.reward(batch.get(("next", "pixels"))))
+                batch.set(("next", "reward"), feedback.transition_reward(batch))
             replay.extend_batch(batch, **extend_kwargs)
             agent.set_step(counters["steps"])
             if counters["steps"] >= loop.seed_steps:

@@ -254,11 +254,12 @@ class FrameReplay:
 
     def sample_segments(self, num_pairs: int, length: int, generator: torch.Generator | None = None,
                         extra_keys: Sequence[NestedKey] = (), *, stride: int = 1,
-                        reduce: dict | None = None) -> TensorDict:
+                        reduce: dict | None = None, keys: Sequence[NestedKey] | None = None) -> TensorDict:
         """``num_pairs`` pairs of ``length``-step segments of the stored episodes (PEBBLE's query candidates).
 
         Returns ``[N]`` with ``segment_0`` / ``segment_1`` (each ``[N, length // stride]``:
-        the frame reached at the end of every ``stride`` steps at ``frame_key``,
+        the row reached at the end of every ``stride`` steps, its ``keys`` (default: ``frame_key``; any of
+        the frame, the ``obs_keys`` and ``action``, the action that reached the row) at the segment's root,
         and ``extra_keys`` as stored by :meth:`extend_batch`, under ``"next"``,
         the layout :class:`~rlaif.reward.CriticLabeller` and
         :class:`~rlaif.reward.PreferenceLoss` read) and ``index`` ``[N, 2]``
@@ -268,8 +269,12 @@ class FrameReplay:
         store keeps god's-eye keys at its frame rate. The two segments of a pair
         are drawn independently (they may come from the same episode, as in PEBBLE).
         """
-        if self.frame_key is None:
-            raise ValueError("sample_segments needs frames: build the FrameReplay with a frame_key")
+        keys = [self.frame_key] if keys is None else list(keys)
+        stored = ([self.frame_key] if self.frame_key is not None else []) + [*self.obs_keys, "action"]
+        missing = [k for k in keys if k is None or k not in stored]
+        if missing or not keys:
+            raise ValueError(f"sample_segments returns stored per-step entries ({stored}), not {missing or keys}; "
+                             "a FrameReplay without a frame_key keeps no frames")
         if stride < 1 or length % stride:
             raise ValueError(f"the segment length {length} must be a positive multiple of the stride {stride}")
         reduce = dict(reduce or {})
@@ -290,9 +295,8 @@ class FrameReplay:
                 if not pick.numel():
                     continue
                 src = starts[s][torch.randint(len(starts[s]), (pick.numel(),), generator=generator)]
-                frames = self._get(s, (src.unsqueeze(1) + frames_at).reshape(-1), [self.frame_key])
-                parts = {self.frame_key: frames.get(self.frame_key).reshape(pick.numel(), n_frames,
-                                                                            *frames.get(self.frame_key).shape[1:])}
+                at = self._get(s, (src.unsqueeze(1) + frames_at).reshape(-1), keys)
+                parts = {k: at.get(k).reshape(pick.numel(), n_frames, *at.get(k).shape[1:]) for k in keys}
                 if extra_keys:
                     rows = self._get(s, (src.unsqueeze(1) + torch.arange(length)).reshape(-1), list(extra_keys))
                     for k in extra_keys:
@@ -335,13 +339,14 @@ class FrameReplay:
     # ------------------------------------------------------------ relabelling
     @torch.no_grad()
     def relabel(self, reward_fn: Callable[[TensorDict], torch.Tensor], *, chunk: int = 1024) -> int:
-        """Recompute every stored reward as ``reward_fn(rows)`` (``[N, 1]``) from the rows' frames / states.
+        """Recompute every stored reward as ``reward_fn(rows)`` (``[N, 1]``) from the rows' frames / states and
+        the actions that reached them.
 
         Row ``j`` holds the frame reached by its transition, so the reward of the
         next frame (what :class:`~rlaif.reward.RewardModelTransform` writes) is
         ``reward_fn`` of row ``j``. First rows keep reward 0. Returns the rows relabelled.
         """
-        want = ([self.frame_key] if self.frame_key is not None else []) + list(self.obs_keys) + ["first"]
+        want = ([self.frame_key] if self.frame_key is not None else []) + list(self.obs_keys) + ["action", "first"]
         done = 0
         for s, rb in enumerate(self.buffers):
             n = min(self.written[s], self.stream_capacity)

@@ -223,16 +223,19 @@ def make_agent(agent: str, action_spec, device: torch.device, *, obs_dim: int = 
 
 
 def make_policy_replay(agent: str, capacity: int, *, streams: int = 1, frame_stack: int = 3, n_step: int = 3,
-                       gamma: float = 0.99, scratch: str | Path | None = None, frames: bool = False):
+                       gamma: float = 0.99, scratch: str | Path | None = None, frames: bool = False,
+                       states: bool = False):
     """The :class:`~rlaif.agents.FrameReplay` of an agent: frames stacked and n-step returns at sample time
-    (``drqv2``), or the state with 1-step returns (``sac``; with ``frames`` it keeps the rendered frames too,
-    for a reward learnt during training). A stale ``scratch`` directory is cleared."""
+    (``drqv2``; with ``states`` it keeps the state vector too, for a state reward learnt during training), or
+    the state with 1-step returns (``sac``; with ``frames`` it keeps the rendered frames too, for a pixel reward
+    or a teacher that watches the video). A stale ``scratch`` directory is cleared."""
     from rlaif.agents.replay import FrameReplay
 
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # memmap scratch of a killed process; checkpoints hold the data
     if agent == "drqv2":
-        return FrameReplay(capacity, streams=streams, frame_key="pixels", obs_keys=(), stack=frame_stack,
+        return FrameReplay(capacity, streams=streams, frame_key="pixels", obs_keys=("observation",) if states else (),
+                           stack=frame_stack,
                            n_step=n_step, gamma=gamma, scratch_dir=scratch)
     return FrameReplay(capacity, streams=streams, frame_key="pixels" if frames else None, obs_keys=("observation",),
                        stack=1, n_step=1, gamma=gamma, scratch_dir=scratch)

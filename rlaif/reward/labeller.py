@@ -26,7 +26,6 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
-import math
 import os
 import random
 import threading
@@ -34,7 +33,6 @@ import time
 import urllib.error
 import urllib.request
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -43,27 +41,13 @@ import torch
 from tensordict import NonTensorStack, TensorDictBase
 from torchrl.envs.transforms import Transform
 
+from rlaif.data.labels import ABSTAIN, Label  # noqa: F401  (re-exported: the labels' home is rlaif.data.labels)
 from rlaif.data.outcome import PreferenceRule, compare_outcomes, segment_outcome, verdict_to_preference
 from rlaif.data.templates import INSTRUCTIONS, QUESTIONS, parse_verdict
 from rlaif.envs.tasks import get_task
 
-__all__ = ["Label", "OracleBackend", "RemoteBackend", "LabelCache", "CriticLabeller", "pair_hashes", "TEACHERS",
+__all__ = ["Label", "OracleBackend", "ReturnBackend", "RemoteBackend", "LabelCache", "CriticLabeller", "pair_hashes", "TEACHERS",
            "make_teacher"]
-
-
-@dataclass(frozen=True)
-class Label:
-    """One backend answer: ``preference`` is NaN when the critic abstained."""
-
-    preference: float
-    text: str | None = None
-
-    @property
-    def abstained(self) -> bool:
-        return math.isnan(self.preference)
-
-
-ABSTAIN = float("nan")
 
 
 def pair_hashes(pairs: TensorDictBase, keys: tuple, salt: str) -> list[str]:
@@ -102,6 +86,9 @@ class OracleBackend:
         self.name = (f"oracle(mistake={mistake_rate},skip={skip_threshold},myopic={myopic_fraction},"
                      f"time_margin={rule.time_margin},progress_margin={rule.progress_margin},seed={seed})")
 
+    reads_frames = False
+    """It judges from the god's-eye keys alone: the segments need no frames."""
+
     def label(self, pairs: TensorDictBase, hashes: Sequence[str], segment_keys: tuple, pixels_key) -> list[Label]:
         out = []
         for i, h in enumerate(hashes):
@@ -115,6 +102,40 @@ class OracleBackend:
             pref = compare_outcomes(o0, o1, self.rule).preference
             rng = random.Random(f"{self.seed}:{h}")
             if pref != 0.5 and rng.random() < self.mistake_rate:
+                pref = 1.0 - pref
+            out.append(Label(pref, None))
+        return out
+
+
+class ReturnBackend:
+    """PEBBLE's scripted teacher (Lee et al. 2021; B-Pref): the segment whose summed true reward
+    (``("next", "env_reward")`` over its steps) is larger is preferred; equal sums (within ``equal_margin``) are
+    a tie. Unlike the dataset's rule (:class:`OracleBackend`: success, then its time, then late progress), every
+    step of the segment counts, which is what a reward summed over the segment (the Bradley-Terry model) can
+    match exactly.
+
+    Keyword Args:
+        equal_margin: sums closer than this are a tie (B-Pref's "equal" teacher; 0: only exact ties).
+        mistake_rate: probability of flipping a decided label (B-Pref "mistake"), drawn from the pair's hash.
+        seed: seed of the mistakes.
+    """
+
+    reads_frames = False
+    """It judges from the stored rewards alone: the segments need no frames."""
+
+    def __init__(self, *, equal_margin: float = 0.0, mistake_rate: float = 0.0, seed: int = 0) -> None:
+        if equal_margin < 0 or not 0.0 <= mistake_rate <= 1.0:
+            raise ValueError("need equal_margin >= 0 and 0 <= mistake_rate <= 1")
+        self.equal_margin, self.mistake_rate, self.seed = equal_margin, mistake_rate, seed
+        self.name = f"return(equal={equal_margin},mistake={mistake_rate},seed={seed})"
+
+    def label(self, pairs: TensorDictBase, hashes: Sequence[str], segment_keys: tuple, pixels_key) -> list[Label]:
+        r0, r1 = (pairs.get((k, "next", "env_reward")).reshape(len(hashes), -1).float().sum(1) for k in segment_keys)
+        out = []
+        for i, h in enumerate(hashes):
+            diff = float(r1[i] - r0[i])
+            pref = 0.5 if abs(diff) <= self.equal_margin else float(diff > 0)
+            if pref != 0.5 and random.Random(f"{self.seed}:{h}").random() < self.mistake_rate:
                 pref = 1.0 - pref
             out.append(Label(pref, None))
         return out
@@ -331,6 +352,9 @@ class CriticLabeller(Transform):
 
 
 TEACHERS = ("oracle", "criticgpt", "remote")
+ORACLE_RULES = ("dataset", "return")
+"""The oracle teacher's rules: the dataset's (:class:`OracleBackend`) or PEBBLE's segment return
+(:class:`ReturnBackend`)."""
 
 
 def make_teacher(kind: str, *, task: str, cache: str | os.PathLike | None = None, seed: int = 0,
@@ -338,15 +362,22 @@ def make_teacher(kind: str, *, task: str, cache: str | os.PathLike | None = None
                  critic_run: str | None = None, critic_checkpoint: str = "frac_1", critic_device: str = "cpu",
                  critic_verdict: str = "generate", critic_swap: bool = False, endpoint: str | None = None,
                  remote_model: str | None = None, batch_size: int = 64,
-                 oracle_margin: float | None = None) -> CriticLabeller:
+                 oracle_margin: float | None = None, oracle_rule: str = "dataset",
+                 pixels_key="pixels") -> CriticLabeller:
     """The :class:`CriticLabeller` of a recipe's ``--critic`` / ``--teacher`` choice, with its label cache.
 
     ``oracle``: :class:`OracleBackend` with B-Pref's noise modes and, with ``oracle_margin``, the rule's tie
     margins (both; ``None`` keeps the dataset's rule, 0 decides every pair that differs at all, as PEBBLE's
-    scripted teacher); ``criticgpt``: a ``rlaif finetune`` run
+    scripted teacher's ties); with ``oracle_rule="return"`` :class:`ReturnBackend`, PEBBLE's scripted teacher
+    (the larger summed true reward; ``oracle_margin`` its tie margin, ``mistake_rate`` its noise);
+    ``criticgpt``: a ``rlaif finetune`` run
     (:class:`~rlaif.critic.backend.CriticGPTBackend`, batched); ``remote``: an OpenAI-compatible endpoint.
     """
-    if kind == "oracle":
+    if oracle_rule not in ORACLE_RULES:
+        raise ValueError(f"oracle_rule must be one of {', '.join(ORACLE_RULES)}, got {oracle_rule!r}")
+    if kind == "oracle" and oracle_rule == "return":
+        backend = ReturnBackend(equal_margin=oracle_margin or 0.0, mistake_rate=mistake_rate, seed=seed)
+    elif kind == "oracle":
         rule = PreferenceRule() if oracle_margin is None else PreferenceRule(time_margin=oracle_margin,
                                                                              progress_margin=oracle_margin)
         backend = OracleBackend(rule=rule, mistake_rate=mistake_rate, skip_threshold=skip_threshold,
@@ -364,4 +395,4 @@ def make_teacher(kind: str, *, task: str, cache: str | os.PathLike | None = None
         backend = RemoteBackend(endpoint, remote_model, task=task)
     else:
         raise ValueError(f"the teacher must be one of {', '.join(TEACHERS)}, got {kind!r}")
-    return CriticLabeller(backend, cache=cache, batch_size=batch_size)
+    return CriticLabeller(backend, cache=cache, batch_size=batch_size, pixels_key=pixels_key)

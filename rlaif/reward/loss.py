@@ -35,7 +35,9 @@ class PreferenceLoss(LossModule):
 
     Input keys (``set_keys`` renames them): ``("segment_0", "pixels")`` and
     ``("segment_1", "pixels")`` uint8 ``[N, T, 3, H, W]``, ``"preference"``
-    float ``[N]``.
+    float ``[N]``. A state reward model (``RewardModelConfig(input="state")``
+    or ``"state_action"``) reads ``("segment_i", "observation")`` ``[N, T, D]``
+    (and ``("segment_i", "action")``) instead of the frames.
 
     Returns a TensorDict with ``loss_reward`` (to minimise), and the detached
     metrics ``accuracy`` (share of decided pairs whose sign the ensemble mean
@@ -78,9 +80,16 @@ class PreferenceLoss(LossModule):
         self.reward_model = reward_model
         self._set_in_keys()
 
+    @property
+    def _reads_pixels(self) -> bool:
+        return getattr(self.reward_model, "input", "pixels") == "pixels"
+
+    def _step_keys(self) -> list:
+        return [self.tensor_keys.pixels] if self._reads_pixels else list(self.reward_model.in_keys)
+
     def _set_in_keys(self) -> None:
         k = self.tensor_keys
-        self._in_keys = [(k.segment_0, k.pixels), (k.segment_1, k.pixels), k.preference]
+        self._in_keys = [(seg, key) for seg in (k.segment_0, k.segment_1) for key in self._step_keys()] + [k.preference]
 
     @property
     def in_keys(self):
@@ -89,15 +98,21 @@ class PreferenceLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._set_in_keys()
 
-    def segment_returns(self, pixels: torch.Tensor) -> torch.Tensor:
-        """Per-member segment returns: ``[N, T, 3, H, W]`` -> ``[E, N]``."""
-        return self.reward_model.members(pixels).squeeze(-1).sum(-1)
+    def segment_returns(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-member segment returns: inputs ``[N, T, ...]`` (frames ``[N, T, 3, H, W]`` or states
+        ``[N, T, D]``) -> ``[E, N]``."""
+        return self.reward_model.members(x).squeeze(-1).sum(-1)
+
+    def _inputs(self, segment: TensorDictBase) -> torch.Tensor:
+        if self._reads_pixels:
+            return segment.get(self.tensor_keys.pixels)
+        return self.reward_model.input_of(segment)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         y = tensordict.get(k.preference).float().reshape(-1)
-        r0 = self.segment_returns(tensordict.get((k.segment_0, k.pixels)))  # (E, N)
-        r1 = self.segment_returns(tensordict.get((k.segment_1, k.pixels)))  # (E, N)
+        r0 = self.segment_returns(self._inputs(tensordict.get(k.segment_0)))  # (E, N)
+        r1 = self.segment_returns(self._inputs(tensordict.get(k.segment_1)))  # (E, N)
         keep = ~torch.isnan(y)
         if not bool(keep.any()):
             raise ValueError("every pair in the batch is abstained (NaN preference): nothing to train on")

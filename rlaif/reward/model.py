@@ -1,4 +1,14 @@
-"""The pixel reward model r_psi(frame) -> scalar, as an ensemble (PEBBLE uses 3)."""
+"""The reward model r_psi -> scalar per step, as an ensemble (PEBBLE uses 3), on a chosen input.
+
+Its input (:data:`REWARD_INPUTS`, ``RewardModelConfig.input``) is saved in its ``model.json`` and checked
+wherever a saved model is used (:func:`check_reward_input`):
+
+* ``"pixels"``: the uint8 frame reached by the step (:class:`RewardNet`, a small CNN; RL-VLM-F's choice);
+* ``"state"``: the state vector reached by the step (``observation``; an MLP, :class:`StateRewardNet`);
+* ``"state_action"``: that state and the step's action (PEBBLE's ``r(s, a)``).
+
+A replay row holds the state a transition reached and the action that reached it, so all three read one row.
+"""
 
 from __future__ import annotations
 
@@ -14,8 +24,11 @@ from tensordict.nn import EnsembleModule, TensorDictModule, TensorDictModuleBase
 from torch import nn
 
 __all__ = [
-    "check_frames", "RewardModelConfig", "RewardNet", "RewardModel", "save_reward_model", "load_reward_model",
-    "fit_reward_norm"]
+    "REWARD_INPUTS", "check_frames", "check_reward_input", "RewardModelConfig", "RewardNet", "StateRewardNet",
+    "RewardModel", "save_reward_model", "load_reward_model", "fit_reward_norm"]
+
+REWARD_INPUTS = ("pixels", "state", "state_action")
+"""What a :class:`RewardModel` reads: the frame, the state, or the state and the action."""
 
 
 @dataclass
@@ -28,6 +41,26 @@ class RewardModelConfig:
     """Width of the MLP head."""
     ensemble_size: int = 3
     """Independently initialised members (PEBBLE: 3); the reward is their mean."""
+    input: str = "pixels"
+    """``pixels`` | ``state`` | ``state_action`` (:data:`REWARD_INPUTS`)."""
+    state_dim: int = 39
+    """State inputs: the observation's size (Meta-World's 39)."""
+    action_dim: int = 4
+    """``state_action``: the action's size (Meta-World's 4)."""
+    depth: int = 3
+    """State inputs: hidden layers of the MLP (PEBBLE: 3 of 256)."""
+
+    def __post_init__(self) -> None:
+        if self.input not in REWARD_INPUTS:
+            raise ValueError(f"the reward model's input must be one of {', '.join(REWARD_INPUTS)}, got {self.input!r}")
+        for k in ("channels", "hidden", "ensemble_size", "state_dim", "action_dim", "depth"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"RewardModelConfig.{k} must be >= 1, got {getattr(self, k)}")
+
+    @property
+    def features(self) -> int:
+        """State inputs: the size of the vector the MLP reads."""
+        return self.state_dim + (self.action_dim if self.input == "state_action" else 0)
 
 
 class RewardNet(nn.Module):
@@ -56,6 +89,22 @@ class RewardNet(nn.Module):
         lead = pixels.shape[:-3]
         x = pixels.reshape(-1, *pixels.shape[-3:]).float().div(255.0).sub(0.5)  # (N, 3, H, W)
         return self.head(self.convs(x)).reshape(*lead, 1)
+
+
+class StateRewardNet(nn.Module):
+    """float vectors ``[..., D]`` (the state, or the state and the action) -> reward ``[..., 1]`` in (-1, 1):
+    PEBBLE's reward MLP (``depth`` hidden layers of ``hidden`` units, ReLU, a tanh output)."""
+
+    def __init__(self, features: int, hidden: int = 256, depth: int = 3) -> None:
+        super().__init__()
+        layers, width = [], features
+        for _ in range(depth):
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.net = nn.Sequential(*layers, nn.Linear(width, 1), nn.Tanh())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
 
 
 # RewardNet's parameters, in layer order (the fused path relies on this layout).
@@ -104,32 +153,68 @@ class RewardModel(TensorDictModuleBase):
         super().__init__()
         self.config = config or RewardModelConfig()
         self.in_key, self.out_key = in_key, out_key
-        self.in_keys, self.out_keys = [in_key], [out_key]
-        net = TensorDictModule(RewardNet(self.config.channels, self.config.hidden), in_keys=["pixels"], out_keys=["r"])
+        self.input = self.config.input
+        self.in_keys = ([in_key] if self.input == "pixels" else
+                        ["observation"] + (["action"] if self.input == "state_action" else []))
+        self.out_keys = [out_key]
+        if self.input == "pixels":
+            net = TensorDictModule(RewardNet(self.config.channels, self.config.hidden), in_keys=["pixels"],
+                                   out_keys=["r"])
+        else:
+            net = TensorDictModule(StateRewardNet(self.config.features, self.config.hidden, self.config.depth),
+                                   in_keys=["x"], out_keys=["r"])
         self.ensemble = EnsembleModule(net, num_copies=self.config.ensemble_size)
         # The template module's own parameters are unused by the ensemble's call: drop them from training.
         for p in net.parameters():
             p.requires_grad_(False)
         self._fused: tuple | None = None  # (parameters, their versions, fused weights)
+        self.frames: dict | None = None
+        """The frames contract of a saved pixel model (``image_size``, ``camera``, ``frame_stride``)."""
 
-    def members(self, pixels: torch.Tensor) -> torch.Tensor:
-        """Every member's reward for uint8 ``pixels`` ``[..., 3, H, W]``: ``[E, ..., 1]``, with gradients.
+    @property
+    def event_dims(self) -> int:
+        """Trailing dimensions of one step's input: 3 for a frame ``[3, H, W]``, 1 for a state vector."""
+        return 3 if self.input == "pixels" else 1
 
-        One pass of grouped convolutions over the stacked parameters (about 1.8x faster to train than
-        :meth:`vmapped_members` on one CPU core; the same function)."""
-        return self._grouped(pixels, self._fuse())
+    def input_of(self, td: TensorDictBase) -> torch.Tensor:
+        """This model's input, read from ``td``'s :attr:`in_keys`: the uint8 frames ``[..., 3, H, W]``, or the
+        float state (and action) ``[..., D]``."""
+        missing = [k for k in self.in_keys if k not in td.keys(True)]
+        if missing:
+            raise KeyError(f"the reward model reads {self.in_keys} (input {self.input!r}), but the TensorDict has "
+                           f"no {missing}; it has {sorted(map(str, td.keys(True, True)))}")
+        if self.input == "pixels":
+            return td.get(self.in_key)
+        obs = td.get("observation").float()
+        return torch.cat([obs, td.get("action").float()], -1) if self.input == "state_action" else obs
 
-    def vmapped_members(self, pixels: torch.Tensor) -> torch.Tensor:
+    def members(self, x: torch.Tensor) -> torch.Tensor:
+        """Every member's reward for inputs ``x`` (:meth:`input_of`): ``[E, ..., 1]``, with gradients.
+
+        Pixels: one pass of grouped convolutions over the stacked parameters (about 1.8x faster to train than
+        :meth:`vmapped_members` on one CPU core; the same function). State inputs: the vmapped ensemble."""
+        if self.input != "pixels":
+            return self.vmapped_members(x)
+        return self._grouped(x, self._fuse())
+
+    def vmapped_members(self, x: torch.Tensor) -> torch.Tensor:
         """:meth:`members` computed by tensordict's vmapped :class:`~tensordict.nn.EnsembleModule` call over
-        :class:`RewardNet`: the reference the grouped passes are tested against."""
-        lead = pixels.shape[:-3]
-        flat = pixels.reshape(-1, *pixels.shape[-3:])
-        out = self.ensemble(TensorDict({"pixels": flat}, batch_size=[flat.shape[0]]))["r"]  # (E, N, 1)
+        the member net: the reference the grouped pixel passes are tested against."""
+        lead = x.shape[:x.ndim - self.event_dims]
+        flat = x.reshape(-1, *x.shape[x.ndim - self.event_dims:])
+        if self.input == "pixels":
+            td = TensorDict({"pixels": flat}, batch_size=[flat.shape[0]])
+        else:
+            if flat.shape[-1] != self.config.features:
+                raise ValueError(f"the reward model reads {self.config.features} features per step (input "
+                                 f"{self.input!r}), got {flat.shape[-1]}")
+            td = TensorDict({"x": flat.float()}, batch_size=[flat.shape[0]])
+        out = self.ensemble(td)["r"]  # (E, N, 1)
         return out.reshape(out.shape[0], *lead, 1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        pixels = tensordict.get(self.in_key)
-        reward = self.members(pixels).mean(0) if torch.is_grad_enabled() else self.predict(pixels)
+        x = self.input_of(tensordict)
+        reward = self.members(x).mean(0) if torch.is_grad_enabled() else self.predict(x)
         tensordict.set(self.out_key, reward)
         return tensordict
 
@@ -189,29 +274,32 @@ class RewardModel(TensorDictModuleBase):
         return out.reshape(e, *lead, 1)
 
     @torch.no_grad()
-    def fast_members(self, pixels: torch.Tensor) -> torch.Tensor:
-        """Like :meth:`members` (``[E, ..., 1]``) through the fused inference path, without gradients."""
-        return self._grouped(pixels, self._fused_weights())
+    def fast_members(self, x: torch.Tensor) -> torch.Tensor:
+        """Like :meth:`members` (``[E, ..., 1]``) without gradients (pixels: the fused inference path)."""
+        if self.input != "pixels":
+            return self.vmapped_members(x)
+        return self._grouped(x, self._fused_weights())
 
-    def predict(self, pixels: torch.Tensor) -> torch.Tensor:
-        """The ensemble's mean reward ``[..., 1]`` for uint8 ``pixels`` ``[..., 3, H, W]``, without gradients."""
-        return self.fast_members(pixels).mean(0)
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """The ensemble's mean reward ``[..., 1]`` for inputs ``x`` (uint8 frames ``[..., 3, H, W]`` or states
+        ``[..., D]``, :meth:`input_of`), without gradients."""
+        return self.fast_members(x).mean(0)
 
     def trainable_parameters(self):
         return [p for p in self.parameters() if p.requires_grad]
 
 
 def fit_reward_norm(reward_fn: Callable[[torch.Tensor], torch.Tensor], frames: torch.Tensor, *,
-                    max_frames: int = 4096, seed: int = 0, chunk: int = 512) -> dict[str, float]:
-    """The standardisation of a frame reward: ``{"loc": mean, "scale": std}`` of ``reward_fn`` (frames
-    ``[n, 3, H, W]`` -> rewards ``[n]`` or ``[n, 1]``) over ``frames`` ``[..., 3, H, W]``, at most ``max_frames``
-    of them drawn without replacement by a generator seeded with ``seed``.
+                    max_frames: int = 4096, seed: int = 0, chunk: int = 512, event_dims: int = 3) -> dict[str, float]:
+    """The standardisation of a reward: ``{"loc": mean, "scale": std}`` of ``reward_fn`` (inputs ``[n, ...]`` ->
+    rewards ``[n]`` or ``[n, 1]``) over ``frames`` (``[..., 3, H, W]``; with ``event_dims=1`` state vectors
+    ``[..., D]``), at most ``max_frames`` of them drawn without replacement by a generator seeded with ``seed``.
 
     Saved with a reward as ``reward_norm`` (:func:`save_reward_model`, :func:`~rlaif.reward.liv.save_liv`) and
     applied by ``rlaif train-policy --reward-normalise`` as ``(reward - loc) / scale`` (TorchRL's
     ``RewardScaling(loc, scale, standard_normal=True)``).
     """
-    frames = frames.reshape(-1, *frames.shape[-3:])
+    frames = frames.reshape(-1, *frames.shape[frames.ndim - event_dims:])
     if frames.shape[0] == 0:
         raise ValueError("fit_reward_norm got no frames: the reward's standardisation needs the frames it is fit on")
     gen = torch.Generator().manual_seed(seed)
@@ -225,8 +313,9 @@ def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None =
                       frames: dict | None = None) -> Path:
     """Write ``model.safetensors`` and ``model.json`` (config + ``extra``) into the directory ``path``.
 
-    ``frames``: the input contract, the frames it was trained on (``image_size``, ``camera``, ``frame_stride``);
-    :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse other frames.
+    ``frames``: a pixel model's input contract, the frames it was trained on (``image_size``, ``camera``,
+    ``frame_stride``); :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse other
+    frames. The input kind (``config.input``) is saved with the config and checked by :func:`check_reward_input`.
     """
     from rlaif.utils.io import atomic_save_tensors, atomic_write_text
 
@@ -250,6 +339,24 @@ def check_frames(expected: dict | None, *, image_size: int | None = None, camera
             raise ValueError(f"{source} was trained on {name}={want!r} frames, but this env gives {name}={got!r}; "
                              f"use {name}={want!r} (e.g. --{name.replace('_', '-')} {want}) or retrain it on these "
                              "frames")
+
+
+def check_reward_input(meta: dict | RewardModel, expected: str | None = None, *, state_dim: int | None = None,
+                       action_dim: int | None = None, source: str = "the reward model") -> str:
+    """The input kind of a saved model (its ``model.json`` dict, or a loaded model); raise ``ValueError`` naming
+    both when it is not ``expected`` or its state / action sizes differ from the env's. Returns the kind."""
+    config = meta.config if isinstance(meta, RewardModel) else RewardModelConfig(**meta.get("config", {}))
+    kind = config.input
+    if expected is not None and kind != expected:
+        raise ValueError(f"{source} reads {kind!r} but {expected!r} was asked for; pass --reward-input {kind} "
+                         f"(or train a reward model on {expected!r})")
+    if kind != "pixels":
+        for name, want, got in (("state", config.state_dim, state_dim),
+                                ("action", config.action_dim if kind == "state_action" else None, action_dim)):
+            if want is not None and got is not None and want != got:
+                raise ValueError(f"{source} reads a {name} of size {want}, but this env gives size {got}; "
+                                 "retrain it on this env")
+    return kind
 
 
 def load_reward_model(path: str | Path) -> RewardModel:

@@ -4,8 +4,11 @@ Every ``every`` env steps (from ``first_query`` on, until ``budget`` labels
 are spent) :class:`OnlineFeedback`:
 
 1. draws ``candidate_factor x pairs_per_query`` segment pairs of ``segment``
-   steps from the agent's own replay (:meth:`~rlaif.agents.FrameReplay.sample_segments`);
-2. keeps ``pairs_per_query`` of them by the selection rule of B-Pref:
+   steps from the agent's own replay (:meth:`~rlaif.agents.FrameReplay.sample_segments`),
+   with what the reward model reads (frames, or states and actions) and, when the
+   teacher looks at the video, the frames;
+2. keeps ``pairs_per_query`` of them by the selection rule of B-Pref (the first
+   round uniformly, while the reward model is untrained, as PEBBLE does):
    ``uniform``, ``disagreement`` (largest standard deviation of the ensemble
    members' ``P[segment_1 > segment_0]``) or ``entropy`` (largest binary
    entropy of the ensemble's mean ``P``);
@@ -15,10 +18,11 @@ are spent) :class:`OnlineFeedback`:
 4. trains the reward ensemble with :class:`~rlaif.reward.PreferenceLoss` on
    every label so far, until its training accuracy reaches
    ``target_accuracy`` or ``max_epochs`` passes (PEBBLE: 97%);
-5. relabels the whole replay with the new reward (:meth:`~rlaif.agents.FrameReplay.relabel`).
+5. relabels the whole replay with the new reward (:meth:`~rlaif.agents.FrameReplay.relabel`),
+   standardised and scaled to ``reward_std`` per step when ``normalise`` is set.
 
-Each round's labelled pairs (the segments' frames, the teacher's label and
-the ground truth) are written to ``root/round_XXXX.safetensors``, and the
+Each round's labelled pairs (the reward model's inputs of both segments, the
+teacher's label and the ground truth) are written to ``root/round_XXXX.safetensors``, and the
 round's record (labels used, the teacher's agreement with the ground truth,
 the reward model's agreement on fresh held-out pairs of the replay, seconds
 per label) to ``root/rounds.jsonl``. The ground truth is the noiseless
@@ -35,7 +39,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 from rlaif.reward.labeller import CriticLabeller, OracleBackend
 from rlaif.reward.model import RewardModel, fit_reward_norm, load_reward_model, save_reward_model
@@ -72,6 +76,9 @@ class FeedbackConfig:
     """Steps per segment frame: the teacher and the reward model see ``segment // frame_stride`` frames (the
     god's-eye keys are reduced over each frame's steps, as the trajectory store keeps them)."""
     selection: str = "disagreement"
+    first_round_uniform: bool = True
+    """Draw the first round's pairs uniformly whatever ``selection`` says (PEBBLE: an untrained ensemble's
+    disagreement is noise)."""
     candidate_factor: int = 4
     """Candidates drawn per kept pair for ``disagreement`` / ``entropy`` (B-Pref's ``large_batch``)."""
     max_epochs: int = 20
@@ -86,10 +93,13 @@ class FeedbackConfig:
     """Fresh replay pairs per round on which the updated reward model is scored against the ground truth."""
     normalise: bool = False
     """Standardise the reward the agent gets (the replay's relabels and new transitions) to mean 0 and standard
-    deviation 1 over the labelled segments' frames, refitted after every update. The Bradley-Terry fit fixes a
-    reward only up to its scale, and the tanh-bounded ensemble's per-frame rewards come out 20-1500x smaller than
-    Meta-World's dense reward (standard deviation 0.004-0.3 against ~6), too small beside SAC's entropy bonus.
-    Query selection and the agreements are unchanged by it (a positive affine map keeps every ordering)."""
+    deviation ``reward_std`` over the labelled segments' steps, refitted after every update. The Bradley-Terry
+    fit fixes a reward only up to its scale, and the tanh-bounded ensemble's per-step rewards come out far
+    smaller than Meta-World's dense reward, too small beside SAC's entropy bonus. Query selection and the
+    agreements are unchanged by it (a positive affine map keeps every ordering)."""
+    reward_std: float = 1.0
+    """With ``normalise``: the per-step standard deviation of the reward the agent gets (choose it near the
+    scale its learning rates and initial temperature were tuned for, e.g. the dense reward's)."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -111,6 +121,8 @@ class FeedbackConfig:
                              "steps) can be stored; start feedback later or use shorter segments")
         if not 0.0 < self.target_accuracy <= 1.0:
             raise ValueError(f"target_accuracy must lie in (0, 1], got {self.target_accuracy}")
+        if not self.reward_std > 0:
+            raise ValueError(f"reward_std must be > 0, got {self.reward_std}")
 
 
 def _member_probabilities(model: RewardModel, pairs: TensorDict, chunk: int = 64) -> torch.Tensor:
@@ -119,20 +131,21 @@ def _member_probabilities(model: RewardModel, pairs: TensorDict, chunk: int = 64
     with torch.no_grad():
         for i in range(0, pairs.shape[0], chunk):
             sub = pairs[i:i + chunk]
-            r0 = model.fast_members(sub["segment_0", "pixels"]).squeeze(-1).sum(-1)
-            r1 = model.fast_members(sub["segment_1", "pixels"]).squeeze(-1).sum(-1)
+            r0 = model.fast_members(model.input_of(sub["segment_0"])).squeeze(-1).sum(-1)
+            r1 = model.fast_members(model.input_of(sub["segment_1"])).squeeze(-1).sum(-1)
             out.append(torch.sigmoid(r1 - r0))
     return torch.cat(out, 1)
 
 
 def draw_segment_pairs(replay, n: int, segment: int, *, stride: int, generator: torch.Generator,
-                       env_reward_scale: float = 1.0) -> TensorDict:
+                       env_reward_scale: float = 1.0, keys=None) -> TensorDict:
     """``n`` query candidates from ``replay`` as the online rounds draw them: pairs of ``segment``-step segments
-    (``FrameReplay.sample_segments``) with a frame every ``stride`` steps and the oracle's god's-eye keys
-    (:data:`ORACLE_KEYS`, reduced per frame by :data:`ORACLE_REDUCE`), the stored ``env_reward`` multiplied by
-    ``env_reward_scale`` (``1 / action_repeat``: one step's reward, as the rule expects)."""
+    (``FrameReplay.sample_segments``) with the per-step ``keys`` every ``stride`` steps (default: the replay's
+    frames) and the oracle's god's-eye keys (:data:`ORACLE_KEYS`, reduced per frame by :data:`ORACLE_REDUCE`),
+    the stored ``env_reward`` multiplied by ``env_reward_scale`` (``1 / action_repeat``: one step's reward, as
+    the rule expects)."""
     pairs = replay.sample_segments(n, segment, generator=generator, extra_keys=ORACLE_KEYS, stride=stride,
-                                   reduce=ORACLE_REDUCE)
+                                   reduce=ORACLE_REDUCE, keys=keys)
     for seg in ("segment_0", "segment_1"):
         pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] * env_reward_scale
     return pairs
@@ -194,6 +207,10 @@ class OnlineFeedback:
         self.config, self.labeller, self.root = config, labeller, Path(root)
         self.env_reward_scale = env_reward_scale
         self.model, self.frames, self.seed = model.eval(), frames, seed
+        teacher_frames = getattr(labeller.backend, "reads_frames", True)
+        self.keys = list(dict.fromkeys([*(["pixels"] if teacher_frames else []), *model.in_keys]))
+        """The per-step entries each query candidate carries: the reward model's inputs, and the frames when
+        the teacher watches the video (the replay must store them)."""
         self.optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
         self.rounds: list[dict] = []
         self.labelled: TensorDict | None = None
@@ -210,28 +227,43 @@ class OnlineFeedback:
         return (self.labels_used < self.config.budget
                 and step >= self.config.first_query + len(self.rounds) * self.config.every)
 
-    def reward(self, pixels: torch.Tensor) -> torch.Tensor:
-        """The current reward of frames ``[..., 3, H, W]``: ``[..., 1]`` (standardised with :attr:`norm`)."""
+    def reward(self, steps: TensorDictBase) -> torch.Tensor:
+        """The current reward of steps ``[...]`` (a TensorDict with the model's :attr:`~RewardModel.in_keys`:
+        the frame, or the state and action, each step reached): ``[..., 1]``, mapped by :attr:`norm`."""
+        x = self.model.input_of(steps)
+        d = self.model.event_dims
         with torch.no_grad():
-            raw = self.model.predict(pixels.reshape(-1, *pixels.shape[-3:])).reshape(*pixels.shape[:-3], 1)
+            raw = self.model.predict(x.reshape(-1, *x.shape[x.ndim - d:])).reshape(*x.shape[:x.ndim - d], 1)
         return (raw - self.norm["loc"]) / self.norm["scale"]
 
+    def transition_reward(self, batch: TensorDictBase) -> torch.Tensor:
+        """:meth:`reward` of a collector batch's transitions: the ``("next", ...)`` frame or state each reached,
+        with the transition's ``action``."""
+        steps = batch.get("next").select(*(k for k in self.model.in_keys if k != "action"))
+        if "action" in self.model.in_keys:
+            steps.set("action", batch.get("action"))
+        return self.reward(steps)
+
     def labelled_norm(self, max_frames: int = 4096) -> dict:
-        """The raw reward's mean and standard deviation over the labelled segments' frames (at most
+        """The raw reward's mean and standard deviation over the labelled segments' steps (at most
         ``max_frames``, drawn without replacement by a generator seeded per round)."""
-        frames = torch.cat([self.labelled["segment_0", "pixels"], self.labelled["segment_1", "pixels"]])
-        return fit_reward_norm(self.model.predict, frames, max_frames=max_frames, seed=self.seed * 31 + len(self.rounds))
+        inputs = torch.cat([self.model.input_of(self.labelled["segment_0"]),
+                            self.model.input_of(self.labelled["segment_1"])])
+        return fit_reward_norm(self.model.predict, inputs, max_frames=max_frames,
+                               seed=self.seed * 31 + len(self.rounds), event_dims=self.model.event_dims)
 
     def fit_norm(self) -> dict:
-        """Refit :attr:`norm` to :meth:`labelled_norm` (when ``config.normalise``; else it stays the identity)."""
+        """Refit :attr:`norm` to :meth:`labelled_norm` scaled to ``config.reward_std`` (when ``config.normalise``;
+        else it stays the identity)."""
         if self.config.normalise and self.labelled is not None:
-            self.norm = self.labelled_norm()
+            norm = self.labelled_norm()
+            self.norm = {"loc": norm["loc"], "scale": norm["scale"] / self.config.reward_std}
         return self.norm
 
     # --------------------------------------------------------------- query
     def _draw(self, replay, n: int, generator: torch.Generator) -> TensorDict:
         return draw_segment_pairs(replay, n, self.config.segment, stride=self.config.frame_stride,
-                                  generator=generator, env_reward_scale=self.env_reward_scale)
+                                  generator=generator, env_reward_scale=self.env_reward_scale, keys=self.keys)
 
     def query(self, replay, step: int) -> dict:
         """One round: draw, select, ask, refit, relabel ``replay``. Returns (and appends to ``rounds.jsonl``)
@@ -239,9 +271,10 @@ class OnlineFeedback:
         cfg, n_round = self.config, len(self.rounds)
         n = min(cfg.pairs_per_query, cfg.budget - self.labels_used)
         gen = torch.Generator().manual_seed(self.seed * 100_003 + n_round)
-        pool = n if cfg.selection == "uniform" else n * cfg.candidate_factor
+        selection = "uniform" if cfg.first_round_uniform and n_round == 0 else cfg.selection
+        pool = n if selection == "uniform" else n * cfg.candidate_factor
         candidates = self._draw(replay, pool, gen)
-        chosen = candidates[select_pairs(self.model, candidates, n, cfg.selection)]
+        chosen = candidates[select_pairs(self.model, candidates, n, selection)]
         calls_before = self.labeller.backend_calls
         start = time.perf_counter()
         answered = self.labeller(chosen.clone())
@@ -250,16 +283,19 @@ class OnlineFeedback:
         truth = _truth(chosen)
         label = answered["preference"]
         teacher = label_agreement(label, answered["abstained"], truth)
-        new = TensorDict({"segment_0": {"pixels": chosen["segment_0", "pixels"]},
-                          "segment_1": {"pixels": chosen["segment_1", "pixels"]},
-                          "preference": label, "truth": truth}, batch_size=[n])
+        new = TensorDict(batch_size=[n])
+        for seg in ("segment_0", "segment_1"):
+            for k in self.model.in_keys:
+                new.set((seg, k), chosen.get((seg, k)))
+        new.set("preference", label)
+        new.set("truth", truth)
         self._save_round(n_round, new)
         self.labelled = new if self.labelled is None else torch.cat([self.labelled, new])
         fit = train_on_labels(self.model, self.optim, self.labelled, max_epochs=cfg.max_epochs,
                               target_accuracy=cfg.target_accuracy, batch_size=cfg.batch_size,
                               generator=torch.Generator().manual_seed(self.seed * 7 + n_round), crop=cfg.fit_frames)
         self.fit_norm()
-        relabelled = replay.relabel(lambda rows: self.reward(rows.get(replay.frame_key)))
+        relabelled = replay.relabel(self.reward)
         heldout, heldout_pairs = float("nan"), 0
         if cfg.heldout_pairs:
             gen_h = torch.Generator().manual_seed(10_000_019 + self.seed * 100_003 + n_round)
@@ -275,7 +311,7 @@ class OnlineFeedback:
             "teacher_agreement_where_both_decide": teacher["agreement_where_both_decide"],
             "teacher_ties_on_decided": teacher["ties_on_decided"],
             "teacher_agreement_all_labels": so_far["agreement"],
-            "seconds_per_label": seconds / asked if asked else 0.0, "selection": cfg.selection,
+            "seconds_per_label": seconds / asked if asked else 0.0, "selection": selection,
             "fit_epochs": fit["epochs"], "fit_loss": fit["loss"], "fit_accuracy": fit["train_accuracy"],
             "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
             "label_mean": float(label[~answered["abstained"]].mean()) if bool((~answered["abstained"]).any()) else None,
@@ -288,10 +324,21 @@ class OnlineFeedback:
 
     # --------------------------------------------------------- persistence
     def _save_round(self, n_round: int, pairs: TensorDict) -> None:
-        tensors = {"segment_0": pairs["segment_0", "pixels"].contiguous(),
-                   "segment_1": pairs["segment_1", "pixels"].contiguous(),
-                   "preference": pairs["preference"].contiguous(), "truth": pairs["truth"].contiguous()}
+        tensors = {"/".join(k): v.contiguous() for k, v in pairs.items(include_nested=True, leaves_only=True)
+                   if isinstance(k, tuple)}
+        tensors.update(preference=pairs["preference"].contiguous(), truth=pairs["truth"].contiguous())
         atomic_save_tensors(self.root / f"round_{n_round:04d}.safetensors", tensors)
+
+    @staticmethod
+    def _load_round(path: Path) -> TensorDict:
+        from safetensors.torch import load_file
+
+        t = load_file(str(path))
+        n = t["preference"].shape[0]
+        out = TensorDict(batch_size=[n])
+        for k, v in t.items():
+            out.set(tuple(k.split("/")), v)
+        return out
 
     def state_dir(self) -> Path:
         return self.root / "state"
@@ -311,8 +358,6 @@ class OnlineFeedback:
 
     def load(self) -> bool:
         """Restore what :meth:`save` wrote (and the rounds' labelled pairs); ``False`` if nothing was saved."""
-        from safetensors.torch import load_file
-
         state = self.state_dir()
         if not (state / "rounds.json").exists():
             return False
@@ -320,12 +365,7 @@ class OnlineFeedback:
         self.model.eval()
         self.optim.load_state_dict(torch.load(state / "optimizer.pt", weights_only=True))
         self.rounds = json.loads((state / "rounds.json").read_text())
-        parts = []
-        for r in range(len(self.rounds)):
-            t = load_file(str(self.root / f"round_{r:04d}.safetensors"))
-            parts.append(TensorDict({"segment_0": {"pixels": t["segment_0"]}, "segment_1": {"pixels": t["segment_1"]},
-                                     "preference": t["preference"], "truth": t["truth"]},
-                                    batch_size=[t["preference"].shape[0]]))
+        parts = [self._load_round(self.root / f"round_{r:04d}.safetensors") for r in range(len(self.rounds))]
         self.labelled = torch.cat(parts) if parts else None
         self.norm = json.loads((state / "reward_model" / "model.json").read_text()).get("reward_norm", self.norm)
         # rounds.jsonl is a log: keep the rounds this state holds (a kill after a round's line, before its save)

@@ -22,16 +22,17 @@ __all__ = ["preference_epoch", "agreement", "label_agreement", "save_reward_chec
 def temporal_crop(pairs: TensorDictBase, frames: int, generator: torch.Generator) -> TensorDictBase:
     """SURF's temporal cropping (Park et al., 2022): each segment of each pair cut to a window of ``frames``
     consecutive frames, its start drawn uniformly and independently of the other segment's. Returns a new
-    TensorDict with the windows' ``("segment_i", "pixels")`` and the label; segments no longer than ``frames``
-    are kept whole."""
+    TensorDict with the windows of every per-step entry of ``segment_i`` (frames, states, actions) and the
+    label; segments no longer than ``frames`` are kept whole."""
     out = pairs.select("preference").clone(False)
     for seg in ("segment_0", "segment_1"):
-        x = pairs.get((seg, "pixels"))  # (N, T, 3, H, W)
-        n, t = x.shape[:2]
+        steps = pairs.get(seg)  # leaves [N, T, ...]
+        n, t = next(iter(steps.values(True, True))).shape[:2]
         if t > frames:
             start = torch.randint(0, t - frames + 1, (n, 1), generator=generator)
-            x = x[torch.arange(n).unsqueeze(1), start + torch.arange(frames)]
-        out.set((seg, "pixels"), x)
+            rows, cols = torch.arange(n).unsqueeze(1), start + torch.arange(frames)
+            steps = steps.apply(lambda x: x[rows, cols], batch_size=[n, frames])
+        out.set(seg, steps)
     return out
 
 
@@ -73,8 +74,8 @@ def agreement(model: RewardModel, pairs: TensorDictBase, truth: torch.Tensor, ch
     right = 0
     for part in decided.split(chunk):
         sub = pairs[part]
-        r0 = model.fast_members(sub["segment_0", "pixels"]).mean(0).squeeze(-1).sum(-1)
-        r1 = model.fast_members(sub["segment_1", "pixels"]).mean(0).squeeze(-1).sum(-1)
+        r0 = model.predict(model.input_of(sub["segment_0"])).squeeze(-1).sum(-1)
+        r1 = model.predict(model.input_of(sub["segment_1"])).squeeze(-1).sum(-1)
         right += int(((r1 > r0).float() == truth[part]).sum())
     return right / decided.numel()
 
