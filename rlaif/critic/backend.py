@@ -12,10 +12,10 @@ from tensordict import TensorDictBase
 from rlaif.critic.checkpoint import load_run_critic
 from rlaif.critic.evaluate import binary_prefix
 from rlaif.critic.model import CriticGPT
+from rlaif.data.labels import ABSTAIN, Label
 from rlaif.data.outcome import verdict_to_preference
 from rlaif.data.templates import ANSWER_PREFIX, INSTRUCTIONS, QUESTIONS, VIDEO_TOKEN, binary_prompt, parse_verdict
 from rlaif.envs.tasks import get_task
-from rlaif.reward.labeller import ABSTAIN, Label
 
 __all__ = ["CriticGPTBackend", "critic_prompt", "likeliest_preference", "VERDICT_MODES"]
 
