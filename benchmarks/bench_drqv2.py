@@ -183,7 +183,7 @@ def end_to_end(frames_after_seed: int, size: int, batch: int, seed_frames: int) 
                "--reward", "env", "--preset", "paper", "--frames", str(total), "--seed-frames", str(seed_frames),
                "--image-size", str(size), "--batch-size", str(batch), "--eval-every", str(10 * total),
                "--eval-episodes", "1", "--frames-per-batch", "10", "--no-eval-video", "--no-progress",
-               "--replay-capacity", "20000"]
+               "--replay-capacity", "20000", "--device", "auto"]
         t = time.perf_counter()
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -4,6 +4,13 @@ Every field becomes ``--field-name``; ``--config FILE.json`` loads a JSON object
 of field values first, and flags given on the command line override it.
 Tuple fields take comma-separated values (``--tasks reach,push``). The
 effective config is saved with each run (``config.json``).
+
+A config that names a pipeline stage (``PRESET_STAGE``, a ``ClassVar``) also takes
+``--preset cpu|paper|smoke`` (default ``cpu``): its defaults are then that
+``rlaif pipeline`` preset's settings for the stage
+(:func:`rlaif_recipes.pipeline.command_defaults`), so ``rlaif finetune`` alone
+trains the critic ``rlaif pipeline`` trains. Order: the dataclass defaults <
+the preset < ``--config`` < flags.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ from typing import Any, Sequence, TypeVar
 
 from rlaif.utils.config import field_caster
 
-__all__ = ["cfg", "parse_config", "config_to_dict", "start_run", "apply_preset"]
+__all__ = ["cfg", "parse_config", "stage_presets", "config_to_dict", "start_run", "apply_preset"]
 
 T = TypeVar("T")
 
@@ -29,29 +36,57 @@ def cfg(default: Any, help: str) -> Any:
     return dataclasses.field(default=default, metadata={"help": help})
 
 
+_PRESET_DEST = "_pipeline_preset"  # not a field name: a config's own ``preset`` field is set by the preset's values
+
+
+def stage_presets(cls: type) -> tuple[dict[str, dict[str, Any]], str] | None:
+    """``({preset: field values}, default preset)`` for a config naming a pipeline stage (``PRESET_STAGE``), else
+    ``None``."""
+    stage = getattr(cls, "PRESET_STAGE", None)
+    if stage is None:
+        return None
+    from rlaif_recipes.pipeline import DEFAULT_PRESET, PRESETS, command_defaults
+
+    return {name: command_defaults(name, stage) for name in PRESETS}, DEFAULT_PRESET
+
+
+def _shown(value: Any) -> Any:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else value
+
+
 def _build_parser(cls: type, prog: str | None, description: str | None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=description)  # each help text states its default
     parser.add_argument("--config", type=str, default=None, help="JSON file of field values (flags override it)")
+    presets, first = stage_presets(cls) or ({}, None)
+    if presets:
+        parser.add_argument("--preset", dest=_PRESET_DEST, choices=list(presets), default=first,
+                            help=f"the defaults below: `rlaif pipeline --preset P`'s {cls.PRESET_STAGE} settings "
+                                 f"({' | '.join(presets)}; `rlaif pipeline --help` describes them); flags and "
+                                 f"--config override them (default: {first})")
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        if presets and f.name == "preset":
+            continue  # this recipe's own preset is one of the pipeline preset's values
         flag = "--" + f.name.replace("_", "-")
         tp = hints[f.name]
-        default = f.default
+        default = presets[first].get(f.name, f.default) if presets else f.default
+        others = "".join(f"; --preset {name}: {_shown(v.get(f.name, f.default))}" for name, v in presets.items()
+                         if name != first and v.get(f.name, f.default) != default)
         if tp is bool or (typing.get_origin(tp) is typing.Union and set(typing.get_args(tp)) == {bool, type(None)}):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
-                                help=f"{f.metadata.get('help', '')} (default: {default})")
+                                help=f"{f.metadata.get('help', '')} (default: {default}{others})")
         else:
-            shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
             parser.add_argument(flag, dest=f.name, type=field_caster(tp), default=argparse.SUPPRESS,
-                                help=f"{f.metadata.get('help', '')} (default: {shown})")
+                                help=f"{f.metadata.get('help', '')} (default: {_shown(default)}{others})")
     return parser
 
 
 def parse_config(cls: type[T], argv: Sequence[str] | None = None, *, prog: str | None = None) -> T:
-    """Parse ``argv`` into a ``cls`` instance (defaults < ``--config`` file < flags)."""
+    """Parse ``argv`` into a ``cls`` instance (defaults < ``--preset``'s values < ``--config`` file < flags)."""
     parser = _build_parser(cls, prog, (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else None)
     args = parser.parse_args(argv)
-    values: dict[str, Any] = {}
+    presets = stage_presets(cls)
+    values: dict[str, Any] = dict(presets[0][getattr(args, _PRESET_DEST)]) if presets else {}
     if args.config:
         path = Path(args.config)
         try:

@@ -28,7 +28,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import ClassVar, Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
@@ -51,6 +51,9 @@ PRESETS: dict[str, dict] = {
 @dataclass
 class CompareRewardsConfig:
     """Compare sparse, env, reward-model and LIV rewards for policy learning on a CPU."""
+
+    PRESET_STAGE: ClassVar[str] = "compare-rewards"
+    """``--preset P`` at the command line: the defaults are ``rlaif pipeline --preset P``'s compare-rewards settings."""
 
     out: str = cfg("runs/compare", "output directory")
     tasks: tuple[str, ...] = cfg(("reach",), "Meta-World tasks")

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import ClassVar, Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 from rlaif_recipes._config import apply_preset, cfg, start_run
@@ -42,6 +42,9 @@ PRESETS = {
 @dataclass
 class DatasetRecipeConfig:
     """Build the CriticGPT instruction dataset (collecting trajectories first if needed)."""
+
+    PRESET_STAGE: ClassVar[str] = "dataset"
+    """``--preset P`` at the command line: the defaults are ``rlaif pipeline --preset P``'s dataset settings."""
 
     out: str = cfg("runs/dataset", "output directory of the dataset")
     preset: str = cfg("cpu", "'cpu' or 'paper': the defaults of every field left unset")

@@ -21,7 +21,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import ClassVar, Optional
 
 import rlaif  # noqa: F401
 import torch
@@ -38,6 +38,9 @@ from rlaif.utils import atomic_write_text
 @dataclass
 class EvaluateCriticConfig:
     """Reproduce Table 1: judgement accuracy of critic checkpoints on every dataset split."""
+
+    PRESET_STAGE: ClassVar[str] = "evaluate-critic"
+    """``--preset P`` at the command line: the defaults are ``rlaif pipeline --preset P``'s evaluate-critic settings."""
 
     out: str = cfg("runs/critic_eval", "output directory")
     runs: tuple[str, ...] = cfg(("runs/critic",), "fine-tuning run directories (rlaif finetune --out)")

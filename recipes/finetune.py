@@ -25,7 +25,7 @@ import os
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Optional
+from typing import ClassVar, Optional
 
 import rlaif  # noqa: F401  (headless GL backend first)
 import torch
@@ -43,6 +43,9 @@ from rlaif.data.dataset import InstructionDataset
 @dataclass
 class FinetuneConfig:
     """Fine-tune the CriticGPT video critic (LoRA + projector) on an instruction dataset."""
+
+    PRESET_STAGE: ClassVar[str] = "finetune"
+    """``--preset P`` at the command line: the defaults are ``rlaif pipeline --preset P``'s finetune settings."""
 
     out: str = cfg("runs/critic", "output directory")
     dataset: str = cfg("runs/dataset", "dataset built by `rlaif dataset`")

@@ -27,7 +27,9 @@ checkpoints; a stage whose settings or inputs changed, or whose outputs were
 altered, starts again from an empty directory. ``--dry-run`` prints each
 stage's state and why.
 
-Presets (``--overrides STAGE.FIELD=VALUE`` changes any stage field):
+Presets (``--overrides STAGE.FIELD=VALUE`` changes any stage field; every stage command takes the same
+``--preset``, ``rlaif finetune --preset smoke``, and then defaults to that preset's settings for its stage,
+:func:`command_defaults`; ``rlaif train-policy`` to those of the compare-rewards stage's policy runs):
 
 * ``cpu``: this 2-core machine, about 45 minutes (see the README's table):
   the dataset's cpu preset, the compact critic with lighter pretraining than
@@ -58,7 +60,8 @@ from rlaif.pipeline import (
 )
 from rlaif.pipeline import parse_overrides as _parse_overrides
 
-__all__ = ["PipelineConfig", "STAGES", "PRESETS", "run", "tree_digest", "stage_states", "parse_overrides"]
+__all__ = ["PipelineConfig", "STAGES", "PRESETS", "DEFAULT_PRESET", "run", "tree_digest", "stage_states",
+           "parse_overrides", "stage_fields", "command_defaults"]
 
 
 STAGES: tuple[Stage, ...] = (
@@ -80,6 +83,9 @@ STAGES: tuple[Stage, ...] = (
 _BY_NAME = {s.name: s for s in STAGES}
 # Fields that change how a stage runs, not what it produces: not compared for staleness.
 _FREE_FIELDS = {"progress", "threads"}
+
+DEFAULT_PRESET = "cpu"
+"""The preset of ``rlaif pipeline`` and of every stage command (``rlaif finetune --preset``) when none is given."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
@@ -161,7 +167,7 @@ class PipelineConfig:
     """Run the seed paper's pipeline end to end into one run directory (resumable stage by stage)."""
 
     out: str = cfg("runs/pipeline", "run directory; every stage writes below it, manifest.json describes it")
-    preset: str = cfg("cpu", "cpu (this 2-core machine, ~45 min) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
+    preset: str = cfg(DEFAULT_PRESET, "cpu (this 2-core machine, ~45 min) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
                              "smoke (minutes; checks the chain, numbers mean nothing)")
     stages: tuple[str, ...] = cfg((), "run only these stages (the stages they read must be done); default: all, "
                                       "each skipped while fresh")
@@ -223,11 +229,63 @@ def parse_overrides(items) -> dict[str, dict[str, Any]]:
 
 
 # ------------------------------------------------------------------ stage configs
+def _default(stage: str, name: str) -> Any:
+    """A stage config's dataclass default of field ``name``."""
+    cls = importlib.import_module(_BY_NAME[stage].module).CONFIG
+    return next(f.default for f in dataclasses.fields(cls) if f.name == name)
+
+
+def stage_fields(preset: str, stage: str, overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """The fields ``preset`` (and ``overrides``, :func:`parse_overrides`) set on ``stage``'s config, but for where
+    it reads and writes, which the pipeline sets itself (``_OWNED``)."""
+    overrides = overrides or {}
+    fields = {**PRESETS[preset][stage], **overrides.get(stage, {})}
+    if stage == "compare-rewards":
+        fields.setdefault("rewards", ("sparse", "liv", "reward_model"))
+        # policies see the frames the rewards were trained on (the rewards refuse others)
+        fields.setdefault("image_size", stage_fields(preset, "train-reward", overrides).get(
+            "image_size", _default("train-reward", "image_size")))
+    return fields
+
+
+# train-policy is no stage: its preset is what the compare-rewards stage gives its policy runs
+# (rlaif_recipes.compare_rewards.run): compare-rewards field -> train-policy field
+_POLICY_FIELDS = {
+    "preset": "preset", "agent": "agent", "frames": "frames", "seed_frames": "seed_frames",
+    "eval_every": "eval_every", "eval_episodes": "eval_episodes", "image_size": "image_size",
+    "hidden_dim": "hidden_dim", "batch_size": "batch_size", "action_repeat": "action_repeat", "device": "device",
+    # the online (preference) rows' schedule and teachers
+    "feedback_every": "feedback_every", "feedback_pairs": "feedback_pairs", "feedback_budget": "feedback_budget",
+    "segment": "segment", "segment_stride": "segment_stride", "unsup_frames": "unsup_frames",
+    "online_epochs": "reward_epochs", "online_fit_frames": "reward_fit_frames", "reward_normalise": "reward_normalise",
+    "critic_verdict": "critic_verdict", "critic_swap": "critic_swap", "oracle_margin": "oracle_margin",
+}
+
+
+def command_defaults(preset: str, command: str) -> dict[str, Any]:
+    """What ``rlaif COMMAND --preset PRESET`` defaults to: the preset's settings for that stage
+    (:func:`stage_fields`), for compare-rewards also its tasks and seeds, for train-policy those of the
+    compare-rewards stage's policy runs."""
+    if command == "train-policy":
+        from types import SimpleNamespace
+
+        from rlaif_recipes import compare_rewards
+        from rlaif_recipes._config import apply_preset
+
+        cmp = SimpleNamespace(**{f.name: f.default for f in dataclasses.fields(compare_rewards.CONFIG)})
+        vars(cmp).update(stage_fields(preset, "compare-rewards"))
+        apply_preset(cmp, compare_rewards.PRESETS)  # as CompareRewardsConfig does
+        return {ours: getattr(cmp, theirs) for theirs, ours in _POLICY_FIELDS.items()}
+    fields = stage_fields(preset, command)
+    if command == "compare-rewards":
+        fields.update(tasks=PRESETS[preset]["tasks"], seeds=PRESETS[preset]["seeds"])
+    return fields
+
+
 def stage_configs(config: PipelineConfig, run_dir: Path, stage: Stage) -> list[Any]:
     """The recipe configs a stage runs (one per task for train-reward), built from preset, paths and overrides."""
     cls = importlib.import_module(stage.module).CONFIG
-    base = dict(PRESETS[config.preset][stage.name])
-    base.update(parse_overrides(config.overrides).get(stage.name, {}))
+    base = stage_fields(config.preset, stage.name, parse_overrides(config.overrides))
     if "progress" in {f.name for f in dataclasses.fields(cls)}:
         base.setdefault("progress", config.progress)
     d = lambda name: str(run_dir / _BY_NAME[name].directory)  # noqa: E731
@@ -243,9 +301,6 @@ def stage_configs(config: PipelineConfig, run_dir: Path, stage: Stage) -> list[A
         return [cls(out=str(Path(d("train-reward")) / task), task=task, seed=config.seed, critic="criticgpt",
                     critic_run=d("finetune"), **base) for task in config.tasks]
     if stage.name == "compare-rewards":
-        base.setdefault("rewards", ("sparse", "liv", "reward_model"))
-        # policies see the frames the rewards were trained on (the rewards refuse others)
-        base.setdefault("image_size", stage_configs(config, run_dir, _BY_NAME["train-reward"])[0].image_size)
         reward_dir = Path(d("train-reward"))
         return [cls(out=d("compare-rewards"), tasks=tuple(config.tasks), seeds=tuple(config.seeds),
                     reward_models=(f"criticgpt={reward_dir}/{{task}}/reward_model",),

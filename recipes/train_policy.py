@@ -38,7 +38,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import ClassVar, Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
@@ -67,6 +67,9 @@ PRESETS: dict[str, dict] = {
 @dataclass
 class TrainPolicyConfig:
     """Train a policy on one Meta-World task with the env, sparse, reward-model or LIV reward."""
+
+    PRESET_STAGE: ClassVar[str] = "train-policy"
+    """``--preset P`` at the command line: the defaults are those of the policy runs of ``rlaif pipeline --preset P``."""
 
     out: str = cfg("runs/policy", "output directory")
     task: str = cfg("reach", "Meta-World task")

@@ -21,7 +21,7 @@ import json
 import random
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import ClassVar, Optional
 
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import torch
@@ -44,6 +44,9 @@ from rlaif.utils.logging import make_logger
 @dataclass
 class TrainRewardConfig:
     """Train a pixel reward model from critic preferences on one task."""
+
+    PRESET_STAGE: ClassVar[str] = "train-reward"
+    """``--preset P`` at the command line: the defaults are ``rlaif pipeline --preset P``'s train-reward settings."""
 
     out: str = cfg("runs/reward", "output directory")
     task: str = cfg("reach", "Meta-World task")

@@ -51,7 +51,8 @@ def test_unknown_file_fields_are_refused(tmp_path, capsys):
     (["collect", "--tasks", "reac"], "unknown Meta-World task 'reac'. Closest valid names: reach"),
     (["dataset", "--camera", "corner9"], "unknown camera 'corner9'; valid cameras: corner, corner2"),
     (["train-reward", "--camera", "corner9"], "unknown camera 'corner9'"),
-    (["compare-rewards", "--camera", "corner9"], "unknown camera 'corner9'"),
+    (["compare-rewards", "--rewards", "env", "--camera", "corner9"], "unknown camera 'corner9'"),
+    (["compare-rewards"], "the critic-online row needs --critic-run DIR"),  # the cpu preset's rows include it
 ])
 def test_missing_inputs_are_refused_before_any_work(tmp_path, capsys, argv, message):
     from rlaif_recipes.cli import main

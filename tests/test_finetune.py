@@ -19,7 +19,8 @@ from rlaif.data import DatasetConfig, build_dataset
 TINY = ["--vision-steps", "3", "--lm-steps", "3", "--mm-steps", "3", "--vocab-size", "400", "--lm-dim", "32", "--lm-layers", "1",
         "--lm-heads", "2", "--lm-ffn", "64", "--vision-dim", "16", "--vision-channels", "8", "--batch-size", "4",
         "--micro-batch", "2", "--lora-rank", "2", "--tokens-per-frame", "1", "--lora-dropout", "0", "--no-progress",
-        "--threads", "1"]
+        "--threads", "1", "--binary-share", "0", "--vision-weighting", "rule", "--no-vision-centre"]
+# the last three: these tests count steps of critiques alone (the cpu preset's defaults also train binary judgements)
 
 
 @pytest.fixture(scope="module")

@@ -246,7 +246,8 @@ ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "preference", "--teac
           "--frames", "800", "--seed-frames", "200", "--feedback-every", "200", "--feedback-pairs", "8",
           "--feedback-budget", "24", "--segment", "20", "--teacher-batch", "4", "--heldout-pairs", "16",
           "--action-repeat", "4", "--eval-every", "400", "--image-size", "32", "--hidden-dim", "32",
-          "--batch-size", "16", "--eval-episodes", "1", "--no-progress", "--no-eval-video"]
+          "--batch-size", "16", "--eval-episodes", "1", "--no-progress", "--no-eval-video",
+          "--segment-stride", "1", "--reward-fit-frames", "none", "--reward-epochs", "20"]  # not the cpu preset's
 
 
 def _cmd(out, endpoint):

@@ -262,7 +262,8 @@ def test_compare_rewards_table_plots_and_skip_on_rerun(tmp_path):
             f"oracle={rm}", "--liv", liv, "--frames", "200", "--seed-frames", "100", "--eval-every", "200",
             "--eval-episodes", "1", "--image-size", "32", "--hidden-dim", "16", "--batch-size", "8", "--no-progress",
             "--online-teachers", "oracle", "--feedback-every", "50", "--feedback-pairs", "4", "--feedback-budget", "8",
-            "--segment", "10"]
+            "--segment", "10", "--segment-stride", "1", "--online-fit-frames", "none", "--online-epochs", "20",
+            "--workers", "1"]  # the last four: not the cpu preset's (125-step segments, 5 steps a frame)
     _run("compare-rewards", out, *args, timeout=300)
     result = json.loads((out / "results.json").read_text())
     rows = {r["reward"]: r for r in result["results"]}
