@@ -1,8 +1,8 @@
 """Issue 12: does a different *reader* of the frozen vision features transfer better to held-out tasks?
 
-Session 15 found that the encoder needs few training tasks and the pair reader many (an encoder pretrained on 3
-tasks, read by a probe fitted on 12 tasks' pairs, transfers as well as the 12-task encoder; both on 3 tasks fall
-to ~0.62). So the reader is where task diversity is spent. This benchmark pretrains the cpu preset's vision
+Measured on 2026-12-18 (``bench_vision_transfer --encoder-tasks / --probe-tasks``): the encoder needs few training
+tasks and the pair reader many (an encoder pretrained on 3 tasks, read by a probe fitted on 12 tasks' pairs,
+transfers as well as the 12-task encoder; both on 3 tasks fall to ~0.62). So the reader is where task diversity is spent. This benchmark pretrains the cpu preset's vision
 encoder (``bench_vision_transfer``'s ``preset``: 500 steps, positions weighting, centred targets) once on the
 dataset's training tasks, freezes it, and fits several Bradley–Terry readers on the training split's non-tie
 pairs, all antisymmetric in the two trajectories:

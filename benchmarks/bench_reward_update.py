@@ -3,7 +3,7 @@
     python benchmarks/bench_reward_update.py [--pairs 128] [--frames 25] [--crop 10] [--size 64]
 
 Baseline: the ensemble trained through tensordict's vmapped ``EnsembleModule`` call
-(``RewardModel.vmapped_members``, the training path before session 10). Against it: the grouped-convolution
+(``RewardModel.vmapped_members``, the training path until 2026-12-17). Against it: the grouped-convolution
 training pass (``RewardModel.members``, the same function and gradients) on whole segments, and the same on
 SURF's temporal crops of ``--crop`` frames (``preference_epoch(crop=...)``). The reward model is the online
 mode's (16 channels, hidden 128, 3 members), batches of 32, one thread, random uint8 frames (the cost does not

@@ -14,11 +14,11 @@ scores, per variant,
   features, trajectory 2 minus trajectory 1) on the training pairs, the
   held-out tasks' pairs and every per-task set.
 
-The named baseline is ``preset``, the cpu preset's vision pretraining: since session 13
-the D9 recipe (500 steps, positions weighting, targets centred per task). Older
-committed files name the recipe of their day ``preset`` (``vision_transfer_steps.json`` /
-``_objective.json`` the 1500-step rule-weighted one, sessions 6-8's files the 500-step
-rule-weighted one, now ``rule``); each record says its settings. The
+The named baseline is ``preset``, the cpu preset's vision pretraining: since 2026-12-18
+500 steps, positions weighting, targets centred per task. Older committed files name
+the recipe of their day ``preset`` (``vision_transfer_steps.json`` / ``_objective.json``
+the 1500-step rule-weighted one; ``_aux``, ``_size*`` and ``_ens_*``, of 2026-12-15 to
+2026-12-17, the 500-step rule-weighted one, now ``rule``); each record says its settings. The
 ``ratio`` columns are each variant's held-out-task probe accuracy and success
 balanced accuracy over the baseline's, from the same run.
 

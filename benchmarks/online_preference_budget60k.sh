@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Issue 14: is the policy budget the shortfall? the standardised oracle-online row and the dense reward at 60K frames,
-# reach seed 0, in one run (the session-10 command's schedule otherwise). Rerun to resume.
+# reach seed 0, in one run (benchmarks/online_preference.sh's schedule otherwise). Rerun to resume.
 # CRITIC=<a finetune run> adds the critic-online row (standardised, the binary verdict in both orders); TEACHERS
 # (default oracle, or oracle,criticgpt with CRITIC) picks the online rows and OUT (default runs/budget60k) the run
-# directory; the rows already finished there are kept. Session 15: CRITIC=runs/pipeline/critic TEACHERS=criticgpt
-# OUT=runs/budget60k_critic (the cpu pipeline's D9 critic; the env row again as the same run's baseline).
+# directory; the rows already finished there are kept. The critic-online run of 2026-12-18: CRITIC=runs/pipeline/critic
+# TEACHERS=criticgpt OUT=runs/budget60k_critic (the cpu pipeline's critic of that day, its vision targets centred and
+# positions-weighted; the env row again as the same run's baseline).
 set -e
 cd "$(dirname "$0")/.."
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}

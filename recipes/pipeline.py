@@ -91,17 +91,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "tasks": ("reach",), "seeds": (0, 1),
         "dataset": {"preset": "cpu"},
-        # the design the README's ablation table selected on held-out episodes of training tasks: an LM
-        # pretrained on frame transcripts, one token per frame, stage 1 aligned to the transcript's embeddings
-        # vision pretraining stopped at 500 steps: selected on held-out training tasks (README, V7 / V8: binary 0.78
-        # vs 0.63 on button-press-topdown + push, at a cost on the 14 training tasks' own episodes)
-        # every non-tie pair also trained as a binary judgement, and the vision loss weighting positions: selected
-        # on the 12 + 4 split (README, D8 against W8 over 2 seeds, the same backbones: the verdict right after the
-        # binary prompt, both orders, 0.829 / 0.761 on the held-out tasks against 0.709 / 0.707 after the analysis;
-        # W8 itself was a tie with the previous preset W3, whose centred targets are dropped with it)
-        # the vision targets centred per task again, with the positions weighting (README, D9 against D8 over 2
-        # seeds, session 11: held-out tasks both orders 0.822 / 0.817 against 0.829 / 0.761, the mean +0.025 and
-        # the seed spread 0.005 against 0.068; plate-slide-side 0.917 / 0.873 against 0.892 / 0.930)
+        # the design selected on held-out episodes of training tasks: an LM pretrained on frame transcripts, one
+        # token per frame, stage 1 aligned to the transcript's embeddings;
+        # vision pretraining stopped at 500 steps, selected on held-out training tasks (2026-12-15: the binary
+        # verdict 0.78 against 0.63 on button-press-topdown + push, at a cost on the 14 training tasks' own episodes);
+        # every non-tie pair also trained as a binary judgement, and the vision loss weighting positions, selected
+        # on the 12 + 4 split (2026-12-17, 2 seeds, the same backbones: the verdict right after the binary prompt,
+        # both orders, 0.829 / 0.761 on the held-out tasks against 0.709 / 0.707 after the analysis; the positions
+        # weighting alone had tied the earlier preset's rule weighting with centred targets);
+        # the vision targets centred per task, with the positions weighting (2026-12-18, 2 seeds: held-out tasks
+        # both orders 0.822 / 0.817 against 0.829 / 0.761 uncentred, the mean +0.025 and the seed spread 0.005
+        # against 0.068; plate-slide-side 0.917 / 0.873 against 0.892 / 0.930)
         "finetune": {"vision_steps": 500, "vision_weighting": "positions", "vision_centre": True,
                      "lm_steps": 400, "mm_steps": 500,
                      "epochs": 4.0, "tokens_per_frame": 1, "lm_transcript": True, "mm_align": 1.0,

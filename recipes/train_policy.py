@@ -18,8 +18,9 @@ frames, 84x84, frame stack 3, action repeat 2, batch 256, n-step 3, lr 1e-4,
 4000 seed frames): per run 150K env steps rendered at 84x84 and 73K updates
 at batch 256. On this project's 2-core CPU one such update takes ~3-7 s
 (``benchmarks/bench_drqv2.py``), i.e. days per run: a GPU job (CUDA, EGL
-rendering; its cost was not measured in this session, no GPU was lent).
-``--preset cpu`` shrinks everything to fit this machine. Flags override the
+rendering; its cost on a GPU has not been measured, as of 2026-12-18).
+``--preset cpu`` (the default) shrinks everything to fit this machine: the cpu
+pipeline's policy runs, SAC on the state for 10K frames. Flags override the
 preset. The paper preset's replay holds the whole run (160K frames, ~3.4 GB
 of memmap at 84x84) and each checkpoint copies it.
 

@@ -125,8 +125,8 @@ class VisionEnsemble(nn.Module):
     The compact vision stage's transfer to unseen tasks varies with its seed as much as the whole critic does;
     concatenating the features of seeds was meant to average that spread out for any linear reader after it
     (the projector's first layer, the probe), at the cost of one more encoder pass per member. Measured on held-out
-    training tasks (README, session 8): +0.007 on the linear probe over one centred encoder at two seeds, +0.03
-    on training pairs; an option, off in the presets.
+    training tasks (2026-12-17, ``benchmarks/results/vision_transfer_ens_s*.json``): +0.007 on the linear probe over
+    one centred encoder at two seeds, +0.03 on training pairs; an option, off in the presets.
     """
 
     def __init__(self, members: Sequence[CompactVisionEncoder]) -> None:
