@@ -1,0 +1,177 @@
+"""Results at a glance: the README's headline tables, generated from the committed JSON under benchmarks/results/.
+
+    python benchmarks/summary.py            # rewrite the block between the README's summary markers
+    python benchmarks/summary.py --check    # exit 1 with a diff when the README's block is not what this writes
+
+Nothing in the block is typed by hand: each table is read from the file it names. The paper's figures are the
+only constants (``PAPER_TABLE1``). Standard library only, so it runs without the project installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+START, END = "<!-- summary:start -->", "<!-- summary:end -->"
+
+COLUMNS = (("train", "Train."), ("test", "Test"), ("hard_test", "Hard Test"), ("plate-slide-side", "plate-slide-side"),
+           ("button-press-topdown-wall", "button-press-topdown-wall"), ("button-press-hard", "button-press (hard)"))
+"""Table 1's columns: the split names of ``table1*.json`` and the paper's headings."""
+
+# The seed paper's Table 1 ("Comparison of judgement accuracy on the collected dataset", Liu et al., "Enhancing
+# Robotic Manipulation with AI Feedback from Multimodal Large Language Models"): LLaVA-1.5-7B fine-tuned on 24K
+# training samples of 16 tasks, tested on 7.5K samples of 5 other tasks; the first and the last row of its table.
+PAPER_TABLE1 = {
+    "paper: CriticGPT (LLaVA-1.5-7B, fine-tuned)": (0.944, 0.999, 0.706, 1.000, 1.000, 0.746),
+    "paper: LLaVA-1.5 zero-shot": (0.439, 0.412, 0.452, 0.478, 0.444, 0.550),
+}
+
+READINGS = (("table1_direct_both_orders.json", "compact, binary judgement prompt, both orders"),
+            ("table1_binary.json", "compact, binary verdict after its own analysis"),
+            ("table1.json", "compact, free generation (verdict parsed from its critique)"))
+"""The compact critic's Table 1 files in ``pipeline_cpu/`` and what each reads."""
+
+REWARD_ORDER = ("env", "sparse", "liv", "critic-offline", "critic-online", "oracle-online")
+
+
+def _load(path: Path):
+    return json.loads(path.read_text())
+
+
+def _rel(path: Path) -> str:
+    try:
+        return path.resolve().relative_to(ROOT).as_posix()
+    except ValueError:
+        return path.as_posix()
+
+
+def _table(header: list[str], rows: list[list[str]], left: tuple[int, ...] = (0,)) -> list[str]:
+    """A markdown table; the columns in ``left`` (indices, negative from the end) left-aligned, numbers right."""
+    left_set = {i % len(header) for i in left}
+    align = ["---" if i in left_set else "---:" for i in range(len(header))]
+    return ["| " + " | ".join(header) + " |", "|" + "|".join(align) + "|"] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def table1_rows(results_dir: Path) -> list[str]:
+    """Table 1 of the committed CPU pipeline run beside the paper's."""
+    run = results_dir / "pipeline_cpu"
+    rows = []
+    for name, label in READINGS:
+        splits = _load(run / name)["CriticGPT"]
+        cells = []
+        for key, _ in COLUMNS:
+            s = splits[key]
+            lo, hi = s["ci95"]
+            cells.append(f"{s['accuracy']:.3f} [{lo:.2f}, {hi:.2f}]")
+        rows.append([label, *cells, f"`{name}`"])
+    pairs = _load(run / READINGS[0][0])["CriticGPT"]
+    rows.append(["non-tie pairs per column (this CPU)", *(str(pairs[k]["pairs"]) for k, _ in COLUMNS), ""])
+    rows += [[label, *(f"{v:.3f}" for v in values), "the paper's Table 1"] for label, values in PAPER_TABLE1.items()]
+    return [f"**Table 1**: accuracy on the non-tie pairs of each column (Wilson 95% intervals), the `cpu` preset's "
+            f"compact critic from `{_rel(run)}/` beside the paper's figures.", "",
+            *_table(["critic, reading", *(h for _, h in COLUMNS), "file"], rows, left=(0, -1))]
+
+
+def reward_rows(results_dir: Path) -> list[str]:
+    """The critic-labelled reward model of the pipeline run on reach (a task the critic never saw)."""
+    path = results_dir / "pipeline_cpu" / "reward_reach_metrics.json"
+    m = _load(path)
+    quality = m["reward_quality"]
+    rows = [["success vs failure AUC", *(f"{q['auc_success']:.2f}" for q in quality.values())],
+            ["pairwise agreement with the truth", *(f"{q['pairwise_agreement']:.2f}" for q in quality.values())]]
+    return [f"**The reward model** on `{m['task']}` from `{_rel(path)}`: the critic's labels agree with the ground "
+            f"truth on {m['label_agreement_where_both_decide']:.2f} of the {m['decided_pairs']} training pairs the "
+            f"truth decides ({m['train_pairs']} labelled); each reward on {m['val_episodes']} held-out episodes:", "",
+            *_table(["on held-out episodes", *quality], rows)]
+
+
+def policy_rows(results_dir: Path) -> list[str]:
+    """Final success per reward and task, from ``online_preference/results.json``: its ``runs`` rows (``task``,
+    ``reward``, ``seed``, ``frames``, ``final_success``; a dict holding ``runs`` or the list itself)."""
+    path = results_dir / "online_preference" / "results.json"
+    data = _load(path)
+    runs = data["runs"] if isinstance(data, dict) else data
+    tasks = list(dict.fromkeys(r["task"] for r in runs))
+    rewards = sorted(dict.fromkeys(r["reward"] for r in runs),
+                     key=lambda w: REWARD_ORDER.index(w) if w in REWARD_ORDER else len(REWARD_ORDER))
+    cell = {}
+    for w in rewards:
+        for t in tasks:
+            got = [float(r["final_success"]) for r in runs if r["reward"] == w and r["task"] == t]
+            cell[w, t] = (sum(got) / len(got), len(got)) if got else None
+    mean = {w: sum(cell[w, t][0] for t in tasks) / len(tasks) for w in rewards if all(cell[w, t] for t in tasks)}
+    dense = mean.get("env")
+    rows = [[w, *(f"{cell[w, t][0]:.2f} ({cell[w, t][1]})" if cell[w, t] else "–" for t in tasks),
+             f"{mean[w]:.2f}" if w in mean else "–",
+             f"{mean[w] / dense:.2f}x" if w in mean and dense else "–"] for w in rewards]
+    frames = sorted({int(r["frames"]) for r in runs})
+    return [f"**Policies** (SAC on state, the reward read from rendered frames, "
+            f"{'/'.join(f'{f // 1000}K' for f in frames)} frames) from `{_rel(path)}`: final success rate, mean over "
+            "seeds (number of seeds in brackets), and the mean over tasks as a multiple of the dense reward's:", "",
+            *_table(["reward", *tasks, "mean", "vs dense (env)"], rows)]
+
+
+def stage_rows(results_dir: Path) -> list[str]:
+    """The pipeline run's stage times, from its manifest."""
+    path = results_dir / "pipeline_cpu" / "manifest.json"
+    m = _load(path)
+    stages = [s for s in m["stage_order"] if s in m["stages"]]
+    total = sum(m["stages"][s]["seconds"] for s in stages)
+    cpus, cuda = m["machine"]["cpus"], m["machine"]["cuda"]
+    return [f"**Stage times** in minutes of that `{m['preset']}` run, started {m['created'][:10]} on {cpus} CPU cores "
+            f"({'with' if cuda else 'no'} CUDA), from `{_rel(path)}`:", "",
+            *_table([*stages, "all stages"], [[*(f"{m['stages'][s]['seconds'] / 60:.1f}" for s in stages),
+                                              f"{total / 60:.1f}"]], left=())]
+
+
+def render(results_dir: Path = RESULTS) -> str:
+    """The block between the markers (markers excluded), ending with a newline."""
+    parts = [f"<!-- generated by `python benchmarks/summary.py` from {_rel(results_dir)}/; do not edit by hand -->"]
+    for section in (table1_rows, reward_rows, policy_rows, stage_rows):
+        parts += ["", *section(results_dir)]
+    return "\n".join(parts) + "\n"
+
+
+def split_readme(text: str) -> tuple[str, str, str]:
+    """(before and the start marker, the block, the end marker and after); ValueError without both markers."""
+    if text.count(START) != 1 or text.count(END) != 1 or text.index(START) > text.index(END):
+        raise ValueError(f"README needs one {START} line followed by one {END} line")
+    head, rest = text.split(START, 1)
+    block, tail = rest.split(END, 1)
+    return head + START + "\n", block.lstrip("\n"), END + tail
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="compare, do not write: exit 1 with a diff when stale")
+    parser.add_argument("--readme", type=Path, default=README, help="the file holding the markers")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="the results directory")
+    args = parser.parse_args(argv)
+    text = args.readme.read_text()
+    try:
+        head, block, tail = split_readme(text)
+    except ValueError as exc:
+        print(f"{args.readme}: {exc}", file=sys.stderr)
+        return 2
+    new = render(args.results)
+    if args.check:
+        if block == new:
+            return 0
+        sys.stdout.writelines(difflib.unified_diff(block.splitlines(True), new.splitlines(True),
+                                                   f"{args.readme} (summary block)", "python benchmarks/summary.py"))
+        print(f"\n{args.readme}: the summary block is stale; run `python benchmarks/summary.py`", file=sys.stderr)
+        return 1
+    if block != new:
+        args.readme.write_text(head + new + tail)
+        print(f"{args.readme}: summary block rewritten")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""The README's results block is what benchmarks/summary.py writes from the committed JSON."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPT = ROOT / "benchmarks" / "summary.py"
+
+
+def _summary():
+    spec = importlib.util.spec_from_file_location("rlaif_benchmarks_summary", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_readme_block_is_what_the_script_writes():
+    summary = _summary()
+    _, block, _ = summary.split_readme((ROOT / "README.md").read_text())
+    assert block == summary.render(), "README.md's summary block is stale: run `python benchmarks/summary.py`"
+
+
+def test_every_table_names_its_file():
+    block = _summary().render()
+    for name in ("pipeline_cpu/", "reward_reach_metrics.json", "online_preference/results.json", "manifest.json"):
+        assert name in block
+
+
+def test_check_fails_with_a_diff_on_a_stale_block(tmp_path):
+    summary = _summary()
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# x\n\n{summary.START}\n{summary.render()}{summary.END}\n")
+    ok = subprocess.run([sys.executable, str(SCRIPT), "--check", "--readme", str(readme)], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    readme.write_text(readme.read_text().replace("0.739", "0.999"))
+    stale = subprocess.run([sys.executable, str(SCRIPT), "--check", "--readme", str(readme)], capture_output=True,
+                           text=True)
+    assert stale.returncode == 1 and "-" in stale.stdout and "0.739" in stale.stdout
+    assert summary.main(["--readme", str(readme)]) == 0 and summary.main(["--check", "--readme", str(readme)]) == 0
+
+
+def test_policy_rows_reads_the_runs_list_schema(tmp_path):
+    """The policy table reads rows of task, reward, seed, frames, final_success (the file's ``runs`` list)."""
+    runs = [{"task": t, "reward": w, "seed": s, "frames": 30000, "final_success": v, "eval_episodes": 5,
+             "last5_success": v, "curve": [[0, 0.0], [30000, v]]}
+            for t in ("reach", "reach-wall") for w, v in (("env", 0.8), ("oracle-online", 0.4)) for s in (0, 1)]
+    (tmp_path / "online_preference").mkdir()
+    for payload in ({"runs": runs}, runs):
+        (tmp_path / "online_preference" / "results.json").write_text(json.dumps(payload))
+        lines = _summary().policy_rows(tmp_path)
+        assert any(line.startswith("| env | 0.80 (2) | 0.80 (2) | 0.80 | 1.00x |") for line in lines), lines
+        assert any(line.startswith("| oracle-online | 0.40 (2) | 0.40 (2) | 0.40 | 0.50x |") for line in lines), lines
+        assert any("30K frames" in line for line in lines)
