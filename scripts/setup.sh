@@ -49,7 +49,7 @@ HASH="$(sha256sum "$ROOT/pyproject.toml" | cut -d' ' -f1)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$HASH" ]; then
   echo "[setup] installing rlaif and its dependencies"
   "${PIP[@]}" install -e "$ROOT[test]" 2>&1 | grep -v "is ignored: it is neither" || true
-  "$VENV/bin/python" -c "import rlaif, torchrl, metaworld, cv2" || { echo "[setup] install failed" >&2; exit 1; }
+  "$VENV/bin/python" -c "import rlaif, rlaif_recipes, torchrl, metaworld, cv2" || { echo "[setup] install failed" >&2; exit 1; }
   echo "$HASH" > "$STAMP"
 fi
 
