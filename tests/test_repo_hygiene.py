@@ -37,8 +37,8 @@ def test_no_session_numbers():
 
 
 def test_no_paths_of_the_machine_the_checkout_lives_on():
-    """The folder above the checkout (``/work/`` for ``/work/main``), computed here, so the check holds wherever
-    the repository is cloned. Recorded benchmark results (``benchmarks/results/**.json``) keep the paths their runs
+    """The folder above the checkout (the parent of the repository's own folder), computed here, so the check holds
+    wherever the repository is cloned. Recorded benchmark results (``benchmarks/results/**.json``) keep the paths their runs
     read, as provenance; every document, script and source is checked."""
     above = ROOT.parent
     if above == Path(above.anchor):
