@@ -71,10 +71,10 @@ def table1_rows(results_dir: Path) -> list[str]:
             cells.append(f"{s['accuracy']:.3f} [{lo:.2f}, {hi:.2f}]")
         rows.append([label, *cells, f"`{name}`"])
     pairs = _load(run / READINGS[0][0])["CriticGPT"]
-    rows.append(["non-tie pairs per column (this CPU)", *(str(pairs[k]["pairs"]) for k, _ in COLUMNS), ""])
     rows += [[label, *(f"{v:.3f}" for v in values), "the paper's Table 1"] for label, values in PAPER_TABLE1.items()]
-    return [f"**Table 1**: accuracy on the non-tie pairs of each column (Wilson 95% intervals), the `cpu` preset's "
-            f"compact critic from `{_rel(run)}/` beside the paper's figures.", "",
+    return [f"**Table 1**: accuracy on the non-tie pairs of each column (Wilson 95% intervals; "
+            f"{' / '.join(str(pairs[k]['pairs']) for k, _ in COLUMNS)} pairs), the `cpu` preset's compact critic "
+            f"from `{_rel(run)}/` beside the paper's figures.", "",
             *_table(["critic, reading", *(h for _, h in COLUMNS), "file"], rows, left=(0, -1))]
 
 
