@@ -98,6 +98,8 @@ class TrainPolicyConfig:
     std_steps: Optional[int] = cfg(None, "drqv2: env steps of the exploration std schedule linear(1.0 -> 0.1); preset cpu 10000, paper 100000")
     eval_every: Optional[int] = cfg(None, "frames between evaluations (and checkpoints)")
     eval_episodes: Optional[int] = cfg(None, "episodes per evaluation (deterministic policy)")
+    final_eval_episodes: Optional[int] = cfg(None, "episodes of the final evaluation (default: --eval-episodes; "
+                                                   "a sac agent's are not rendered)")
     replay_capacity: Optional[int] = cfg(None, "frames kept in the replay buffer; preset cpu 200000, paper 160000")
     frames_per_batch: Optional[int] = cfg(None, "env steps per collector batch (per worker); preset cpu 50, paper 2")
     gamma: float = cfg(0.99, "discount")
@@ -123,6 +125,9 @@ class TrainPolicyConfig:
     mistake_rate: float = cfg(0.0, "online, oracle: B-Pref mistake probability")
     skip_threshold: float = cfg(0.0, "online, oracle: abstain when both segments fail below this progress")
     myopic_fraction: float = cfg(1.0, "online, oracle: judge only this last fraction of each segment")
+    oracle_rule: str = cfg("dataset", "online, oracle: dataset (success, then its time, then late progress: the "
+                                      "instruction dataset's rule) | return (PEBBLE's scripted teacher: the larger "
+                                      "summed dense reward; --oracle-margin its tie margin)")
     oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0.1: the dataset's rule, which calls "
                                     "most early-training segments comparable; 0: every differing pair decided, "
                                     "as PEBBLE's scripted teacher)")
@@ -130,10 +135,14 @@ class TrainPolicyConfig:
                                "state-entropy reward, then the critic is reset (sac only)")
     feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames + "
                                               "unsup_frames)")
-    feedback_every: int = cfg(2000, "online: frames between queries")
+    feedback_every: int = cfg(2000, "online: frames between queries (0: spread the budget's rounds evenly from "
+                                    "the first query to the end of the run)")
     feedback_pairs: int = cfg(32, "online: pairs asked per query")
     feedback_budget: int = cfg(256, "online: total labels")
     segment: int = cfg(25, "online: env steps per segment (PEBBLE: 50)")
+    reward_input: str = cfg("pixels", "online: what the learnt reward reads: pixels (the rendered frame) | state "
+                                      "(the 39-dim state reached) | state_action (it and the action, PEBBLE's); "
+                                      "the teacher still judges what it judges (the critic: the video)")
     segment_stride: int = cfg(1, "online: env steps per segment frame the teacher and reward model see")
     selection: str = cfg("disagreement", "online: query selection: uniform | disagreement | entropy (B-Pref)")
     reward_epochs: int = cfg(20, "online: most passes over the labels per update (stops at --reward-accuracy)")
@@ -144,6 +153,12 @@ class TrainPolicyConfig:
                                         "frames, refitted each round; reward_model / liv with the reward_norm "
                                         "saved beside them (over their training frames). Raw, they were measured "
                                         "to vary 10-3000x less than the dense reward (bench_reward_scale.py)")
+    reward_hidden: int = cfg(256, "online, state inputs: hidden width of the reward MLP (PEBBLE: 256)")
+    reward_depth: int = cfg(3, "online, state inputs: hidden layers of the reward MLP (PEBBLE: 3)")
+    reward_lr: float = cfg(3e-4, "online: Adam learning rate of the reward model (PEBBLE: 0.0003)")
+    reward_batch: int = cfg(32, "online: labelled pairs per reward-model step (PEBBLE: 128)")
+    reward_std: float = cfg(1.0, "with --reward-normalise: the per-step standard deviation of the standardised "
+                                 "online reward (the scale SAC's temperature and learning rates meet)")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
@@ -219,6 +234,19 @@ class TrainPolicyConfig:
             from rlaif.critic.checkpoint import check_critic_camera
 
             check_critic_camera(self.critic_run, self.camera, where="--camera")
+        from rlaif.reward import ORACLE_RULES, REWARD_INPUTS
+
+        if self.reward_input not in REWARD_INPUTS:
+            raise ValueError(f"reward_input must be one of {', '.join(REWARD_INPUTS)}, got {self.reward_input!r}")
+        if self.oracle_rule not in ORACLE_RULES:
+            raise ValueError(f"oracle_rule must be one of {', '.join(ORACLE_RULES)}, got {self.oracle_rule!r}")
+        if self.feedback_every < 0:
+            raise ValueError(f"feedback_every must be >= 0 (0: spread to the end of the run), got {self.feedback_every}")
+        if self.reward_model:
+            from rlaif.reward import check_reward_input
+
+            check_reward_input(json.loads((Path(self.reward_model) / "model.json").read_text()), self.reward_input,
+                               source=f"--reward-model {self.reward_model}")
         if self.teacher == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--teacher remote needs --endpoint URL and --remote-model NAME")
         from rlaif.critic.backend import VERDICT_MODES
@@ -233,12 +261,17 @@ class TrainPolicyConfig:
 
         ar = self.action_repeat
         start = self.feedback_start if self.feedback_start is not None else self.seed_frames + self.unsup_frames
-        return FeedbackConfig(first_query=start // ar, every=max(1, self.feedback_every // ar),
+        every = self.feedback_every
+        if every == 0:  # the rounds spread evenly over the rest of the run, the last one an interval before its end
+            rounds = -(-self.feedback_budget // self.feedback_pairs)
+            every = max(1, (self.frames - start) // rounds)
+        return FeedbackConfig(first_query=start // ar, every=max(1, every // ar),
                               pairs_per_query=self.feedback_pairs, budget=self.feedback_budget, segment=self.segment,
                               frame_stride=self.segment_stride,
                               selection=self.selection, max_epochs=self.reward_epochs,
                               target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs,
-                              fit_frames=self.reward_fit_frames, normalise=self.reward_normalise)
+                              fit_frames=self.reward_fit_frames, normalise=self.reward_normalise,
+                              reward_std=self.reward_std, lr=self.reward_lr, batch_size=self.reward_batch)
 
     # env steps, the unit of the collector
     @property
@@ -246,8 +279,14 @@ class TrainPolicyConfig:
         return self.frames // self.action_repeat
 
     @property
+    def teacher_frames(self) -> bool:
+        """The online teacher watches the segments' video (the oracle reads the simulator's keys)."""
+        return self.reward == "preference" and self.teacher != "oracle"
+
+    @property
     def pixels_needed(self) -> bool:
-        return self.agent == "drqv2" or self.reward in ("reward_model", "liv", "preference")
+        online_pixels = self.reward == "preference" and (self.reward_input == "pixels" or self.teacher_frames)
+        return self.agent == "drqv2" or self.reward in ("reward_model", "liv") or online_pixels
 
 
 # ------------------------------------------------------------------ wiring
@@ -278,9 +317,11 @@ def agent_for(config: TrainPolicyConfig, action_spec, device: torch.device):
 def replay_for(config: TrainPolicyConfig, scratch: Path):
     # never more rows than the run writes (its steps and one first row per episode): a checkpoint copies them all
     capacity = min(config.replay_capacity, config.total_steps + config.total_steps // 50 + 64 * config.workers)
+    online = config.reward == "preference"
     return make_policy_replay(config.agent, capacity, streams=config.workers,
                               frame_stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma,
-                              scratch=scratch, frames=config.reward == "preference")
+                              scratch=scratch, frames=online and config.pixels_needed,
+                              states=online and config.reward_input != "pixels")
 
 
 def make_feedback(config: TrainPolicyConfig, out: Path):
@@ -289,13 +330,22 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
     labeller = make_teacher(config.teacher, task=config.task, cache=out / "feedback" / "labels.jsonl",
                             seed=config.seed, mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
                             myopic_fraction=config.myopic_fraction, oracle_margin=config.oracle_margin,
+                            oracle_rule=config.oracle_rule, pixels_key="pixels" if config.teacher_frames or
+                            config.reward_input == "pixels" else "observation",
                             critic_run=config.critic_run,
                             critic_checkpoint=config.critic_checkpoint, critic_verdict=config.critic_verdict,
                             critic_swap=config.critic_swap, endpoint=config.endpoint,
                             remote_model=config.remote_model, batch_size=config.teacher_batch)
     torch.manual_seed(config.seed)
-    model = load_reward_model(config.reward_model) if config.reward_model else RewardModel(RewardModelConfig(16, 128, 3))
-    frames = {"image_size": config.image_size, "camera": config.camera, "frame_stride": config.segment_stride}
+    if config.reward_model:
+        model = load_reward_model(config.reward_model)
+    elif config.reward_input == "pixels":
+        model = RewardModel(RewardModelConfig(16, 128, 3))
+    else:  # PEBBLE's reward MLP
+        model = RewardModel(RewardModelConfig(hidden=config.reward_hidden, depth=config.reward_depth, ensemble_size=3,
+                                              input=config.reward_input))
+    frames = ({"image_size": config.image_size, "camera": config.camera, "frame_stride": config.segment_stride}
+              if model.input == "pixels" else None)
     feedback = OnlineFeedback(config.feedback_config(), labeller, out / "feedback", model=model, frames=frames,
                               seed=config.seed, env_reward_scale=1.0 / config.action_repeat)
     if feedback.load():
@@ -323,6 +373,7 @@ def run(config: TrainPolicyConfig) -> dict:
                       eval_every_steps=max(1, config.eval_every // config.action_repeat),
                       update_every=config.update_every, batch_size=config.batch_size, workers=config.workers,
                       frames_per_batch=config.frames_per_batch, eval_episodes=config.eval_episodes,
+                      final_eval_episodes=config.final_eval_episodes,
                       eval_video=config.eval_video, action_repeat=config.action_repeat, seed=config.seed,
                       unsup_steps=config.unsup_frames // config.action_repeat,
                       progress=config.progress, label=f"{config.agent}/{config.reward}")
@@ -333,6 +384,7 @@ def run(config: TrainPolicyConfig) -> dict:
         "frames": counters["steps"] * config.action_repeat, "updates": counters["updates"],
         "replay_rows": len(replay), "episodes_started": counters["episodes_started"], "resumes": counters["resumes"],
         "final_success_rate": counters["evals"][-1]["success_rate"], "evals": counters["evals"],
+        "seconds": counters.get("seconds", {}),
         "config": dataclasses.asdict(config),
     }
     if feedback is not None:

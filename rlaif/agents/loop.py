@@ -22,6 +22,7 @@ Example (what the recipe does, in a few lines)::
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +51,8 @@ class LoopConfig:
     """Collector env processes (``MultiSyncCollector`` when > 1)."""
     frames_per_batch: int = 50
     eval_episodes: int = 10
+    final_eval_episodes: int | None = None
+    """Episodes of the final evaluation (default: ``eval_episodes``); a state agent's need no rendering."""
     eval_video: bool = True
     """Write an evaluation video (every evaluation for pixel agents, the final one for state agents)."""
     action_repeat: int = 2
@@ -86,7 +89,10 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
 
     Returns:
         The counters: ``steps``, ``updates``, ``episodes_started``, ``resumes``, ``evals`` (one record per
-        evaluation: ``success_rate``, ``return``, ``env_return``, ``frame``), ``fps``.
+        evaluation: ``success_rate``, ``return``, ``env_return``, ``frame``, ``episodes``), ``fps`` and
+        ``seconds`` (wall-clock seconds over every resume: ``total``, and of it ``update`` (agent updates),
+        ``feedback`` (teacher rounds: drawing, labelling, the reward model's refit, relabelling) and ``eval``;
+        the rest is collection, rendering included).
     """
     out = Path(out)
     ckpt_root = out / "checkpoint"
@@ -108,6 +114,23 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
         if entropy is not None and "entropy" in counters:
             entropy.load_state_dict(counters["entropy"])
     log = logger.log_scalar if logger is not None else (lambda *a, **k: None)
+    seconds = counters.setdefault("seconds", {})
+
+    @contextmanager
+    def timed(part: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            seconds[part] = seconds.get(part, 0.0) + time.perf_counter() - start
+
+    wall = time.perf_counter()
+
+    def tick() -> None:  # the run's wall-clock total, kept in the counters each checkpoint saves
+        nonlocal wall
+        now = time.perf_counter()
+        seconds["total"] = seconds.get("total", 0.0) + now - wall
+        wall = now
     extend_kwargs = {}
     if feedback is not None:
         from rlaif.reward import ORACLE_KEYS
@@ -119,9 +142,11 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
 
     def ask_teacher() -> None:
         """One feedback round, checkpointed first: a kill during it resumes here and asks nothing twice."""
+        tick()
         save_checkpoint(ckpt_root, agent, replay, counters)
-        record = feedback.query(replay, counters["steps"])
-        feedback.save()
+        with timed("feedback"):
+            record = feedback.query(replay, counters["steps"])
+            feedback.save()
         for k, v in record.items():
             if isinstance(v, (int, float)) and k not in ("round", "step"):
                 log(f"feedback/{k}", v, step=frame_now())
@@ -132,10 +157,16 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
     eval_env = make_policy_env(env_config, seed=loop.seed + 10_000, pixels=eval_pixels, reward=eval_reward)
 
     def do_eval(final: bool = False) -> None:
+        with timed("eval"):
+            _eval(final)
+
+    def _eval(final: bool) -> None:
         from rlaif.eval import evaluate_policy, record_episode
 
         record = loop.eval_video and (eval_pixels or final)
-        metrics, video = evaluate_policy(agent.policy, eval_env, loop.eval_episodes, record=record)
+        episodes = loop.final_eval_episodes or loop.eval_episodes if final else loop.eval_episodes
+        metrics, video = evaluate_policy(agent.policy, eval_env, episodes, record=record)
+        metrics["episodes"] = episodes
         if not eval_reward:
             metrics["return"] = None
         if record and video is None:  # state-based agent: render one episode for the video / frames strip
@@ -194,12 +225,13 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
                     agent.reset_critic(gen)  # the reward changes from the states' entropy to the run's
                     counters["critic_reset"] = True
                 states = replay.stored("observation", max_rows=20_000, generator=gen) if unsup else None
-                for _ in range(max(1, steps // loop.update_every)):
-                    sample = replay.sample(loop.batch_size, generator=gen, frames=agent.reads_frames)
-                    if unsup:
-                        sample.set(("next", "reward"), entropy(sample.get(("next", "observation")), states))
-                    last = agent.update(sample.to(device))
-                    counters["updates"] += 1
+                with timed("update"):
+                    for _ in range(max(1, steps // loop.update_every)):
+                        sample = replay.sample(loop.batch_size, generator=gen, frames=agent.reads_frames)
+                        if unsup:
+                            sample.set(("next", "reward"), entropy(sample.get(("next", "observation")), states))
+                        last = agent.update(sample.to(device))
+                        counters["updates"] += 1
                 if unsup:
                     counters["entropy"] = entropy.state_dict()
                     log("train/entropy_reward", float(sample.get(("next", "reward")).mean()), step=frame_now())
@@ -219,6 +251,7 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
                     do_eval()
                 counters["next_eval"] += loop.eval_every_steps
                 counters["fps"] = fps
+                tick()
                 save_checkpoint(ckpt_root, agent, replay, counters)
             if counters["steps"] >= total:
                 break
@@ -227,4 +260,5 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
     if not counters["evals"] or counters["evals"][-1]["frame"] != total * loop.action_repeat:
         do_eval(final=True)
     eval_env.close()
+    tick()
     return counters

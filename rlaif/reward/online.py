@@ -182,7 +182,10 @@ def train_on_labels(model: RewardModel, optim: torch.optim.Optimizer, pairs: Ten
 
 
 def _truth(pairs: TensorDict) -> torch.Tensor:
-    return CriticLabeller(OracleBackend())(pairs.clone())["preference"]
+    """The noiseless dataset rule's labels (the ground truth of the logs), from the god's-eye keys alone."""
+    n = pairs.shape[0]
+    labels = OracleBackend().label(pairs, [""] * n, ("segment_0", "segment_1"), None)
+    return torch.tensor([lab.preference for lab in labels], dtype=torch.float32)
 
 
 class OnlineFeedback:
@@ -282,6 +285,8 @@ class OnlineFeedback:
         asked = self.labeller.backend_calls - calls_before
         truth = _truth(chosen)
         label = answered["preference"]
+        dense = chosen.get(("segment_0", "next", "env_reward"))  # one Meta-World step's reward (env_reward_scale)
+        dense_std = float(dense.std() / self.env_reward_scale) if dense.numel() > 1 else float("nan")
         teacher = label_agreement(label, answered["abstained"], truth)
         new = TensorDict(batch_size=[n])
         for seg in ("segment_0", "segment_1"):
@@ -316,11 +321,18 @@ class OnlineFeedback:
             "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
             "label_mean": float(label[~answered["abstained"]].mean()) if bool((~answered["abstained"]).any()) else None,
             "reward_norm": dict(self.norm),
+            "dense_reward_std": dense_std, "reward_std": self._agent_reward_std(chosen),
         }
         self.rounds.append(record)
         with open(self.root / "rounds.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         return record
+
+    def _agent_reward_std(self, pairs: TensorDict) -> float:
+        """The standard deviation per env step of the reward the agent now gets, over ``pairs``' first segments
+        (beside ``dense_reward_std``, the env's dense reward per env step on the same steps)."""
+        r = self.reward(pairs.get("segment_0"))
+        return float(r.std()) if r.numel() > 1 else float("nan")
 
     # --------------------------------------------------------- persistence
     def _save_round(self, n_round: int, pairs: TensorDict) -> None:

@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Design runs of the online preference loop on *training* tasks (the test tasks are read once, by
+# benchmarks/online_preference.sh): each DESIGN is a set of `rlaif train-policy` flags, run for every TASK and
+# SEED with SAC on state, WORKERS runs at a time (one core each). A run with a metrics.json is skipped and a killed
+# one resumes from its checkpoint, so rerunning the same command finishes the set. Summary:
+# `python benchmarks/online_design_summary.py OUT` (JSON and a markdown table).
+#
+#   DESIGNS=env,sa_ret_std5 TASKS=handle-press,button-press-topdown SEEDS=0,1,2 bash benchmarks/online_design.sh [OUT]
+set -euo pipefail
+OUT=${1:-runs/online_design}
+DESIGNS=${DESIGNS:-env,sa_ret_std5}
+TASKS=${TASKS:-handle-press,button-press-topdown}
+SEEDS=${SEEDS:-0,1,2}
+FRAMES=${FRAMES:-30000}
+WORKERS=${WORKERS:-2}
+export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
+
+COMMON="--agent sac --frames $FRAMES --seed-frames 2000 --eval-every 3000 --eval-episodes 10 --final-eval-episodes 50
+        --no-eval-video --no-progress --threads 1"
+# the online loop PEBBLE runs: the state-action reward MLP, the segment-return teacher, every label refit to 97%
+ONLINE="--reward preference --teacher oracle --segment 25 --segment-stride 1 --feedback-every 0 --feedback-pairs 64
+        --reward-epochs 10 --reward-accuracy 0.97 --heldout-pairs 128 --reward-hidden 128 --reward-depth 2
+        --reward-lr 0.001 --reward-batch 128"
+flags() {
+  case "$1" in
+    env) echo "--reward env" ;;
+    sparse) echo "--reward sparse" ;;
+    # reward input, teacher rule and scale, one change at a time from sa_ret_std5
+    sa_ret_std5) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    sa_ret_std1) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 1" ;;
+    sa_ret_raw) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512" ;;
+    sa_rule_std5) echo "$ONLINE --reward-input state_action --oracle-rule dataset --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    s_ret_std5) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    sa_ret_std5_b256) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 256 --reward-normalise --reward-std 5" ;;
+    sa_ret_std5_unsup) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --unsup-frames 4000" ;;
+    pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    *) echo "unknown design $1" >&2; return 1 ;;
+  esac
+}
+
+jobs=()
+for seed in ${SEEDS//,/ }; do
+  for task in ${TASKS//,/ }; do
+    for design in ${DESIGNS//,/ }; do
+      run="$OUT/$design/$task/seed$seed"
+      [ -f "$run/metrics.json" ] && continue
+      cmd="rlaif train-policy --out $run --task $task --seed $seed $COMMON $(flags "$design")"
+      jobs+=("$(echo $cmd) > $run.log 2>&1")  # one line: echo joins the flags' lines
+      mkdir -p "$(dirname "$run")"
+    done
+  done
+done
+echo "[online_design] ${#jobs[@]} runs to do in $OUT"
+printf '%s\n' "${jobs[@]}" | xargs -d '\n' -P "$WORKERS" -I{} bash -c '{}'
+python "$(dirname "$0")/online_design_summary.py" "$OUT"

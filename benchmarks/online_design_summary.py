@@ -1,0 +1,104 @@
+"""Summarise the design runs of ``benchmarks/online_design.sh``: per design and task, the final success (its
+last evaluation's episodes), the mean of the last 5 evaluations, their mean over seeds with a bootstrap 95%
+interval, the cost of a run beside the dense-reward design of the same task (``env``), where its time went, and
+the online rounds' fit and reward scale.
+
+    python benchmarks/online_design_summary.py runs/online_design [--json benchmarks/results/online_design.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def bootstrap_ci(values, *, n: int = 10_000, seed: int = 0) -> list[float]:
+    """A 95% percentile-bootstrap interval of the mean of ``values`` (resampling seeds)."""
+    v = np.asarray(values, dtype=float)
+    if len(v) < 2:
+        return [float(v.mean()), float(v.mean())] if len(v) else [float("nan")] * 2
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, len(v), (n, len(v)))].mean(1)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
+def read_run(path: Path) -> dict:
+    m = json.loads((path / "metrics.json").read_text())
+    evals = m["evals"]
+    row = {"seed": m["seed"], "frames": m["frames"], "final_success": evals[-1]["success_rate"],
+           "eval_episodes": evals[-1].get("episodes"), "last5_success": float(np.mean([e["success_rate"]
+                                                                                       for e in evals[-5:]])),
+           "final_env_return": evals[-1]["env_return"], "seconds": m.get("seconds", {})}
+    rounds = (m.get("feedback") or {}).get("rounds") or []
+    if rounds:
+        last = rounds[-1]
+        row["feedback"] = {"labels": last["labels_total"], "rounds": len(rounds),
+                           "fit_accuracy_last": last["fit_accuracy"], "fit_epochs_mean": float(np.mean(
+                               [r["fit_epochs"] for r in rounds])), "heldout_agreement_last": last["heldout_agreement"],
+                           "reward_std_last": last.get("reward_std"), "dense_reward_std_last": last.get("dense_reward_std")}
+    return row
+
+
+def summarise(root: Path) -> dict:
+    out: dict = {}
+    for metrics in sorted(root.glob("*/*/seed*/metrics.json")):
+        run = metrics.parent
+        design, task = run.parent.parent.name, run.parent.name
+        out.setdefault(task, {}).setdefault(design, {"runs": []})["runs"].append(read_run(run))
+    for task, designs in out.items():
+        base = designs.get("env")
+        base_s = np.mean([r["seconds"].get("total", np.nan) for r in base["runs"]]) if base else np.nan
+        base_final = np.mean([r["final_success"] for r in base["runs"]]) if base else np.nan
+        for d in designs.values():
+            finals = [r["final_success"] for r in d["runs"]]
+            d["seeds"] = len(finals)
+            d["final_success_mean"] = float(np.mean(finals))
+            d["final_success_ci95"] = bootstrap_ci(finals)
+            d["last5_success_mean"] = float(np.mean([r["last5_success"] for r in d["runs"]]))
+            d["ratio_to_env"] = float(d["final_success_mean"] / base_final) if base_final else None
+            secs = {k: float(np.mean([r["seconds"].get(k, 0.0) for r in d["runs"]]))
+                    for k in ("total", "update", "feedback", "eval")}
+            d["seconds_mean"] = secs
+            d["cost_vs_env"] = float(secs["total"] / base_s) if base_s == base_s and base_s else None
+    return out
+
+
+def markdown(summary: dict) -> str:
+    lines = ["| task | design | seeds | final success (95% CI) | last 5 evals | x env | s / run (update, feedback, "
+             "eval) | cost x env |", "|---|---|---:|---|---|---|---|---|"]
+    for task, designs in summary.items():
+        for name, d in sorted(designs.items()):
+            s = d["seconds_mean"]
+            lo, hi = d["final_success_ci95"]
+            ratio = "" if d["ratio_to_env"] is None else f"{d['ratio_to_env']:.2f}"
+            cost = "" if d["cost_vs_env"] is None else f"{d['cost_vs_env']:.2f}"
+            lines.append(f"| {task} | {name} | {d['seeds']} | {d['final_success_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
+                         f"{d['last5_success_mean']:.2f} | {ratio} | {s['total']:.0f} ({s['update']:.0f}, "
+                         f"{s['feedback']:.0f}, {s['eval']:.0f}) | {cost} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", type=Path, help="the OUT directory of benchmarks/online_design.sh")
+    ap.add_argument("--json", type=Path, default=None, help="also write the summary (with every run) here")
+    args = ap.parse_args(argv)
+    if not args.root.is_dir():
+        print(f"online_design_summary: {args.root} is not a directory of design runs", file=sys.stderr)
+        return 2
+    summary = summarise(args.root)
+    text = markdown(summary)
+    print(text)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=1))
+        args.json.with_suffix(".md").write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
