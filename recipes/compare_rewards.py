@@ -69,6 +69,7 @@ class CompareRewardsConfig:
     seed_frames: Optional[int] = cfg(None, "uniform-action frames per run; preset cpu 1000, paper 4000")
     eval_every: Optional[int] = cfg(None, "frames between evaluations; preset cpu 5000, paper 10000")
     eval_episodes: int = cfg(10, "episodes per evaluation")
+    final_eval_episodes: Optional[int] = cfg(None, "episodes of each run's final evaluation (default: --eval-episodes)")
     image_size: Optional[int] = cfg(None, "frame side of the reward models (and of drqv2's pixels); preset cpu 64, paper 84")
     camera: Optional[str] = cfg(None, "Meta-World camera of every policy env and of the episodes the oracle reward "
                                       "models and LIVs learn from (default: the --critic-run's, else corner2)")
@@ -86,7 +87,16 @@ class CompareRewardsConfig:
     oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0: PEBBLE's scripted teacher)")
     unsup_frames: int = cfg(0, "online: PEBBLE's state-entropy pre-training frames after the seed phase (the "
                                "rows are then labelled e.g. 'oracle-online (unsup 4000)')")
-    feedback_every: int = cfg(1000, "online: frames between queries")
+    oracle_rule: str = cfg("dataset", "online, oracle: dataset | return (PEBBLE's scripted teacher; train-policy's "
+                                      "--oracle-rule)")
+    reward_input: str = cfg("pixels", "online: what the learnt reward reads: pixels | state | state_action "
+                                      "(train-policy's --reward-input)")
+    reward_hidden: int = cfg(256, "online, state inputs: reward MLP width")
+    reward_depth: int = cfg(3, "online, state inputs: reward MLP hidden layers")
+    reward_lr: float = cfg(3e-4, "online: reward model learning rate")
+    reward_batch: int = cfg(32, "online: labelled pairs per reward-model step")
+    reward_std: float = cfg(1.0, "online, with --reward-normalise: the standardised reward's per-step std")
+    feedback_every: int = cfg(1000, "online: frames between queries (0: spread to the end of the run)")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
     segment: int = cfg(25, "online: env steps per segment")
@@ -199,13 +209,16 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
             schedule = {"feedback_every": config.feedback_every, "feedback_pairs": config.feedback_pairs,
                         "feedback_budget": config.feedback_budget, "segment": config.segment,
                         "segment_stride": config.segment_stride, "unsup_frames": config.unsup_frames,
-                        "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames, **norm}
+                        "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames,
+                        "reward_input": config.reward_input, "reward_hidden": config.reward_hidden,
+                        "reward_depth": config.reward_depth, "reward_lr": config.reward_lr,
+                        "reward_batch": config.reward_batch, "reward_std": config.reward_std, **norm}
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
                          "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
                 if teacher == "oracle":
-                    extra["oracle_margin"] = config.oracle_margin
+                    extra.update(oracle_margin=config.oracle_margin, oracle_rule=config.oracle_rule)
                 rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online{unsup}",
                              {"reward": r, "teacher": teacher, **schedule, **extra}))
         else:
@@ -282,7 +295,7 @@ def _train_pending(config: CompareRewardsConfig, pending: list[TrainPolicyConfig
 
 def run(config: CompareRewardsConfig) -> dict:
     from rlaif.eval import plot_feedback_rounds, plot_frames_strip, plot_success_curves
-    from rlaif.eval.comparison import comparison_table, write_comparison
+    from rlaif.eval.comparison import comparison_table, last_evals_success, write_comparison
 
     if "preference" in config.rewards and "criticgpt" in config.online_teachers:
         require_dir("--critic-run", config.critic_run, "critic.json", "pass a `rlaif finetune` output directory")
@@ -295,7 +308,8 @@ def run(config: CompareRewardsConfig) -> dict:
     pending = [TrainPolicyConfig(
         out=str(run_dir(task, label, seed)), task=task, agent=config.agent, preset=config.preset, seed=seed,
         frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
-        eval_episodes=config.eval_episodes, image_size=config.image_size, hidden_dim=config.hidden_dim,
+        eval_episodes=config.eval_episodes, final_eval_episodes=config.final_eval_episodes,
+        image_size=config.image_size, hidden_dim=config.hidden_dim,
         batch_size=config.batch_size, action_repeat=config.action_repeat, camera=config.camera, device=config.device,
         threads=config.threads, progress=config.progress, **overrides)
         for seed in config.seeds for task in config.tasks for label, overrides in rows[task]
@@ -314,8 +328,11 @@ def run(config: CompareRewardsConfig) -> dict:
                 curve = [(e["frame"], e["success_rate"]) for e in metrics["evals"]]
                 curves[task][label].append(curve)
                 runs.append({"task": task, "reward": canonical_reward(label), "label": label, "seed": seed,
-                             "final_success": metrics["final_success_rate"], "frames": metrics["frames"],
-                             "final_env_return": metrics["evals"][-1]["env_return"], "curve": curve,
+                             "frames": metrics["frames"], "final_success": metrics["final_success_rate"],
+                             "eval_episodes": metrics["evals"][-1].get("episodes", config.eval_episodes),
+                             "last5_success": last_evals_success(curve), "curve": curve,
+                             "final_env_return": metrics["evals"][-1]["env_return"],
+                             "seconds": metrics.get("seconds", {}),
                              "feedback": metrics.get("feedback", {}).get("rounds")})
                 frames_file = run_dir(task, label, seed) / "final_frames.npz"
                 if label not in strips and frames_file.exists():
@@ -330,9 +347,13 @@ def run(config: CompareRewardsConfig) -> dict:
                         title=f"{config.agent}, {config.frames} frames, mean ± s.e. over seeds (n per line)")
     payload = {"config": dataclasses.asdict(config), "results": comparison_table(runs), "runs": runs,
                "curves": curves}
-    text = write_comparison(out, payload, f"Final success rate (mean ± s.e. over the row's seeds; "
-                                          f"{config.eval_episodes} deterministic episodes each) after "
-                                          f"{config.frames} frames, agent {config.agent}.")
+    final_episodes = config.final_eval_episodes or config.eval_episodes
+    text = write_comparison(out, payload, f"Final success rate after {config.frames} frames, agent {config.agent}: "
+                                          f"mean over the row's seeds of {final_episodes} deterministic evaluation "
+                                          f"episodes each, with a bootstrap 95% interval over seeds; the last 5 "
+                                          f"evaluations ({config.eval_episodes} episodes each) beside it; each row "
+                                          "against the dense reward (ratio), sparse and LIV (differences), paired "
+                                          "by seed.")
     print(text)
     return payload
 

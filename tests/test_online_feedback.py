@@ -250,8 +250,9 @@ ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "preference", "--teac
           "--segment-stride", "1", "--reward-fit-frames", "none", "--reward-epochs", "20"]  # not the cpu preset's
 
 
-def _cmd(out, endpoint):
-    return [sys.executable, "-m", "rlaif_recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE]
+def _cmd(out, endpoint, *extra):
+    return [sys.executable, "-m", "rlaif_recipes.cli", "train-policy", "--out", str(out), "--endpoint", endpoint, *ONLINE,
+            *extra]
 
 
 class _FailingTeacher(_Teacher):
@@ -312,12 +313,15 @@ def test_a_failing_remote_teacher_abstains_and_the_round_learns_from_the_rest(tm
         server.shutdown()
 
 
-def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teacher):
+@pytest.mark.parametrize("reward_input", ["pixels", "state_action"])
+def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teacher, reward_input):
+    """The teacher watches the video either way; the reward model reads the frames or the state and action."""
     out = tmp_path / "run"
+    extra = ("--reward-input", reward_input, "--reward-hidden", "32", "--reward-depth", "2")
     # rounds at env steps 50, 100, 150 (8 pairs each, asked 4 at a time); the teacher hangs on request 13:
     # round 0 done (8), round 1's first batch answered and cached (4), its second batch in flight
     _Teacher.answer_limit = 12
-    proc = subprocess.Popen(_cmd(out, teacher), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    proc = subprocess.Popen(_cmd(out, teacher, *extra), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             env={**os.environ, "OPENAI_API_KEY": ""})
     deadline = time.time() + 240
     while _Teacher.requests < 16 and time.time() < deadline:  # the whole second batch is waiting
@@ -330,7 +334,7 @@ def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teac
     assert len(cached) == 12
     asked_before = _Teacher.requests
     _Teacher.answer_limit = 10 ** 9
-    done = subprocess.run(_cmd(out, teacher), capture_output=True, text=True, timeout=300,
+    done = subprocess.run(_cmd(out, teacher, *extra), capture_output=True, text=True, timeout=300,
                           env={**os.environ, "OPENAI_API_KEY": ""})
     assert done.returncode == 0, done.stderr[-3000:]
     # after the resume the teacher is asked only about the 12 labels it had not answered: 4 of round 1, 8 of round 2
@@ -343,7 +347,7 @@ def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teac
     assert [r["teacher_calls"] for r in rounds] == [8, 4, 8]  # the resumed round 1 took 4 answers from the cache
     assert all(r["label_mean"] == 1.0 for r in rounds)  # every label is the teacher's 'Answer: 2'
     assert metrics["resumes"] == 1 and metrics["frames"] == 800
-    load_reward_model(out / "reward_model")  # the final reward, reusable with --reward reward_model
+    assert load_reward_model(out / "reward_model").input == reward_input  # the final reward, reusable
     scalars = out / "logs" / "train_policy" / "scalars" / "feedback"
     assert (scalars / "heldout_agreement.csv").exists() and (scalars / "seconds_per_label.csv").exists()
 

@@ -198,8 +198,33 @@ def test_the_comparison_summarises_online_feedback_per_row(tmp_path):
     assert online["labels_per_run"] == 64 and "teacher_agreement" not in env
     text = write_comparison(tmp_path, {"results": [online, env]}, "caption")
     assert "| reach | critic-online | 64 | 0.70 (10) | 0.75 (40) |" in text
-    assert "| reach | env | 1 | 1.00 ± 0.00 | 0.60 ± 0.00 | 2.0 ± 0.0 |" in text
+    assert "| reach | env | 1 | 1.00 ± 0.00 | 0.36 | – | – | – | 2.0 ± 0.0 | – |" in text  # no seeds: no intervals
     assert len(list(csv.DictReader(open(tmp_path / "results.csv")))) == 2
+
+
+def test_the_comparison_pairs_rows_with_the_dense_reward_sparse_and_liv_by_seed():
+    from rlaif.eval.comparison import comparison_table, paired_bootstrap
+
+    finals = {"env": [0.8, 0.6, 1.0], "sparse": [0.0, 0.2, 0.0], "oracle-online": [0.8, 0.3, 0.9]}
+    runs = [{"task": "reach", "label": name, "reward": name, "seed": seed, "final_success": v, "final_env_return": 0.0,
+             "curve": [(0, 0.0), (100, v)], "seconds": {"total": 100.0 if name == "env" else 150.0}}
+            for name, values in finals.items() for seed, v in enumerate(values)]
+    table = {row["reward"]: row for row in comparison_table(runs)}
+    online = table["oracle-online"]
+    assert online["vs_env"]["value"] == pytest.approx(2.0 / 2.4) and online["vs_env"]["seeds"] == 3
+    assert online["vs_sparse"]["value"] == pytest.approx(2.0 / 3 - 0.2 / 3)
+    assert online["vs_env"]["lo"] <= online["vs_env"]["value"] <= online["vs_env"]["hi"]
+    assert "vs_liv" not in online and "vs_env" not in table["env"]  # no LIV row; no row is its own baseline
+    assert online["cost_vs_env"] == pytest.approx(1.5) and online["last5_success_mean"] == pytest.approx(
+        (0.4 + 0.15 + 0.45) / 3)
+    lo, hi = online["final_success_ci95"]
+    assert 0.3 <= lo <= 2.0 / 3 <= hi <= 0.9
+    # paired: a row that equals its baseline on every seed has a zero-width difference interval
+    same = paired_bootstrap({0: 0.1, 1: 0.9}, {0: 0.1, 1: 0.9}, stat="diff")
+    assert (same["lo"], same["value"], same["hi"]) == (0.0, 0.0, 0.0)
+    assert paired_bootstrap({0: 0.5}, {1: 0.5}, stat="diff") is None  # no shared seed
+    with pytest.raises(ValueError, match="stat must be"):
+        paired_bootstrap({0: 0.5}, stat="median")
 
 
 def test_compare_rewards_workers_run_seed_by_seed_and_match_one_worker(tmp_path):

@@ -1,0 +1,194 @@
+"""The reward model's inputs (pixels, state, state and action), its input contract, PEBBLE's segment-return teacher,
+fit-to-accuracy, the reward's scale, and online rounds on a replay that keeps no frames."""
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rlaif.agents.replay import FrameReplay
+from rlaif.reward import (
+    ORACLE_KEYS, CriticLabeller, FeedbackConfig, OnlineFeedback, PreferenceLoss, ReturnBackend, RewardModel,
+    RewardModelConfig, check_reward_input, load_reward_model, make_teacher, save_reward_model,
+)
+from rlaif.reward.online import train_on_labels
+
+
+def _steps(n, t, *, pixels=True, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict({"observation": torch.randn(n, t, 39, generator=g), "action": torch.rand(n, t, 4, generator=g)},
+                    [n, t])
+    if pixels:
+        td["pixels"] = torch.randint(0, 255, (n, t, 3, 32, 32), dtype=torch.uint8, generator=g)
+    return td
+
+
+@pytest.mark.parametrize("kind", ["pixels", "state", "state_action"])
+def test_each_input_reads_its_keys_trains_and_round_trips(kind, tmp_path):
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(channels=4, hidden=16, depth=2, ensemble_size=2, input=kind))
+    assert model.in_keys == {"pixels": ["pixels"], "state": ["observation"],
+                             "state_action": ["observation", "action"]}[kind]
+    steps = _steps(6, 5)
+    assert model(steps.clone())["reward"].shape == (6, 5, 1)
+    assert model.members(model.input_of(steps)).shape == (2, 6, 5, 1)
+    # only what the input names matters: other entries can change freely
+    other = steps.clone()
+    for k in {"pixels", "observation", "action"} - set(model.in_keys):
+        other[k] = torch.zeros_like(other[k])
+    torch.testing.assert_close(model.predict(model.input_of(other)), model.predict(model.input_of(steps)))
+    # the Bradley-Terry loss learns a preference for segment 1 from this input
+    pairs = TensorDict({"segment_0": _steps(16, 5, seed=1), "segment_1": _steps(16, 5, seed=2),
+                        "preference": torch.ones(16)}, [16])
+    loss = PreferenceLoss(model)
+    optim = torch.optim.Adam(model.trainable_parameters(), lr=1e-2)
+    for _ in range(30):
+        out = loss(pairs)
+        optim.zero_grad()
+        out["loss_reward"].backward()
+        optim.step()
+    assert float(out["accuracy"]) == 1.0
+    saved = save_reward_model(tmp_path / "rm", model)
+    assert json.loads((saved / "model.json").read_text())["config"]["input"] == kind
+    loaded = load_reward_model(saved)
+    assert loaded.input == kind and check_reward_input(loaded, kind) == kind
+    torch.testing.assert_close(loaded.predict(loaded.input_of(steps)), model.predict(model.input_of(steps)))
+
+
+def test_the_input_contract_refuses_a_mismatched_model(tmp_path):
+    with pytest.raises(ValueError, match="input must be one of"):
+        RewardModelConfig(input="depth")
+    state = RewardModel(RewardModelConfig(hidden=8, depth=1, ensemble_size=1, input="state_action"))
+    with pytest.raises(ValueError, match="reads 'state_action' but 'pixels' was asked for"):
+        check_reward_input(state, "pixels")
+    with pytest.raises(ValueError, match="reads a state of size 39, but this env gives size 12"):
+        check_reward_input(state, "state_action", state_dim=12)
+    with pytest.raises(ValueError, match="reads 43 features per step"):
+        state.predict(torch.zeros(3, 39))  # a state without its action
+    with pytest.raises(KeyError, match=r"reads \['observation', 'action'\].*no \['action'\]"):
+        state.input_of(TensorDict({"observation": torch.zeros(2, 39)}, [2]))
+    # an old model.json without an input is a pixel model
+    pix = save_reward_model(tmp_path / "old", RewardModel(RewardModelConfig(channels=4, hidden=8, ensemble_size=1)))
+    meta = json.loads((pix / "model.json").read_text())
+    del meta["config"]["input"]
+    (pix / "model.json").write_text(json.dumps(meta))
+    assert load_reward_model(pix).input == "pixels"
+    # train-policy refuses a warm start of another input before any work
+    from rlaif_recipes.train_policy import TrainPolicyConfig
+
+    saved = save_reward_model(tmp_path / "sa", state)
+    with pytest.raises(ValueError, match="pass --reward-input state_action"):
+        TrainPolicyConfig(out=str(tmp_path / "run"), reward="preference", reward_model=str(saved), agent="sac")
+    with pytest.raises(ValueError, match="reward_input must be one of"):
+        TrainPolicyConfig(out=str(tmp_path / "run"), reward="preference", reward_input="rgb", agent="sac")
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_segment_return_teacher_prefers_the_larger_summed_reward():
+    def segment(rewards):
+        r = torch.tensor(rewards, dtype=torch.float32).reshape(len(rewards), -1, 1)
+        return TensorDict({"next": {"env_reward": r}, "observation": torch.randn(*r.shape[:2], 39)}, r.shape[:2])
+
+    # pair 0: 1 + 1 < 0 + 3 ; pair 1: equal sums ; pair 2: 2 + 2 > 0.5 + 0.5 (success does not enter)
+    pairs = TensorDict({"segment_0": segment([[1, 1], [1, 2], [2, 2]]), "segment_1": segment([[0, 3], [3, 0], [0.5, 0.5]])},
+                       [3])
+    labels = CriticLabeller(ReturnBackend(), pixels_key="observation")(pairs.clone())
+    assert labels["preference"].tolist() == [1.0, 0.5, 0.0]
+    margin = CriticLabeller(ReturnBackend(equal_margin=1.5), pixels_key="observation")(pairs.clone())
+    assert margin["preference"].tolist() == [0.5, 0.5, 0.0]
+    noisy = [CriticLabeller(ReturnBackend(mistake_rate=1.0), pixels_key="observation")(pairs.clone())["preference"]
+             for _ in range(2)]
+    assert noisy[0].tolist() == [0.0, 0.5, 1.0] and torch.equal(noisy[0], noisy[1])  # ties never flip
+    teacher = make_teacher("oracle", task="reach", oracle_rule="return", pixels_key="observation")
+    assert isinstance(teacher.backend, ReturnBackend) and not teacher.backend.reads_frames
+    with pytest.raises(ValueError, match="oracle_rule must be one of"):
+        make_teacher("oracle", task="reach", oracle_rule="median")
+
+
+def test_fit_to_accuracy_stops_at_the_target_and_at_the_cap():
+    torch.manual_seed(0)
+    seg0, seg1 = _steps(32, 4, pixels=False, seed=3), _steps(32, 4, pixels=False, seed=4)
+    seg1["observation"][..., 0] += 3.0  # segment 1 is better by a feature the model can read
+    pairs = TensorDict({"segment_0": seg0, "segment_1": seg1, "preference": torch.ones(32)}, [32])
+
+    def fit(target, cap):
+        model = RewardModel(RewardModelConfig(hidden=16, depth=1, ensemble_size=2, input="state"))
+        return train_on_labels(model, torch.optim.Adam(model.trainable_parameters(), lr=3e-3), pairs,
+                               max_epochs=cap, target_accuracy=target, batch_size=8,
+                               generator=torch.Generator().manual_seed(0))
+
+    easy = fit(0.97, 200)
+    assert easy["train_accuracy"] >= 0.97 and 1 <= easy["epochs"] < 200
+    capped = fit(1.0, 2)
+    assert capped["epochs"] == 2
+
+
+def _state_stream(episodes, length):
+    """A collector batch ``[T]`` without frames: episode ``e``'s dense reward is ``e``, its state's first feature
+    ``e`` (a state reward can read the episode's quality)."""
+    t = episodes * length
+    ep, step = torch.arange(t) // length, torch.arange(t) % length
+    obs = torch.zeros(t, 39)
+    obs[:, 0] = ep.float()
+    last = (step == length - 1).view(-1, 1)
+    nxt = {"observation": obs, "reward": torch.zeros(t, 1), "env_reward": ep.float().view(-1, 1),
+           "success": torch.zeros(t, 1, dtype=torch.bool),
+           "info": {"obj_to_target": torch.ones(t, 1), "grasp_success": torch.zeros(t, 1),
+                    "near_object": torch.zeros(t, 1)},
+           "terminated": torch.zeros(t, 1, dtype=torch.bool), "truncated": last, "done": last}
+    return TensorDict({"observation": obs, "action": torch.rand(t, 4), "step_count": step.view(-1, 1), "next": nxt},
+                      [t])
+
+
+def test_online_rounds_on_states_need_no_frames_and_scale_the_reward(tmp_path):
+    torch.manual_seed(0)
+    rb = FrameReplay(400, frame_key=None, obs_keys=("observation",), stack=1, n_step=1)
+    rb.extend_batch(_state_stream(8, 12), extra_keys=ORACLE_KEYS)
+    config = FeedbackConfig(first_query=10, every=10, pairs_per_query=16, budget=32, segment=5, max_epochs=50,
+                            heldout_pairs=32, batch_size=16, lr=3e-3, normalise=True, reward_std=5.0,
+                            selection="disagreement")
+
+    def make():
+        model = RewardModel(RewardModelConfig(hidden=32, depth=2, ensemble_size=2, input="state_action"))
+        return OnlineFeedback(config, CriticLabeller(ReturnBackend(), cache=tmp_path / "labels.jsonl",
+                                                     pixels_key="observation"), tmp_path / "fb", model=model, seed=2)
+
+    fb = make()
+    assert fb.keys == ["observation", "action"]  # the teacher reads no frames, the model no pixels
+    first = fb.query(rb, 10)
+    assert first["selection"] == "uniform"  # PEBBLE's first round, whatever `selection` says
+    second = fb.query(rb, 20)
+    assert second["selection"] == "disagreement" and second["labels_total"] == 32
+    assert set(fb.labelled["segment_0"].keys()) == {"observation", "action"}
+    # the standardised reward has std reward_std and mean 0 over the labelled steps
+    steps = torch.cat([fb.labelled["segment_0"], fb.labelled["segment_1"]]).reshape(-1)
+    r = fb.reward(steps)
+    assert abs(float(r.mean())) < 1e-3 and float(r.std()) == pytest.approx(5.0, rel=1e-3)
+    assert second["reward_std"] > 0 and second["dense_reward_std"] > 0
+    # the labels order the episodes by their reward, and the model learnt it from the state
+    assert second["heldout_agreement"] >= 0.9
+    rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
+    torch.testing.assert_close(rows["reward"], torch.where(rows["first"], torch.zeros(len(rb), 1), fb.reward(rows)))
+    fb.save()
+    restored = make()
+    assert restored.load() and restored.labels_used == 32 and restored.norm == fb.norm
+    torch.testing.assert_close(restored.reward(rows), fb.reward(rows))
+    with pytest.raises(ValueError, match="reward_std must be > 0"):
+        FeedbackConfig(reward_std=0.0)
+
+
+def test_the_schedule_spreads_the_rounds_to_the_end_of_the_run(tmp_path):
+    from rlaif_recipes.train_policy import TrainPolicyConfig
+
+    config = TrainPolicyConfig(out=str(tmp_path / "run"), reward="preference", agent="sac", frames=30_000,
+                               seed_frames=2000, feedback_every=0, feedback_pairs=64, feedback_budget=512,
+                               action_repeat=2, reward_input="state_action", teacher="oracle")
+    fc = config.feedback_config()
+    rounds = [fc.first_query + i * fc.every for i in range(8)]
+    assert fc.first_query == 1000 and rounds[-1] * 2 < 30_000 <= (rounds[-1] + fc.every) * 2 + 2
+    assert not config.pixels_needed  # a state reward taught by the oracle renders nothing
+    critic_taught = TrainPolicyConfig(out=str(tmp_path / "run"), reward="preference", agent="sac",
+                                      reward_input="state_action", teacher="remote", endpoint="http://x",
+                                      remote_model="m")
+    assert critic_taught.pixels_needed  # the teacher watches the video
