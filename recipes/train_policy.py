@@ -285,8 +285,12 @@ class TrainPolicyConfig:
 
     @property
     def pixels_needed(self) -> bool:
+        """The env renders: for a pixel agent, LIV, a pixel reward model, or an online teacher or reward that
+        reads frames (a state reward taught by the oracle renders nothing)."""
         online_pixels = self.reward == "preference" and (self.reward_input == "pixels" or self.teacher_frames)
-        return self.agent == "drqv2" or self.reward in ("reward_model", "liv") or online_pixels
+        offline_pixels = self.reward == "reward_model" and json.loads(
+            (Path(self.reward_model) / "model.json").read_text())["config"].get("input", "pixels") == "pixels"
+        return self.agent == "drqv2" or self.reward == "liv" or offline_pixels or online_pixels
 
 
 # ------------------------------------------------------------------ wiring

@@ -192,3 +192,36 @@ def test_the_schedule_spreads_the_rounds_to_the_end_of_the_run(tmp_path):
                                       reward_input="state_action", teacher="remote", endpoint="http://x",
                                       remote_model="m")
     assert critic_taught.pixels_needed  # the teacher watches the video
+
+
+def test_a_state_reward_model_appended_to_an_env_that_does_not_render():
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.utils import check_env_specs
+
+    from rlaif.envs import make_metaworld_env
+    from rlaif.reward import RewardModelTransform
+
+    torch.manual_seed(0)
+    model = RewardModel(RewardModelConfig(hidden=16, depth=1, ensemble_size=2, input="state_action"))
+    env = TransformedEnv(make_metaworld_env("reach", from_pixels=False, seed=0), RewardModelTransform(model))
+    check_env_specs(env)
+    td = env.rollout(4)
+    assert "pixels" not in td["next"].keys()
+    steps = TensorDict({"observation": td["next", "observation"], "action": td["action"]}, [4])
+    torch.testing.assert_close(td["next", "reward"], model.predict(model.input_of(steps)))
+    assert not torch.allclose(td["next", "env_reward"], td["next", "reward"])  # the dense reward is kept
+    relabelled = RewardModelTransform(model)(td.clone().set(("next", "reward"), torch.zeros(4, 1)))
+    torch.testing.assert_close(relabelled["next", "reward"], td["next", "reward"])  # and a batch relabels the same
+
+
+def test_train_policy_with_a_saved_state_reward_renders_nothing(tmp_path):
+    from rlaif_recipes.train_policy import TrainPolicyConfig, run
+
+    model = RewardModel(RewardModelConfig(hidden=16, depth=1, ensemble_size=2, input="state"))
+    saved = save_reward_model(tmp_path / "rm", model)
+    config = TrainPolicyConfig(out=str(tmp_path / "run"), task="reach", agent="sac", reward="reward_model",
+                               reward_model=str(saved), frames=200, seed_frames=100, eval_every=200, eval_episodes=1,
+                               hidden_dim=16, batch_size=8, action_repeat=4, progress=False, eval_video=False)
+    assert not config.pixels_needed
+    result = run(config)
+    assert result["frames"] == 200 and result["seconds"]["total"] > 0

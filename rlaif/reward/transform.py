@@ -1,4 +1,4 @@
-"""``RewardModelTransform``: a learned pixel reward appended to any TorchRL env."""
+"""``RewardModelTransform``: a learned reward (on frames, or on the state and action) appended to any TorchRL env."""
 
 from __future__ import annotations
 
@@ -25,10 +25,13 @@ def _reads_uint8_frames(model) -> bool:
 
 
 class RewardModelTransform(Transform):
-    """Replace the env's reward by a reward model's prediction on the next frame.
+    """Replace the env's reward by a reward model's prediction on the next frame (or state).
 
     At each step ``("next", out_key) = reward_model(("next", in_key))``,
-    computed without gradients. The env's own reward is first copied to
+    computed without gradients. A state reward model
+    (``RewardModelConfig(input="state")`` or ``"state_action"``) reads
+    ``("next", "observation")`` (``in_key`` defaults to it) and, for
+    ``state_action``, the step's ``action``: the env then need not render. The env's own reward is first copied to
     ``("next", original_reward_key)`` (unless that key is already emitted by the
     env, as ``env_reward`` is by :func:`rlaif.envs.make_metaworld_env`), so it
     stays available for analysis. The reward spec becomes unbounded float32
@@ -63,6 +66,9 @@ class RewardModelTransform(Transform):
 
     def __init__(self, reward_model: TensorDictModuleBase, in_key: NestedKey = "pixels", out_key: NestedKey = "reward",
                  *, original_reward_key: NestedKey | None = "env_reward") -> None:
+        self._input = getattr(reward_model, "input", "pixels")
+        if self._input != "pixels" and in_key == "pixels":
+            in_key = "observation"  # a state reward model reads the state the step reached (and the step's action)
         super().__init__(in_keys=[in_key], out_keys=[out_key])
         self.reward_model = reward_model
         self.original_reward_key = original_reward_key
@@ -104,8 +110,28 @@ class RewardModelTransform(Transform):
                                    and reward_key in keys)
         if self._copy_original:
             next_tensordict.set(self.original_reward_key, next_tensordict.get(reward_key).clone())
-        next_tensordict.set(reward_key, self._reward(next_tensordict.get(self.in_keys[0], None)))
+        if self._input == "pixels":
+            reward = self._reward(next_tensordict.get(self.in_keys[0], None))
+        else:
+            reward = self._state_reward(tensordict, next_tensordict)
+        next_tensordict.set(reward_key, reward)
         return next_tensordict
+
+    @torch.no_grad()
+    def _state_reward(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> torch.Tensor:
+        """A state reward model's reward: the state the step reached (``("next", in_key)``) and, for
+        ``state_action``, the step's ``action``."""
+        obs = next_tensordict.get(self.in_keys[0], None)
+        if obs is None:
+            raise KeyError(f"RewardModelTransform reads the state {self.in_keys[0]!r} (the reward model's input is "
+                           f"{self._input!r}), which the env does not emit; pass in_key=<your state key>")
+        steps = TensorDict({"observation": obs}, batch_size=obs.shape[:-1])
+        if self._input == "state_action":
+            action = tensordict.get("action", None)
+            if action is None:
+                raise KeyError("RewardModelTransform: a state_action reward model needs the step's 'action'")
+            steps.set("action", action)
+        return self.reward_model.predict(self.reward_model.input_of(steps)).to(torch.float32)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # A key this transform adds to the observation spec must be emitted at reset too.
