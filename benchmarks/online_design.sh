@@ -31,6 +31,8 @@ flags() {
     sa_ret_raw) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512" ;;
     sa_rule_std5) echo "$ONLINE --reward-input state_action --oracle-rule dataset --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     s_ret_std5) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    # the critic's segments (125 env steps = 250 Meta-World steps, seen every 5 steps), the rest as sa_ret_std5
+    sa_ret_std5_seg125) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --segment 125 --segment-stride 5" ;;
     sa_ret_std5_b256) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 256 --reward-normalise --reward-std 5" ;;
     sa_ret_std5_unsup) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --unsup-frames 4000" ;;
     pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;

@@ -95,7 +95,7 @@ class CompareRewardsConfig:
     reward_depth: int = cfg(3, "online, state inputs: reward MLP hidden layers")
     reward_lr: float = cfg(3e-4, "online: reward model learning rate")
     reward_batch: int = cfg(32, "online: labelled pairs per reward-model step")
-    reward_std: float = cfg(1.0, "online, with --reward-normalise: the standardised reward's per-step std")
+    reward_std: float = cfg(1.0, "with --reward-normalise: every learnt reward's per-step std")
     feedback_every: int = cfg(1000, "online: frames between queries (0: spread to the end of the run)")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
@@ -198,7 +198,7 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
     """(label, train-policy overrides) of every reward row of a task."""
     rows = []
     # only when set, so the runs made before the option resume as they were
-    norm = {"reward_normalise": True} if config.reward_normalise else {}
+    norm = {"reward_normalise": True, "reward_std": config.reward_std} if config.reward_normalise else {}
     for r in config.rewards:
         if r == "reward_model":
             for name, path in _reward_models(config, out, task).items():
@@ -212,7 +212,7 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                         "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames,
                         "reward_input": config.reward_input, "reward_hidden": config.reward_hidden,
                         "reward_depth": config.reward_depth, "reward_lr": config.reward_lr,
-                        "reward_batch": config.reward_batch, "reward_std": config.reward_std, **norm}
+                        "reward_batch": config.reward_batch, **norm}
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,

@@ -158,7 +158,8 @@ class TrainPolicyConfig:
     reward_lr: float = cfg(3e-4, "online: Adam learning rate of the reward model (PEBBLE: 0.0003)")
     reward_batch: int = cfg(32, "online: labelled pairs per reward-model step (PEBBLE: 128)")
     reward_std: float = cfg(1.0, "with --reward-normalise: the per-step standard deviation of the standardised "
-                                 "online reward (the scale SAC's temperature and learning rates meet)")
+                                 "learnt reward, online or saved (the scale SAC's temperature and learning rates "
+                                 "meet; Meta-World's dense reward has about 2.5-5 per env step early in training)")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
@@ -300,6 +301,7 @@ def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
     reward = "env" if config.reward == "preference" else config.reward  # preference: the replay is labelled, not the env
     return PolicyEnvConfig(config.task, reward=reward, reward_path=path, pixels=config.pixels_needed,
                            reward_normalise=config.reward_normalise and reward in ("reward_model", "liv"),
+                           reward_std=config.reward_std,
                            image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
                            frame_stack=config.frame_stack if config.agent == "drqv2" else None)
 

@@ -225,3 +225,17 @@ def test_train_policy_with_a_saved_state_reward_renders_nothing(tmp_path):
     assert not config.pixels_needed
     result = run(config)
     assert result["frames"] == 200 and result["seconds"]["total"] > 0
+
+
+def test_a_saved_reward_is_standardised_to_the_chosen_scale(tmp_path):
+    from torchrl.envs import RewardScaling
+
+    from rlaif.agents import make_reward_transform
+
+    model = RewardModel(RewardModelConfig(hidden=8, depth=1, ensemble_size=1, input="state"))
+    saved = save_reward_model(tmp_path / "rm", model, extra={"reward_norm": {"loc": 0.5, "scale": 0.2}})
+    compose = make_reward_transform("reward_model", str(saved), normalise=True, reward_std=5.0)
+    scaling = [t for t in compose if isinstance(t, RewardScaling)][0]
+    assert float(scaling.loc) == pytest.approx(0.5) and float(scaling.scale) == pytest.approx(0.2 / 5.0)
+    out = scaling._apply_transform(torch.tensor([0.5, 0.7]))
+    torch.testing.assert_close(out, torch.tensor([0.0, 5.0]))  # one raw std is reward_std

@@ -60,6 +60,8 @@ class PolicyEnvConfig:
     reward_normalise: bool = False
     """``reward_model`` / ``liv``: standardise the reward with the ``reward_norm`` saved beside it (its mean and
     std over the frames it was trained on), TorchRL's ``RewardScaling`` after the reward transform."""
+    reward_std: float = 1.0
+    """With ``reward_normalise``: the standardised reward's standard deviation (its scale per step)."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
@@ -70,7 +72,7 @@ class PolicyEnvConfig:
             raise ValueError(f"reward_normalise standardises a learnt reward (reward_model or liv), not {self.reward!r}")
 
 
-def make_reward_transform(reward: str, path: str | None = None, *, normalise: bool = False):
+def make_reward_transform(reward: str, path: str | None = None, *, normalise: bool = False, reward_std: float = 1.0):
     """The transform that writes the training reward, or ``None`` for the env's own dense reward.
 
     ``normalise`` (``reward_model`` / ``liv``): follow it with ``RewardScaling(loc, scale, standard_normal=True)``
@@ -93,7 +95,7 @@ def make_reward_transform(reward: str, path: str | None = None, *, normalise: bo
     if not normalise:
         return transform
     norm = saved_reward_norm(reward, path)
-    return Compose(transform, RewardScaling(norm["loc"], norm["scale"], standard_normal=True))
+    return Compose(transform, RewardScaling(norm["loc"], norm["scale"] / reward_std, standard_normal=True))
 
 
 def saved_reward_norm(reward: str, path: str) -> dict:
@@ -123,7 +125,8 @@ def make_policy_env(config: PolicyEnvConfig, *, seed: int, pixels: bool | None =
     base = make_metaworld_env(config.task, from_pixels=pixels, image_size=config.image_size,
                               action_repeat=config.action_repeat, camera=config.camera, seed=seed)
     transforms = [StepCounter()]
-    rt = make_reward_transform(config.reward, config.reward_path, normalise=config.reward_normalise) if reward else None
+    rt = (make_reward_transform(config.reward, config.reward_path, normalise=config.reward_normalise,
+                                reward_std=config.reward_std) if reward else None)
     if rt is not None:
         transforms.append(rt)
     if config.frame_stack:
