@@ -19,13 +19,16 @@ COMMON="--agent sac --frames $FRAMES --seed-frames 2000 --eval-every 3000 --eval
         --no-eval-video --no-progress --threads 1"
 # the online loop PEBBLE runs: the state-action reward MLP, the segment-return teacher, every label refit to 97%
 ONLINE="--reward preference --teacher oracle --segment 25 --segment-stride 1 --feedback-every 0 --feedback-pairs 64
-        --reward-epochs 10 --reward-accuracy 0.97 --heldout-pairs 128 --reward-hidden 128 --reward-depth 2
-        --reward-lr 0.001 --reward-batch 128"
+        --reward-epochs 50 --reward-accuracy 0.97 --heldout-pairs 128 --reward-hidden 128 --reward-depth 2
+        --reward-lr 0.003 --reward-batch 64"
 flags() {
   case "$1" in
     env) echo "--reward env" ;;
     sparse) echo "--reward sparse" ;;
     # reward input, teacher rule and scale, one change at a time from sa_ret_std5
+    # the first design: at most 10 passes per refit at lr 0.001, batch 128 (held-out agreement with the teacher
+    # 0.79 after 10 passes on a run's 512 labels, 0.91 with 50 at lr 0.003, batch 64)
+    sa_ret_std5_e10) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --reward-epochs 10 --reward-lr 0.001 --reward-batch 128" ;;
     sa_ret_std5) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     sa_ret_std1) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 1" ;;
     sa_ret_raw) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512" ;;

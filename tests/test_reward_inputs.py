@@ -167,7 +167,7 @@ def test_online_rounds_on_states_need_no_frames_and_scale_the_reward(tmp_path):
     assert abs(float(r.mean())) < 1e-3 and float(r.std()) == pytest.approx(5.0, rel=1e-3)
     assert second["reward_std"] > 0 and second["dense_reward_std"] > 0
     # the labels order the episodes by their reward, and the model learnt it from the state
-    assert second["heldout_agreement"] >= 0.9
+    assert second["heldout_agreement"] >= 0.9 and second["heldout_teacher_agreement"] >= 0.9
     rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
     torch.testing.assert_close(rows["reward"], torch.where(rows["first"], torch.zeros(len(rb), 1), fb.reward(rows)))
     fb.save()

@@ -301,12 +301,13 @@ class OnlineFeedback:
                               generator=torch.Generator().manual_seed(self.seed * 7 + n_round), crop=cfg.fit_frames)
         self.fit_norm()
         relabelled = replay.relabel(self.reward)
-        heldout, heldout_pairs = float("nan"), 0
+        heldout, heldout_pairs, heldout_teacher = float("nan"), 0, None
         if cfg.heldout_pairs:
             gen_h = torch.Generator().manual_seed(10_000_019 + self.seed * 100_003 + n_round)
             pairs = self._draw(replay, cfg.heldout_pairs, gen_h)
             truth_h = _truth(pairs)
             heldout, heldout_pairs = agreement(self.model, pairs, truth_h), int((truth_h != 0.5).sum())
+            heldout_teacher = self._teacher_agreement(pairs)
         so_far = label_agreement(self.labelled["preference"], torch.isnan(self.labelled["preference"]),
                                  self.labelled["truth"])
         record = {
@@ -319,6 +320,7 @@ class OnlineFeedback:
             "seconds_per_label": seconds / asked if asked else 0.0, "selection": selection,
             "fit_epochs": fit["epochs"], "fit_loss": fit["loss"], "fit_accuracy": fit["train_accuracy"],
             "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
+            "heldout_teacher_agreement": heldout_teacher,
             "label_mean": float(label[~answered["abstained"]].mean()) if bool((~answered["abstained"]).any()) else None,
             "reward_norm": dict(self.norm),
             "dense_reward_std": dense_std, "reward_std": self._agent_reward_std(chosen),
@@ -327,6 +329,18 @@ class OnlineFeedback:
         with open(self.root / "rounds.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         return record
+
+    def _teacher_agreement(self, pairs: TensorDict) -> float | None:
+        """The reward model's agreement on held-out ``pairs`` with the teacher's own rule, when asking it costs
+        nothing (a teacher that reads no frames: the oracles; not cached); None for a critic."""
+        backend = self.labeller.backend
+        if getattr(backend, "reads_frames", True):
+            return None
+        from rlaif.reward.labeller import pair_hashes
+
+        hashes = pair_hashes(pairs, tuple(self.labeller.in_keys), backend.name)
+        labels = backend.label(pairs, hashes, ("segment_0", "segment_1"), self.labeller.pixels_key)
+        return agreement(self.model, pairs, torch.tensor([lab.preference for lab in labels], dtype=torch.float32))
 
     def _agent_reward_std(self, pairs: TensorDict) -> float:
         """The standard deviation per env step of the reward the agent now gets, over ``pairs``' first segments
