@@ -1,7 +1,8 @@
 """Summarise the design runs of ``benchmarks/online_design.sh``: per design and task, the final success (its
 last evaluation's episodes), the mean of the last 5 evaluations, their mean over seeds with a bootstrap 95%
 interval, the cost of a run beside the dense-reward design of the same task (``env``), where its time went, and
-the online rounds' fit and reward scale.
+the online rounds' fit and reward scale; with ``--correlation``, how the final learnt reward of each online run
+ranks (Spearman) and scales (Pearson) against the dense reward over the run's replay, in its first and last thirds.
 
     python benchmarks/online_design_summary.py runs/online_design [--json benchmarks/results/online_design.json]
 """
@@ -26,7 +27,41 @@ def bootstrap_ci(values, *, n: int = 10_000, seed: int = 0) -> list[float]:
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
-def read_run(path: Path) -> dict:
+def reward_correlation(run: Path) -> dict | None:
+    """The final reward model of an online ``run`` against the dense reward over its checkpointed replay rows:
+    Spearman and Pearson correlations over all rows and over the first and last thirds (by write order)."""
+    import torch
+    from safetensors.torch import load_file
+    from tensordict import TensorDict
+
+    from rlaif.reward import load_reward_model
+
+    stream = run / "checkpoint" / "latest" / "replay" / "stream_0.safetensors"
+    if not (run / "reward_model" / "model.json").exists() or not stream.exists():
+        return None
+    flat = load_file(str(stream))
+    rows = TensorDict(batch_size=[next(iter(flat.values())).shape[0]])
+    for k, v in flat.items():
+        rows.set(tuple(k.split("/")), v)
+    rows = rows[~rows["first"].squeeze(-1)]
+    model = load_reward_model(run / "reward_model")
+    learnt = model.predict(model.input_of(rows)).squeeze(-1).double()
+    dense = rows["env_reward"].squeeze(-1).double()
+
+    def corr(a, b):
+        return float(torch.corrcoef(torch.stack([a, b]))[0, 1])
+
+    def rank(x):
+        return x.argsort().argsort().double()
+
+    n, out = len(dense), {}
+    for name, part in (("all", slice(0, n)), ("first_third", slice(0, n // 3)), ("last_third", slice(2 * n // 3, n))):
+        out[name] = {"spearman": corr(rank(learnt[part]), rank(dense[part])), "pearson": corr(learnt[part], dense[part]),
+                     "dense_mean": float(dense[part].mean())}
+    return out
+
+
+def read_run(path: Path, correlation: bool = False) -> dict:
     m = json.loads((path / "metrics.json").read_text())
     evals = m["evals"]
     row = {"seed": m["seed"], "frames": m["frames"], "final_success": evals[-1]["success_rate"],
@@ -40,15 +75,17 @@ def read_run(path: Path) -> dict:
                            "fit_accuracy_last": last["fit_accuracy"], "fit_epochs_mean": float(np.mean(
                                [r["fit_epochs"] for r in rounds])), "heldout_agreement_last": last["heldout_agreement"],
                            "reward_std_last": last.get("reward_std"), "dense_reward_std_last": last.get("dense_reward_std")}
+        if correlation:
+            row["feedback"]["reward_vs_dense"] = reward_correlation(path)
     return row
 
 
-def summarise(root: Path) -> dict:
+def summarise(root: Path, correlation: bool = False) -> dict:
     out: dict = {}
     for metrics in sorted(root.glob("*/*/seed*/metrics.json")):
         run = metrics.parent
         design, task = run.parent.parent.name, run.parent.name
-        out.setdefault(task, {}).setdefault(design, {"runs": []})["runs"].append(read_run(run))
+        out.setdefault(task, {}).setdefault(design, {"runs": []})["runs"].append(read_run(run, correlation))
     for task, designs in out.items():
         base = designs.get("env")
         base_s = np.mean([r["seconds"].get("total", np.nan) for r in base["runs"]]) if base else np.nan
@@ -79,6 +116,16 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {task} | {name} | {d['seeds']} | {d['final_success_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
                          f"{d['last5_success_mean']:.2f} | {ratio} | {s['total']:.0f} ({s['update']:.0f}, "
                          f"{s['feedback']:.0f}, {s['eval']:.0f}) | {cost} |")
+    corr = [(task, name, r["seed"], r["feedback"]["reward_vs_dense"]) for task, designs in summary.items()
+            for name, d in sorted(designs.items()) for r in d["runs"]
+            if (r.get("feedback") or {}).get("reward_vs_dense")]
+    if corr:
+        lines += ["", "| task | design | seed | Spearman / Pearson with the dense reward: all | first third | last "
+                  "third | dense mean, last third |", "|---|---|---:|---|---|---|---|"]
+        for task, name, seed, c in corr:
+            cells = " | ".join(f"{c[k]['spearman']:.2f} / {c[k]['pearson']:.2f}" for k in ("all", "first_third",
+                                                                                             "last_third"))
+            lines.append(f"| {task} | {name} | {seed} | {cells} | {c['last_third']['dense_mean']:.2f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -86,11 +133,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path, help="the OUT directory of benchmarks/online_design.sh")
     ap.add_argument("--json", type=Path, default=None, help="also write the summary (with every run) here")
+    ap.add_argument("--correlation", action="store_true", help="score each online run's final reward against the "
+                                                               "dense reward over its replay (reads the replays)")
     args = ap.parse_args(argv)
     if not args.root.is_dir():
         print(f"online_design_summary: {args.root} is not a directory of design runs", file=sys.stderr)
         return 2
-    summary = summarise(args.root)
+    summary = summarise(args.root, args.correlation)
     text = markdown(summary)
     print(text)
     if args.json is not None:
