@@ -222,7 +222,11 @@ def test_recipe_collects_then_builds(tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert config["preset"] == "cpu" and config["image_size"] == 32 and config["num_frames"] == 8
     bad = subprocess.run(args[:4] + ["--preset", "gpu"], capture_output=True, text=True)
-    assert bad.returncode != 0 and "unknown preset 'gpu'" in bad.stderr
+    assert bad.returncode == 2 and "--preset: invalid choice: 'gpu' (choose from 'cpu', 'paper', 'smoke')" in bad.stderr
+    from rlaif_recipes.dataset import DatasetRecipeConfig  # in Python, the dataset's own preset field
+
+    with pytest.raises(ValueError, match="unknown preset 'gpu'"):
+        DatasetRecipeConfig(preset="gpu")
 
 
 def test_overwrite_as_the_error_advises_keeps_the_collected_store(store, tmp_path):
