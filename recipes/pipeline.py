@@ -252,13 +252,18 @@ def stage_fields(preset: str, stage: str, overrides: dict[str, dict[str, Any]] |
 # (rlaif_recipes.compare_rewards.run): compare-rewards field -> train-policy field
 _POLICY_FIELDS = {
     "preset": "preset", "agent": "agent", "frames": "frames", "seed_frames": "seed_frames",
-    "eval_every": "eval_every", "eval_episodes": "eval_episodes", "image_size": "image_size",
-    "hidden_dim": "hidden_dim", "batch_size": "batch_size", "action_repeat": "action_repeat", "device": "device",
-    # the online (preference) rows' schedule and teachers
+    "eval_every": "eval_every", "eval_episodes": "eval_episodes", "final_eval_episodes": "final_eval_episodes",
+    "image_size": "image_size", "hidden_dim": "hidden_dim", "batch_size": "batch_size",
+    "action_repeat": "action_repeat", "device": "device",
+    "reward_normalise": "reward_normalise", "reward_std": "reward_std",
+    # the online (preference) rows' schedule, reward model and teachers
     "feedback_every": "feedback_every", "feedback_pairs": "feedback_pairs", "feedback_budget": "feedback_budget",
     "segment": "segment", "segment_stride": "segment_stride", "unsup_frames": "unsup_frames",
-    "online_epochs": "reward_epochs", "online_fit_frames": "reward_fit_frames", "reward_normalise": "reward_normalise",
+    "online_epochs": "reward_epochs", "online_fit_frames": "reward_fit_frames", "reward_input": "reward_input",
+    "reward_hidden": "reward_hidden", "reward_depth": "reward_depth", "reward_lr": "reward_lr",
+    "reward_batch": "reward_batch",
     "critic_verdict": "critic_verdict", "critic_swap": "critic_swap", "oracle_margin": "oracle_margin",
+    "oracle_rule": "oracle_rule",
 }
 
 

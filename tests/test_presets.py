@@ -97,3 +97,7 @@ def test_train_policy_defaults_are_the_pipelines_policy_runs(tmp_path, monkeypat
     differ = {(kw["reward"], k): (getattr(parsed, k), v) for kw in runs for k, v in kw.items()
               if k not in which and getattr(parsed, k) != v}
     assert not differ, f"`rlaif train-policy --preset {preset}` (command line, pipeline run): {differ}"
+    from rlaif_recipes.pipeline import _POLICY_FIELDS
+
+    unmapped = {k for kw in runs for k in kw if k not in which and k not in _POLICY_FIELDS.values()}
+    assert not unmapped, f"compare-rewards passes {sorted(unmapped)} to its runs: add them to pipeline._POLICY_FIELDS"
