@@ -16,9 +16,12 @@ WORKERS=${WORKERS:-2}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 
 COMMON="--agent sac --frames $FRAMES --seed-frames 2000 --eval-every 3000 --eval-episodes 10 --final-eval-episodes 50
+        --batch-size 128 --hidden-dim 256 --lr 0.0003 --update-every 2 --action-repeat 2 --image-size 64
         --no-eval-video --no-progress --threads 1"
 # the online loop PEBBLE runs: the state-action reward MLP, the segment-return teacher, every label refit to 97%
+# (every flag the designs rely on is given: the command's own defaults are the cpu preset's, which may change)
 ONLINE="--reward preference --teacher oracle --segment 25 --segment-stride 1 --feedback-every 0 --feedback-pairs 64
+        --reward-fit-frames none --selection disagreement --unsup-frames 0 --teacher-batch 16
         --reward-epochs 50 --reward-accuracy 0.97 --heldout-pairs 128 --reward-hidden 128 --reward-depth 2
         --reward-lr 0.003 --reward-batch 64"
 flags() {

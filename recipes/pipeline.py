@@ -31,8 +31,8 @@ Presets (``--overrides STAGE.FIELD=VALUE`` changes any stage field; every stage 
 ``--preset``, ``rlaif finetune --preset smoke``, and then defaults to that preset's settings for its stage,
 :func:`command_defaults`; ``rlaif train-policy`` to those of the compare-rewards stage's policy runs):
 
-* ``cpu``: this 2-core machine, about 45 minutes (see the README's table):
-  the dataset's cpu preset, the compact critic with lighter pretraining than
+* ``cpu``: 2 CPU cores, about 51 minutes of stage time on idle cores and 102 on
+  shared ones (``benchmarks/results/pipeline_cpu/manifest.json``): the dataset's cpu preset, the compact critic with lighter pretraining than
   the Table 1 run, the reward model on ``reach`` (a task the critic never
   saw), SAC on state with the pixel reward, 2 seeds x 10K frames.
 * ``paper``: the seed paper's scale on a GPU: LLaVA-1.5-7B from
@@ -167,7 +167,7 @@ class PipelineConfig:
     """Run the seed paper's pipeline end to end into one run directory (resumable stage by stage)."""
 
     out: str = cfg("runs/pipeline", "run directory; every stage writes below it, manifest.json describes it")
-    preset: str = cfg(DEFAULT_PRESET, "cpu (this 2-core machine, ~45 min) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
+    preset: str = cfg(DEFAULT_PRESET, "cpu (2 CPU cores, ~51 min of stage time on idle cores) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
                              "smoke (minutes; checks the chain, numbers mean nothing)")
     stages: tuple[str, ...] = cfg((), "run only these stages (the stages they read must be done); default: all, "
                                       "each skipped while fresh")
@@ -200,7 +200,7 @@ class PipelineConfig:
             raise ValueError("--tasks and --seeds must name at least one task and seed")
         if self.preset == "paper" and not self.llava_dir:
             raise ValueError("--preset paper needs --llava-dir DIR: a local llava-hf LLaVA-1.5-7B checkpoint "
-                             "(`huggingface-cli download llava-hf/llava-1.5-7b-hf --local-dir DIR` on a machine "
+                             "(`hf download llava-hf/llava-1.5-7b-hf --local-dir DIR` on a machine "
                              "with network access)")
         if self.finetune_procs < 1:
             raise ValueError(f"finetune_procs must be >= 1, got {self.finetune_procs}")

@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 WHERE = ("README.md", "docs", "rlaif", "recipes", "benchmarks", "scripts", "tests")
-SUFFIXES = (".py", ".sh", ".md", ".json")
+SUFFIXES = (".py", ".sh", ".md", ".json", ".csv", ".jsonl")
 SESSION = re.compile(r"\bsessions? [0-9]|session-[0-9]", re.IGNORECASE)
 
 
@@ -38,14 +38,12 @@ def test_no_session_numbers():
 
 def test_no_paths_of_the_machine_the_checkout_lives_on():
     """The folder above the checkout (the parent of the repository's own folder), computed here, so the check holds
-    wherever the repository is cloned. Recorded benchmark results (``benchmarks/results/**.json``) keep the paths their runs
-    read, as provenance; every document, script and source is checked."""
+    wherever the repository is cloned; every document, script, source and recorded result is checked (results
+    name the runs they read relative to the checkout, e.g. ``runs/pipeline/critic``)."""
     above = ROOT.parent
     if above == Path(above.anchor):
         pytest.skip("the checkout sits at the file-system root: no folder above it to look for")
     prefix = str(above) + "/"
-    paths = [p for p in _tracked()
-             if not (p.suffix == ".json" and p.is_relative_to(ROOT / "benchmarks" / "results"))]
-    hits = _hits(paths, lambda line: prefix in line)
+    hits = _hits(_tracked(), lambda line: prefix in line)
     assert not hits, f"absolute paths under {prefix} in tracked files; use paths relative to the checkout:\n" + \
         "\n".join(hits)

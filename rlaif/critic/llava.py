@@ -28,7 +28,7 @@ def check_llava_dir(path: str | Path) -> Path:
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"LLaVA weights directory {path} does not exist; download llava-hf/llava-1.5-7b-hf "
-                                "(e.g. `huggingface-cli download llava-hf/llava-1.5-7b-hf --local-dir DIR`) on a "
+                                "(e.g. `hf download llava-hf/llava-1.5-7b-hf --local-dir DIR`) on a "
                                 "machine with network access and pass DIR")
     config = path / "config.json"
     if not config.exists():
