@@ -149,10 +149,11 @@ class TrainPolicyConfig:
     reward_accuracy: float = cfg(0.97, "online: training accuracy that ends an update (PEBBLE: 0.97)")
     reward_fit_frames: Optional[int] = cfg(None, "online: train on windows of this many consecutive segment frames "
                                                  "(SURF's temporal crop; cheaper in proportion); unset: whole segments")
-    reward_normalise: bool = cfg(False, "standardise a learnt reward (mean 0, std 1): preference over the labelled "
-                                        "frames, refitted each round; reward_model / liv with the reward_norm "
-                                        "saved beside them (over their training frames). Raw, they were measured "
-                                        "to vary 10-3000x less than the dense reward (bench_reward_scale.py)")
+    reward_normalise: bool = cfg(False, "standardise a learnt reward (mean 0, std --reward-std): preference over the "
+                                        "labelled steps, refitted each round; reward_model / liv with the "
+                                        "reward_norm saved beside them (over their training frames); env and "
+                                        "sparse are never rescaled. Raw, learnt rewards were measured to vary "
+                                        "10-3000x less than the dense reward (bench_reward_scale.py)")
     reward_hidden: int = cfg(256, "online, state inputs: hidden width of the reward MLP (PEBBLE: 256)")
     reward_depth: int = cfg(3, "online, state inputs: hidden layers of the reward MLP (PEBBLE: 3)")
     reward_lr: float = cfg(3e-4, "online: Adam learning rate of the reward model (PEBBLE: 0.0003)")
@@ -193,9 +194,7 @@ class TrainPolicyConfig:
         if self.unsup_frames and self.agent != "sac":
             raise ValueError("--unsup-frames (PEBBLE's state-entropy pre-training) needs --agent sac: the entropy "
                              "is estimated on the stored states, which the drqv2 replay does not keep")
-        if self.reward_normalise and self.reward not in ("reward_model", "liv", "preference"):
-            raise ValueError(f"--reward-normalise standardises a learnt reward (reward_model, liv, preference); "
-                             f"--reward {self.reward} is the env's own: leave the flag out")
+        # --reward-normalise applies to the learnt rewards only (env_config, feedback_config): the preset may set it
         apply_preset(self, PRESETS)
         if self.reward == "preference":
             self._check_feedback()

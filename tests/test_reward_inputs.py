@@ -239,3 +239,12 @@ def test_a_saved_reward_is_standardised_to_the_chosen_scale(tmp_path):
     assert float(scaling.loc) == pytest.approx(0.5) and float(scaling.scale) == pytest.approx(0.2 / 5.0)
     out = scaling._apply_transform(torch.tensor([0.5, 0.7]))
     torch.testing.assert_close(out, torch.tensor([0.0, 5.0]))  # one raw std is reward_std
+
+
+def test_the_env_rewards_are_never_rescaled(tmp_path):
+    """--reward-normalise (which the cpu preset sets for its learnt rows) leaves the dense and sparse rewards alone."""
+    from rlaif_recipes.train_policy import TrainPolicyConfig, env_config
+
+    for reward in ("env", "sparse"):
+        config = TrainPolicyConfig(out=str(tmp_path / reward), reward=reward, agent="sac", reward_normalise=True)
+        assert not env_config(config).reward_normalise

@@ -158,7 +158,6 @@ def test_train_policy_rejects_bad_arguments(tmp_path):
         ({"preset": "gpu", "reward": "env"}, "preset must be one of"),
         ({"reward": "env", "frames": 0}, "frames must be >= 1"),
         ({"task": "no-such-task", "reward": "env"}, "no-such-task"),
-        ({"reward": "env", "reward_normalise": True}, "standardises a learnt reward"),
         ({"reward": "reward_model", "reward_model": _reward_model(tmp_path / "rm"), "reward_normalise": True},
          "no reward_norm"),
     ]
