@@ -1,7 +1,8 @@
 """The HTML + markdown report of a pipeline run (``rlaif report``), from the files its stages wrote.
 
-Sections: the run (preset, stage timings, what the models are); Table 1 (free
-generation and the forced binary verdict) next to the seed paper's numbers;
+Sections: the run (preset, stage timings, what the models are); Table 1 in the
+reading the run's reward labels use, next to the seed paper's numbers, then its
+other readings as diagnostics (free generation, the forced binary verdict, ...);
 the critic's diagnostics; a sample test pair (the video the critic watched,
 its analysis and verdict, the ground truth's chain of thought); reward quality
 per task (Figure 5 style); policy success curves (Figure 3 style), the final
@@ -48,33 +49,51 @@ def _section(doc: ReportDocument, title: str, run_dir: Path, rel: str, producer:
     return data
 
 
+READINGS = {
+    "table1": ("free generation", "the paper's way of asking: the verdict parsed from the critic's generated "
+                                  "analysis (an unparsable reply counts as wrong and is an abstention)"),
+    "table1_binary": ("binary verdict", "'Answer: 1' against 'Answer: 2' forced by their likelihood after the "
+                                        "analysis prompt: the paper's 'prompting the model to provide binary judgments'"),
+    "table1_both_orders": ("binary verdict in both orders", "each pair also shown swapped, the margins' difference "
+                                                            "cancelling a position bias (not the paper's protocol)"),
+    "table1_direct": ("binary judgement prompt", "the verdict right after a prompt that asks for it alone, no "
+                                                 "analysis (a critic fine-tuned with --binary-share)"),
+    "table1_direct_both_orders": ("binary judgement prompt in both orders", "that prompt, each pair also shown "
+                                                                            "swapped"),
+}
+"""Table 1's readings: ``table1/<stem>.json`` -> (name, what it is for)."""
+
+
+def selected_reading(run_dir: Path) -> str:
+    """The Table 1 reading whose labels the run's reward uses: its train-reward stage's ``critic_verdict`` (and
+    ``critic_swap``), from the manifest; free generation when the run has none."""
+    manifest = _load(run_dir / "manifest.json") or {}
+    configs = ((manifest.get("stages") or {}).get("train-reward") or {}).get("configs") or [{}]
+    verdict, swap = configs[0].get("critic_verdict", "generate"), bool(configs[0].get("critic_swap"))
+    stem = {"direct": "table1_direct", "binary": "table1_binary", "scored": "table1_binary"}.get(verdict, "table1")
+    if swap and stem != "table1":
+        stem = "table1_direct_both_orders" if stem == "table1_direct" else "table1_both_orders"
+    return stem
+
+
 def _table1(doc: ReportDocument, run_dir: Path) -> None:
     free = _section(doc, "Table 1: the critic's judgement accuracy", run_dir, "table1/table1.json",
                     "stage evaluate-critic")
     if not free:
         return
-    binary = _load(run_dir / "table1" / "table1_binary.json")
-    both = _load(run_dir / "table1" / "table1_both_orders.json")
-    direct = _load(run_dir / "table1" / "table1_direct.json")
-    direct_both = _load(run_dir / "table1" / "table1_direct_both_orders.json")
     from rlaif.critic.evaluate import TABLE1_COLUMNS
 
-    doc.para("Accuracy against the ground-truth rule, ties excluded (as the paper). 'Free generation' parses the "
-             "verdict from the critic's generated analysis (an unparsable reply counts as wrong and is an "
-             "abstention); 'binary' forces the choice between 'Answer: 1' and 'Answer: 2' by their likelihood, "
-             "the paper's 'prompting the model to provide binary judgments'.")
-    tables = [("free generation", free), ("binary verdict", binary or {})]
-    if both:
-        tables.append(("binary verdict read in both orders (each pair also shown swapped; the margins' "
-                       "difference cancels a position bias; not the paper's protocol)", both))
-    if direct:
-        tables.append(("binary judgement prompt: the verdict right after a prompt that asks for it alone, no "
-                       "analysis (a critic fine-tuned with --binary-share)", direct))
-    if direct_both:
-        tables.append(("binary judgement prompt, read in both orders", direct_both))
-    for name, table in tables:
+    tables = {stem: _load(run_dir / "table1" / f"{stem}.json") for stem in READINGS}
+    tables["table1"] = free
+    headline = selected_reading(run_dir)
+    if not tables.get(headline):
+        headline = "table1"
+
+    def show(stem: str, caption: str) -> None:
+        table = tables[stem]
         splits = [s for s in TABLE1_COLUMNS if any(s in row for row in table.values())]
         titles = [TABLE1_COLUMNS[s] for s in splits]
+
         def cell(score: dict | None) -> str | None:
             if not score:
                 return None
@@ -83,15 +102,26 @@ def _table1(doc: ReportDocument, run_dir: Path) -> None:
 
         rows = [[row_name] + [cell(row.get(s)) for s in splits] for row_name, row in table.items()]
         pairs = {s: next((row[s]["pairs"] for row in table.values() if s in row), None) for s in splits}
-        caption = f"This run, {name} (brackets: Wilson 95% intervals); pairs per column: " + ", ".join(
-            f"{t} {pairs[s]}" for s, t in zip(splits, titles))
-        doc.table(["Model \\ Dataset"] + titles, rows, caption)
+        doc.table(["Model \\ Dataset"] + titles, rows, caption + " (brackets: Wilson 95% intervals); pairs per "
+                  "column: " + ", ".join(f"{t} {pairs[s]}" for s, t in zip(splits, titles)))
         abst = {r: max((v.get("abstained", 0) / max(v.get("pairs", 1), 1)) for v in row.values())
                 for r, row in table.items()}
-        if name == "free generation" and any(abst.values()):
+        if stem == "table1" and any(abst.values()):
             doc.para("Largest abstention rate per row: " + ", ".join(f"{r} {a:.2f}" for r, a in abst.items()))
+
+    name, purpose = READINGS[headline]
+    doc.para(f"Accuracy against the ground-truth rule, ties excluded (as the paper). The headline reading is "
+             f"{name}, the one whose labels this run's reward model learns from: {purpose}.")
+    show(headline, f"This run, {name}")
     doc.table(["Model \\ Dataset", *PAPER_COLUMNS], [[k, *v] for k, v in PAPER_TABLE1.items()],
               "The seed paper (LLaVA-1.5-7B, 24K training samples, GPUs)")
+    others = [stem for stem in READINGS if stem != headline and tables.get(stem)]
+    if others:
+        doc.heading("Table 1's other readings (diagnostics)", level=3)
+        for stem in others:
+            name, purpose = READINGS[stem]
+            doc.para(f"{name[0].upper()}{name[1:]}: {purpose}.")
+            show(stem, f"This run, {name}")
 
 
 def _diagnostics(doc: ReportDocument, run_dir: Path) -> None:
