@@ -246,7 +246,7 @@ ONLINE = ["--task", "reach", "--agent", "sac", "--reward", "preference", "--teac
           "--frames", "800", "--seed-frames", "200", "--feedback-every", "200", "--feedback-pairs", "8",
           "--feedback-budget", "24", "--segment", "20", "--teacher-batch", "4", "--heldout-pairs", "16",
           "--action-repeat", "4", "--eval-every", "400", "--image-size", "32", "--hidden-dim", "32",
-          "--batch-size", "16", "--eval-episodes", "1", "--no-progress", "--no-eval-video",
+          "--batch-size", "16", "--eval-episodes", "1", "--final-eval-episodes", "1", "--no-progress", "--no-eval-video",
           "--segment-stride", "1", "--reward-fit-frames", "none", "--reward-epochs", "20"]  # not the cpu preset's
 
 
@@ -337,14 +337,17 @@ def test_online_run_killed_mid_query_resumes_without_asking_twice(tmp_path, teac
     done = subprocess.run(_cmd(out, teacher, *extra), capture_output=True, text=True, timeout=300,
                           env={**os.environ, "OPENAI_API_KEY": ""})
     assert done.returncode == 0, done.stderr[-3000:]
-    # after the resume the teacher is asked only about the 12 labels it had not answered: 4 of round 1, 8 of round 2
-    assert _Teacher.requests - asked_before == 12
+    # after the resume the teacher is asked only about the pairs it had not answered (the rest of round 1, round 2);
+    # a pair drawn twice is asked once (the uniform draws of so small a replay may repeat one)
     lines = [json.loads(x) for x in open(out / "feedback" / "labels.jsonl")]
-    assert len(lines) == 24 and len({x["hash"] for x in lines}) == 24
+    assert len({x["hash"] for x in lines}) == len(lines) > 12
+    assert _Teacher.requests - asked_before == len(lines) - 12
     metrics = json.loads((out / "metrics.json").read_text())
     rounds = metrics["feedback"]["rounds"]
     assert [r["round"] for r in rounds] == [0, 1, 2] and metrics["feedback"]["labels"] == 24
-    assert [r["teacher_calls"] for r in rounds] == [8, 4, 8]  # the resumed round 1 took 4 answers from the cache
+    calls = [r["teacher_calls"] for r in rounds]
+    # the resumed round 1 took the answers cached before the kill (12 less round 0's) from the cache
+    assert sum(calls) == len(lines) - (12 - calls[0]) and calls[1] < 8
     assert all(r["label_mean"] == 1.0 for r in rounds)  # every label is the teacher's 'Answer: 2'
     assert metrics["resumes"] == 1 and metrics["frames"] == 800
     assert load_reward_model(out / "reward_model").input == reward_input  # the final reward, reusable

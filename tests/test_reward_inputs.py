@@ -248,3 +248,22 @@ def test_the_env_rewards_are_never_rescaled(tmp_path):
     for reward in ("env", "sparse"):
         config = TrainPolicyConfig(out=str(tmp_path / reward), reward=reward, agent="sac", reward_normalise=True)
         assert not env_config(config).reward_normalise
+
+
+def test_a_pair_drawn_twice_in_one_call_is_asked_once(tmp_path):
+    calls = []
+
+    class Counting(ReturnBackend):
+        def label(self, pairs, hashes, segment_keys, pixels_key):
+            calls.extend(hashes)
+            return super().label(pairs, hashes, segment_keys, pixels_key)
+
+    def segment(v):
+        return TensorDict({"next": {"env_reward": torch.full((1, 2, 1), float(v))}, "observation": torch.full((1, 2, 39), float(v))},
+                          [1, 2])
+
+    one = TensorDict({"segment_0": segment(0), "segment_1": segment(1)}, [1])
+    pairs = torch.cat([one, one.clone(), TensorDict({"segment_0": segment(2), "segment_1": segment(1)}, [1])])
+    out = CriticLabeller(Counting(), cache=tmp_path / "labels.jsonl", pixels_key="observation")(pairs)
+    assert out["preference"].tolist() == [1.0, 1.0, 0.0] and len(calls) == 2 == len(set(calls))
+    assert len(open(tmp_path / "labels.jsonl").readlines()) == 2

@@ -19,7 +19,7 @@ from rlaif.reward import RewardModel, RewardModelConfig, save_reward_model
 from rlaif.reward.liv import LIVEncoder, LIVReward, load_liv, save_liv
 
 TINY = ["--task", "reach", "--image-size", "32", "--hidden-dim", "32", "--batch-size", "16", "--eval-episodes", "1",
-        "--no-progress"]
+        "--final-eval-episodes", "1", "--no-progress"]
 
 
 def _cmd(command, out, *args):
@@ -57,7 +57,7 @@ def test_sac_with_reward_model_smoke(tmp_path):
     out = tmp_path / "run"
     # action repeat 4: 125-step episodes; 100 steps in batches of 50, the first 25 uniform
     _run("train-policy", out, "--agent", "sac", "--reward", "reward_model", "--reward-model", rm, "--frames", "400",
-         "--seed-frames", "100", "--eval-every", "200", "--action-repeat", "4", *TINY)
+         "--seed-frames", "100", "--eval-every", "200", "--action-repeat", "4", "--no-reward-normalise", *TINY)
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 400 and m["agent"] == "sac" and m["reward"] == "reward_model"
     assert [e["frame"] for e in m["evals"]] == [0, 200, 400]
@@ -93,7 +93,7 @@ def test_drqv2_with_liv_reward_smoke(tmp_path):
     # action repeat 8: 63-step episodes; 50 steps in batches of 10, the first 20 steps uniform
     _run("train-policy", out, "--agent", "drqv2", "--reward", "liv", "--liv", liv, "--frames", "400",
          "--action-repeat", "8", "--seed-frames", "160", "--eval-every", "400", "--feature-dim", "8",
-         "--frames-per-batch", "10", *TINY)
+         "--frames-per-batch", "10", "--no-reward-normalise", *TINY)
     m = json.loads((out / "metrics.json").read_text())
     assert m["frames"] == 400 and [e["frame"] for e in m["evals"]] == [0, 400]
     assert m["updates"] == 4 * 5  # batches ending at steps 20, 30, 40, 50; one update per 2 steps

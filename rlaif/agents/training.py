@@ -106,8 +106,8 @@ def saved_reward_norm(reward: str, path: str) -> dict:
     if not norm:
         raise ValueError(f"{meta} has no reward_norm (the reward's mean and std over its training frames): it was "
                          "saved before rewards could be standardised. Retrain it (`rlaif train-reward`; "
-                         "`rlaif compare-rewards` retrains a LIV whose directory is deleted) or leave out "
-                         "--reward-normalise")
+                         "`rlaif compare-rewards` retrains a LIV whose directory is deleted) or pass "
+                         "--no-reward-normalise")
     return norm
 
 

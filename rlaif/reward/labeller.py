@@ -322,11 +322,12 @@ class CriticLabeller(Transform):
         keys = tuple(self.in_keys)
         hashes = pair_hashes(tensordict, keys, self.backend.name)
         labels: dict[int, Label] = {}
-        todo = []
+        todo, first = [], {}  # a pair drawn twice in one call is asked once
         for i, h in enumerate(hashes):
             if self.cache is not None and h in self.cache:
                 labels[i] = self.cache.get(h)
-            else:
+            elif h not in first:
+                first[h] = i
                 todo.append(i)
         for start in range(0, len(todo), self.batch_size):
             idx = todo[start:start + self.batch_size]
@@ -336,7 +337,7 @@ class CriticLabeller(Transform):
             if self.cache is not None:
                 self.cache.add([(hashes[i], a) for i, a in zip(idx, answers)])
             labels.update(zip(idx, answers))
-        ordered = [labels[i] for i in range(len(hashes))]
+        ordered = [labels[i] if i in labels else labels[first[h]] for i, h in enumerate(hashes)]
         tensordict.set(self.preference_key, torch.tensor([lab.preference for lab in ordered], dtype=torch.float32))
         tensordict.set("abstained", torch.tensor([lab.abstained for lab in ordered], dtype=torch.bool))
         tensordict.set_non_tensor("critic", self.backend.name)
