@@ -83,6 +83,13 @@ def check_unseen(tasks: tuple[str, ...], critic_run: Path) -> dict:
     """The critic's dataset manifest, once ``tasks`` are known to be none of its training tasks (:class:`InputError`
     naming the training split otherwise); reads two JSON files, before any work."""
     if not (critic_run / "checkpoints" / "frac_1" / "trainable.safetensors").exists():
+        from rlaif.envs.tasks import TRAIN_TASKS
+
+        seen = sorted(set(tasks) & set(TRAIN_TASKS))
+        if seen:  # no critic to ask which tasks it saw: every preset's critic trains on the paper's training split
+            raise InputError(f"{', '.join(seen)}: in the training split ({len(TRAIN_TASKS)} tasks: "
+                             f"{', '.join(TRAIN_TASKS)}); evaluate-tasks scores tasks the critic never saw, e.g. "
+                             f"{', '.join(DEFAULT_TASKS)}")
         raise InputError(f"{critic_run} has no final checkpoint (checkpoints/frac_1); finish it with "
                          "`rlaif finetune` first")
     manifest = critic_dataset_manifest(critic_run)

@@ -59,3 +59,13 @@ def test_the_refusal_follows_the_critics_own_training_split(tmp_path, capsys):
     missing = tmp_path / "nowhere"
     code, err = cli_refusal(capsys, "evaluate-tasks", "--critic-run", str(missing), "--out", str(tmp_path / "o2"))
     assert code == 2 and "has no final checkpoint" in err
+
+
+def test_a_training_task_is_refused_before_the_critic_run_is_even_looked_for(tmp_path, capsys):
+    """With no critic run (a fresh checkout), the paper's training split decides, named in the one-line error."""
+    code, err = cli_refusal(capsys, "evaluate-tasks", "--critic-run", str(tmp_path / "none"), "--tasks", "window-close",
+                            "--out", str(tmp_path / "out"))
+    assert code == 2 and "window-close: in the training split (16 tasks:" in err and "door-lock" in err, err
+    code, err = cli_refusal(capsys, "evaluate-tasks", "--critic-run", str(tmp_path / "none"), "--tasks", "door-lock",
+                            "--out", str(tmp_path / "out"))
+    assert code == 2 and "has no final checkpoint" in err, err  # an unseen task: then the missing run is named
