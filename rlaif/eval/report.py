@@ -54,11 +54,11 @@ READINGS = {
                                   "analysis (an unparsable reply counts as wrong and is an abstention)"),
     "table1_binary": ("binary verdict", "'Answer: 1' against 'Answer: 2' forced by their likelihood after the "
                                         "analysis prompt: the paper's 'prompting the model to provide binary judgments'"),
-    "table1_both_orders": ("binary verdict in both orders", "each pair also shown swapped, the margins' difference "
+    "table1_both_orders": ("binary verdict read in both orders", "each pair also shown swapped, the margins' difference "
                                                             "cancelling a position bias (not the paper's protocol)"),
     "table1_direct": ("binary judgement prompt", "the verdict right after a prompt that asks for it alone, no "
                                                  "analysis (a critic fine-tuned with --binary-share)"),
-    "table1_direct_both_orders": ("binary judgement prompt in both orders", "that prompt, each pair also shown "
+    "table1_direct_both_orders": ("binary judgement prompt read in both orders", "that prompt, each pair also shown "
                                                                             "swapped"),
 }
 """Table 1's readings: ``table1/<stem>.json`` -> (name, what it is for)."""
