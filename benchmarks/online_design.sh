@@ -41,6 +41,12 @@ flags() {
     sa_ret_std5_seg125) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --segment 125 --segment-stride 5" ;;
     sa_ret_std5_b256) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 256 --reward-normalise --reward-std 5" ;;
     sa_ret_std5_unsup) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --unsup-frames 4000" ;;
+    # more labels (the oracle's cost nothing to ask): 2048 in 16 rounds of 128, state-action and state inputs
+    sa_ret_std5_l2048) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --reward-normalise --reward-std 5" ;;
+    s_ret_std5_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --reward-normalise --reward-std 5" ;;
+    # a fixed scale instead of the standardisation refitted each round: 5 x the tanh-bounded ensemble mean
+    s_ret_scale5_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 5" ;;
+    s_ret_scale1_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1" ;;
     pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     *) echo "unknown design $1" >&2; return 1 ;;
   esac

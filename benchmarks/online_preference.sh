@@ -5,16 +5,16 @@
 # the ground truth (oracle-online: PEBBLE's scripted teacher, the larger summed dense reward) and, with CRITIC set,
 # by the critic (critic-online), both with the same reward model and schedule (the design chosen on training
 # tasks by benchmarks/online_design.sh):
-#   - the reward model reads the state and the action (an MLP, 2 x 128), the teacher what it reads (the critic
-#     watches the video, so its rows render; the oracle's do not);
-#   - 512 labels in rounds of 64 spread evenly from the end of the seed phase to the end of the run, the first
-#     round uniform, then B-Pref's disagreement; each refit over every label until 97% training accuracy or 10
-#     passes;
-#   - every learnt reward standardised to a standard deviation of 5 per env step (the dense reward's scale early
-#     in training), so SAC's temperature and learning rates keep their meaning;
+#   - the reward model reads the state (PEBBLE's MLP, 2 x 128; an ensemble of 3), the teacher what it reads (the
+#     critic watches the video, so its rows render; the oracle's do not);
+#   - 2048 labels on segments of 25 env steps, in 16 rounds of 128 spread evenly from the end of the seed phase
+#     to the end of the run, the first round uniform, then B-Pref's disagreement; each refit over every label
+#     until 97% training accuracy or 50 passes (lr 0.003, batch 64);
+#   - the online reward is the ensemble's tanh-bounded mean as PEBBLE gives it (--online-reward-scale 1: a fixed
+#     map, E45); the offline learnt rewards (LIV, critic-offline) are standardised to 5 per env step;
 #   - the final success over 50 deterministic episodes (not rendered), the mean of the last 5 evaluations beside it.
 #
-#   [CRITIC=RUN/critic] bash benchmarks/online_preference.sh [OUT] [TASKS] [SEEDS]
+#   [CRITIC=RUN/critic] [REWARDS=env,preference] bash benchmarks/online_preference.sh [OUT] [TASKS] [SEEDS]
 #
 # CRITIC is a `rlaif finetune` run (e.g. `rlaif pipeline --out runs/pipeline --stages dataset,finetune`'s
 # runs/pipeline/critic); its verdicts are read after the binary judgement prompt in both orders. Everything is
@@ -30,7 +30,7 @@ FRAMES=${FRAMES:-30000}
 WORKERS=${WORKERS:-2}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 
-REWARDS=env,sparse,liv,preference
+REWARDS=${REWARDS:-env,sparse,liv,preference}
 TEACHERS=oracle
 CRITIC_ARGS=()
 if [ -n "$CRITIC" ]; then
@@ -41,15 +41,15 @@ if [ -n "$CRITIC" ]; then
         --critic-verdict direct --critic-swap --no-progress
     fi
   done
-  REWARDS=env,sparse,liv,reward_model,preference
+  REWARDS=${REWARDS_CRITIC:-env,sparse,liv,reward_model,preference}
   TEACHERS=oracle,criticgpt
   CRITIC_ARGS=(--reward-models "critic=$OUT/reward/{task}/reward_model" --critic-run "$CRITIC" --critic-verdict direct)
 fi
 rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$FRAMES" --seed-frames 2000 \
   --eval-every 3000 --eval-episodes 5 --final-eval-episodes 50 --rewards "$REWARDS" --online-teachers "$TEACHERS" \
-  --reward-input state_action --oracle-rule return --oracle-margin 0 --segment 125 --segment-stride 5 \
-  --feedback-every 0 --feedback-pairs 64 --feedback-budget 512 --online-epochs 10 --reward-hidden 128 \
-  --reward-depth 2 --reward-lr 0.001 --reward-batch 128 --reward-normalise --reward-std 5 \
+  --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
+  --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs 50 --reward-hidden 128 \
+  --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale 1 \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 mkdir -p benchmarks/results/online_preference
 cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/frames_strip_*.png \

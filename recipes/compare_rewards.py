@@ -96,6 +96,8 @@ class CompareRewardsConfig:
     reward_lr: float = cfg(3e-4, "online: reward model learning rate")
     reward_batch: int = cfg(32, "online: labelled pairs per reward-model step")
     reward_std: float = cfg(1.0, "with --reward-normalise: every learnt reward's per-step std")
+    online_reward_scale: Optional[float] = cfg(None, "online rows: a fixed scale of the ensemble's mean reward "
+                                                     "instead of --reward-normalise (train-policy's --reward-scale)")
     feedback_every: int = cfg(1000, "online: frames between queries (0: spread to the end of the run)")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
@@ -213,6 +215,8 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                         "reward_input": config.reward_input, "reward_hidden": config.reward_hidden,
                         "reward_depth": config.reward_depth, "reward_lr": config.reward_lr,
                         "reward_batch": config.reward_batch, **norm}
+            if config.online_reward_scale is not None:
+                schedule["reward_scale"] = config.online_reward_scale
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,

@@ -160,7 +160,10 @@ class TrainPolicyConfig:
     reward_batch: int = cfg(32, "online: labelled pairs per reward-model step (PEBBLE: 128)")
     reward_std: float = cfg(1.0, "with --reward-normalise: the per-step standard deviation of the standardised "
                                  "learnt reward, online or saved (the scale SAC's temperature and learning rates "
-                                 "meet; Meta-World's dense reward has about 2.5-5 per env step early in training)")
+                                 "meet; Meta-World's dense reward has 0.3-6 per env step, growing as the agent learns)")
+    reward_scale: Optional[float] = cfg(None, "online: a fixed scale instead of the standardisation: the agent gets "
+                                              "this times the ensemble's tanh-bounded mean reward (1: PEBBLE's; "
+                                              "--reward-normalise then rescales reward_model / liv only)")
     heldout_pairs: int = cfg(128, "online: fresh replay pairs per round scored against the ground truth")
     teacher_batch: int = cfg(16, "online: pairs per teacher call (CriticGPT labels them in one batch)")
 
@@ -270,8 +273,11 @@ class TrainPolicyConfig:
                               frame_stride=self.segment_stride,
                               selection=self.selection, max_epochs=self.reward_epochs,
                               target_accuracy=self.reward_accuracy, heldout_pairs=self.heldout_pairs,
-                              fit_frames=self.reward_fit_frames, normalise=self.reward_normalise,
-                              reward_std=self.reward_std, lr=self.reward_lr, batch_size=self.reward_batch)
+                              fit_frames=self.reward_fit_frames,
+                              normalise=self.reward_normalise and self.reward_scale is None,
+                              reward_std=self.reward_std,
+                              reward_scale=1.0 if self.reward_scale is None else self.reward_scale, lr=self.reward_lr,
+                              batch_size=self.reward_batch)
 
     # env steps, the unit of the collector
     @property

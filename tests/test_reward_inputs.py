@@ -178,6 +178,26 @@ def test_online_rounds_on_states_need_no_frames_and_scale_the_reward(tmp_path):
         FeedbackConfig(reward_std=0.0)
 
 
+def test_online_reward_with_a_fixed_scale_is_the_scaled_ensemble_mean_and_no_round_moves_the_map(tmp_path):
+    torch.manual_seed(0)
+    rb = FrameReplay(400, frame_key=None, obs_keys=("observation",), stack=1, n_step=1)
+    rb.extend_batch(_state_stream(8, 12), extra_keys=ORACLE_KEYS)
+    config = FeedbackConfig(first_query=10, every=10, pairs_per_query=16, budget=32, segment=5, max_epochs=50,
+                            heldout_pairs=0, batch_size=16, lr=3e-3, reward_scale=5.0)
+    model = RewardModel(RewardModelConfig(hidden=32, depth=2, ensemble_size=2, input="state"))
+    fb = OnlineFeedback(config, CriticLabeller(ReturnBackend(), cache=tmp_path / "labels.jsonl",
+                                               pixels_key="observation"), tmp_path / "fb", model=model, seed=2)
+    rows = rb.buffers[0].storage.get(torch.arange(len(rb)))
+    for step in (10, 20):
+        record = fb.query(rb, step)
+        assert record["reward_norm"] == {"loc": 0.0, "scale": 0.2}
+        r = fb.reward(rows)
+        torch.testing.assert_close(r, 5.0 * model.predict(model.input_of(rows)))
+        assert float(r.abs().max()) <= 5.0  # the tanh bound, scaled
+    with pytest.raises(ValueError, match="reward_scale must be > 0"):
+        FeedbackConfig(reward_scale=-1.0)
+
+
 def test_the_schedule_spreads_the_rounds_to_the_end_of_the_run(tmp_path):
     from rlaif_recipes.train_policy import TrainPolicyConfig
 
@@ -267,3 +287,22 @@ def test_a_pair_drawn_twice_in_one_call_is_asked_once(tmp_path):
     out = CriticLabeller(Counting(), cache=tmp_path / "labels.jsonl", pixels_key="observation")(pairs)
     assert out["preference"].tolist() == [1.0, 1.0, 0.0] and len(calls) == 2 == len(set(calls))
     assert len(open(tmp_path / "labels.jsonl").readlines()) == 2
+
+
+def test_a_fixed_online_scale_replaces_the_online_standardisation_only(tmp_path):
+    """--reward-scale maps the online reward by a fixed factor; --reward-normalise then rescales the offline
+    rewards alone (compare-rewards passes its --online-reward-scale to the preference rows only)."""
+    from rlaif_recipes.compare_rewards import CompareRewardsConfig, _rows
+    from rlaif_recipes.train_policy import TrainPolicyConfig
+
+    online = TrainPolicyConfig(out=str(tmp_path / "p"), reward="preference", teacher="oracle", agent="sac",
+                               reward_input="state", reward_normalise=True, reward_scale=2.0)
+    fb = online.feedback_config()
+    assert not fb.normalise and fb.reward_scale == 2.0
+    assert TrainPolicyConfig(out=str(tmp_path / "q"), reward="preference", teacher="oracle", agent="sac",
+                             reward_input="state", reward_normalise=True).feedback_config().normalise
+    config = CompareRewardsConfig(out=str(tmp_path / "c"), tasks=("reach",), rewards=("env", "preference"),
+                                  online_teachers=("oracle",), reward_normalise=True, reward_std=5.0,
+                                  online_reward_scale=2.0)
+    rows = dict(_rows(config, tmp_path / "c", "reach"))
+    assert rows["oracle-online"]["reward_scale"] == 2.0 and "reward_scale" not in rows["env"]

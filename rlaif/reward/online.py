@@ -100,6 +100,10 @@ class FeedbackConfig:
     reward_std: float = 1.0
     """With ``normalise``: the per-step standard deviation of the reward the agent gets (choose it near the
     scale its learning rates and initial temperature were tuned for, e.g. the dense reward's)."""
+    reward_scale: float = 1.0
+    """Without ``normalise``: the agent gets ``reward_scale`` times the ensemble's mean reward, a fixed map (the
+    members' tanh bounds it to +-``reward_scale`` per step; 5 spans Meta-World's dense range of 10). Unlike the
+    standardisation it does not grow a barely separated early reward to a set spread, and no refit moves it."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -123,6 +127,8 @@ class FeedbackConfig:
             raise ValueError(f"target_accuracy must lie in (0, 1], got {self.target_accuracy}")
         if not self.reward_std > 0:
             raise ValueError(f"reward_std must be > 0, got {self.reward_std}")
+        if not self.reward_scale > 0:
+            raise ValueError(f"reward_scale must be > 0, got {self.reward_scale}")
 
 
 def _member_probabilities(model: RewardModel, pairs: TensorDict, chunk: int = 64) -> torch.Tensor:
@@ -217,8 +223,9 @@ class OnlineFeedback:
         self.optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
         self.rounds: list[dict] = []
         self.labelled: TensorDict | None = None
-        self.norm = {"loc": 0.0, "scale": 1.0}
-        """The affine map ``(raw - loc) / scale`` of :meth:`reward` (identity unless ``config.normalise``)."""
+        self.norm = {"loc": 0.0, "scale": 1.0 / config.reward_scale}
+        """The affine map ``(raw - loc) / scale`` of :meth:`reward` (``raw * config.reward_scale`` unless
+        ``config.normalise``)."""
 
     # ------------------------------------------------------------ schedule
     @property
@@ -257,7 +264,7 @@ class OnlineFeedback:
 
     def fit_norm(self) -> dict:
         """Refit :attr:`norm` to :meth:`labelled_norm` scaled to ``config.reward_std`` (when ``config.normalise``;
-        else it stays the identity)."""
+        else it stays the fixed ``config.reward_scale``)."""
         if self.config.normalise and self.labelled is not None:
             norm = self.labelled_norm()
             self.norm = {"loc": norm["loc"], "scale": norm["scale"] / self.config.reward_std}
