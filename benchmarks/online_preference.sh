@@ -30,6 +30,23 @@ FRAMES=${FRAMES:-30000}
 WORKERS=${WORKERS:-2}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 
+# Finished runs are recorded (their metrics.json and final frames, a few KB) under RECORD, which is committed: a
+# run recorded there is copied into OUT and not run again, so the comparison resumes on a fresh checkout.
+# RECORD_ONLY=1 records the runs finished so far in OUT and stops (e.g. while the comparison goes on).
+RECORD=benchmarks/results/online_preference/runs
+copy_finished() {  # SRC DST: every SRC/TASK/LABEL/seedN with a metrics.json that DST lacks
+  [ -d "$1" ] || return 0
+  (cd "$1" && find . -name metrics.json) | while read -r f; do
+    d=$(dirname "$f")
+    [ -f "$2/$d/metrics.json" ] && continue
+    mkdir -p "$2/$d"
+    cp "$1/$d/metrics.json" "$2/$d/"
+    [ -f "$1/$d/final_frames.npz" ] && cp "$1/$d/final_frames.npz" "$2/$d/"
+  done
+}
+if [ "${RECORD_ONLY:-0}" = 1 ]; then copy_finished "$OUT/runs" "$RECORD"; exit 0; fi
+copy_finished "$RECORD" "$OUT/runs"
+
 REWARDS=${REWARDS:-env,sparse,liv,preference}
 TEACHERS=oracle
 CRITIC_ARGS=()
@@ -52,6 +69,7 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale 1 \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 mkdir -p benchmarks/results/online_preference
+copy_finished "$OUT/runs" "$RECORD"
 cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/frames_strip_*.png \
   benchmarks/results/online_preference/
 [ -f "$OUT/feedback_rounds.png" ] && cp "$OUT/feedback_rounds.png" benchmarks/results/online_preference/
