@@ -117,18 +117,20 @@ PRESETS: dict[str, dict[str, Any]] = {
                          "critic_swap": True},
         # the dense reward as the baseline; the reward learnt online from the critic's labels on the agent's own
         # segments (125 env steps, the critic's 250 Meta-World steps, seen every 5 steps) as PEBBLE learns it: a
-        # state-action reward MLP (the critic still watches the video), 512 labels in rounds of 64 spread to the end
-        # of the run, every label refit whole (no crop: a crop misses the frames that decide the label) until 97%
-        # training accuracy or 50 passes, and every learnt reward standardised to 5 per step, the dense reward's
-        # scale (2026-12-18, docs/experiments/online-preference.md E41-E43); two runs at a time
+        # state reward MLP (the critic still watches the video), 512 labels in rounds of 64 spread to the end of
+        # the run, every label refit whole (no crop: a crop misses the frames that decide the label) until 97%
+        # training accuracy or 50 passes, the online reward the ensemble's tanh-bounded mean (PEBBLE's scale: a
+        # standardised one collapses the policy's entropy from the first round), the offline learnt rewards
+        # standardised to 5 per step (docs/experiments/online-preference.md E41-E45); two runs at a time
         "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5,
                             "final_eval_episodes": 50,
                             "rewards": ("env", "sparse", "liv", "reward_model", "preference"),
-                            "online_teachers": ("criticgpt",), "reward_input": "state_action",
+                            "online_teachers": ("criticgpt",), "reward_input": "state",
                             "segment": 125, "segment_stride": 5, "feedback_every": 0, "feedback_pairs": 64,
                             "feedback_budget": 512, "critic_verdict": "direct", "online_epochs": 50,
                             "online_fit_frames": None, "reward_hidden": 128, "reward_depth": 2, "reward_lr": 3e-3,
-                            "reward_batch": 64, "reward_normalise": True, "reward_std": 5.0, "workers": 2},
+                            "reward_batch": 64, "reward_normalise": True, "reward_std": 5.0, "online_reward_scale": 1.0,
+                            "workers": 2},
         "report": {},
     },
     "paper": {

@@ -150,7 +150,8 @@ class TrainPolicyConfig:
     reward_fit_frames: Optional[int] = cfg(None, "online: train on windows of this many consecutive segment frames "
                                                  "(SURF's temporal crop; cheaper in proportion); unset: whole segments")
     reward_normalise: bool = cfg(False, "standardise a learnt reward (mean 0, std --reward-std): preference over the "
-                                        "labelled steps, refitted each round; reward_model / liv with the "
+                                        "labelled steps, refitted each round, unless --reward-scale is set; "
+                                        "reward_model / liv with the "
                                         "reward_norm saved beside them (over their training frames); env and "
                                         "sparse are never rescaled. Raw, learnt rewards were measured to vary "
                                         "10-3000x less than the dense reward (bench_reward_scale.py)")
