@@ -33,7 +33,7 @@ export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osm
 # Finished runs are recorded (their metrics.json and final frames, a few KB) under RECORD, which is committed: a
 # run recorded there is copied into OUT and not run again, so the comparison resumes on a fresh checkout.
 # RECORD_ONLY=1 records the runs finished so far in OUT and stops (e.g. while the comparison goes on).
-RECORD=benchmarks/results/online_preference/runs
+RECORD=benchmarks/results/online_preference/finished
 copy_finished() {  # SRC DST: every SRC/TASK/LABEL/seedN with a metrics.json that DST lacks
   [ -d "$1" ] || return 0
   (cd "$1" && find . -name metrics.json) | while read -r f; do
