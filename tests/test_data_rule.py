@@ -121,6 +121,19 @@ def test_shown_frames_read_the_steps_behind_each_frame():
     assert reset.success == (False, False) and reset.steps == (0, 10)
 
 
+def test_instant_shown_frames_see_only_the_shown_states():
+    steps = _steps(reward=4.0)
+    steps["next", "success"][34:37] = True  # a transient success: the states after steps 35-37
+    since = shown_frames(steps, 20, [20, 30, 40, 50])
+    instant = shown_frames(steps, 20, [20, 30, 40, 50], instant=True)
+    assert since.success == (False, False, True, False)  # the frame at 40 covers (30, 40]
+    assert instant.success == (False, False, False, False)  # no shown state succeeds
+    assert frame_oracle(since, _shown([False] * 4, [0.4] * 4)) == 0.0
+    assert frame_oracle(instant, _shown([False] * 4, [0.4] * 4)) == 0.5  # same progress: a tie
+    assert shown_frames(steps, 20, [20, 36, 50], instant=True).success == (False, True, False)
+    assert instant.progress == since.progress and instant.steps == since.steps
+
+
 def test_frame_oracle_follows_the_rule_on_the_shown_frames_only():
     win, lose = _shown([False, True, True], [0.2, 1, 1]), _shown([False, False, False], [0.1, 0.2, 0.3])
     assert frame_oracle(win, lose) == 0.0 and frame_oracle(lose, win) == 1.0  # success beats failure

@@ -187,6 +187,22 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
     oracle = [preference_to_verdict(frame_oracle(*(ShownFrames.from_dict(x) for x in e["shown"]))) for e in test_entries]
     assert diag["frame_oracle"]["test"]["pairs"] == len(test_entries)
     assert diag["frame_oracle"]["test"]["correct"] == sum(o == e["verdict"] for o, e in zip(oracle, test_entries))
+    # the instant oracle reads the stored states at the shown steps; success there is success since the last frame
+    from rlaif.collect import TrajectoryStore
+    from rlaif.critic.diagnostics import instant_verdicts
+    from rlaif.data.dataset import InstructionDataset
+
+    test_set = InstructionDataset(dataset, "test")
+    instant = instant_verdicts(test_set, TrajectoryStore(test_set.manifest["store"]["root"]))
+    assert diag["instant_oracle"]["test"]["pairs"] == len(test_entries)
+    assert diag["instant_oracle"]["test"]["correct"] == sum(instant[i] == test_set.entries[i]["verdict"]
+                                                            for i in instant)
+    by = diag["decided_by"]["test"]
+    assert sum(by[r]["pairs"] for r in ("success", "speed", "progress")) == len(test_entries)
+    assert sum(by[r]["share"] for r in by if by[r]["pairs"]) == pytest.approx(1.0)
+    judged = sum(by[r]["critic_direct"]["pairs"] for r in by if "critic_direct" in by[r])
+    assert judged == 3 and sum(by[r]["critic_direct"]["correct"] for r in by if "critic_direct" in by[r]) == \
+        direct_both["CriticGPT"]["test"]["correct"]
     assert "test/reach" in diag["vision"] and 0.0 <= diag["vision"]["test/reach"]["success_accuracy"] <= 1.0
     for split in ("train", "test"):
         b = diag["binding"][split]
@@ -194,7 +210,7 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
         assert b["true_answer"] > 0 and b["other_answer"] > 0
         own = diag["verdict_source"][split]["after_own_analysis"]
         assert own["correct"] == binary["CriticGPT"][split]["correct"]
-    assert "Frame oracle" in (out / "diagnostics.md").read_text()
+    assert "Frame oracle" in (out / "diagnostics.md").read_text() and "Decided by" in (out / "diagnostics.md").read_text()
     assert json.loads((out / "per_task.json").read_text()) == {}  # one task per split here: nothing to split
     again = subprocess.run(cmd, capture_output=True, text=True)  # cached replies: same table, no generation
     assert again.returncode == 0 and json.loads((out / "table1.json").read_text()) == table

@@ -19,19 +19,6 @@ RENDER_ALONE = textwrap.dedent(
 )
 
 
-def _project_row(env, point):
-    """Row of a world point in the env's upright frame (pinhole model of the camera)."""
-    renderer = env._renderer
-    data, model = env._mw.data, env._mw.model
-    cid = renderer.camera_id
-    rel = np.asarray(point) - data.cam_xpos[cid]
-    cam = data.cam_xmat[cid].reshape(3, 3).T @ rel  # camera frame: x right, y up, looking along -z
-    h = renderer.height
-    f = 0.5 * h / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2)
-    raw_row = h / 2 - f * cam[1] / -cam[2]
-    return h - 1 - raw_row if renderer.rotate180 else raw_row
-
-
 @pytest.mark.parametrize("camera", ["corner", "corner2", "corner3", "corner4"])
 def test_frames_are_upright(camera):
     env = make_metaworld_env("reach", camera=camera, image_size=64, seed=0)
@@ -39,7 +26,38 @@ def test_frames_are_upright(camera):
     table = np.array([0.0, 0.6, 0.0])
     above = table + np.array([0.0, 0.0, 0.5])
     # a point higher in the world appears higher (smaller row) in our frames
-    assert _project_row(env, above) < _project_row(env, table)
+    assert env._renderer.project(above)[0] < env._renderer.project(table)[0]
+    env.close()
+
+
+@pytest.mark.parametrize("task,size", [("reach", (64, 64)), ("button-press", (96, 144))])
+def test_projected_gripper_lands_on_its_pixels(task, size):
+    """FrameRenderer.project against MuJoCo's segmentation render of the same state: the projected centres of
+    the gripper's geoms fall on the gripper's pixels, and their mean on the pixels' centroid."""
+    import mujoco
+
+    env = make_metaworld_env(task, image_size=size, seed=1)
+    env.reset()
+    for _ in range(10):
+        env.rand_step()
+    model, data, renderer = env._mw.model, env._mw.data, env._renderer
+    seg = mujoco.Renderer(model, *size)
+    seg.enable_segmentation_rendering()
+    seg.update_scene(data, camera=renderer.camera_id)
+    ids = seg.render()[..., 0]
+    seg.close()
+    if renderer.rotate180:
+        ids = ids[::-1, ::-1]
+    gripper = {model.body(n).id for n in ("hand", "rightclaw", "rightpad", "leftclaw", "leftpad")}
+    geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] in gripper]
+    rows, cols = np.nonzero(np.isin(ids, geoms))
+    assert rows.size >= 2
+    projected = renderer.project(np.stack([data.geom_xpos[g] for g in geoms]))
+    assert np.abs(projected.mean(0) - [rows.mean() + 0.5, cols.mean() + 0.5]).max() < 1.5
+    hand = renderer.project(env._mw._get_obs()[:3])  # the observation's hand position
+    assert np.abs(hand - [rows.mean() + 0.5, cols.mean() + 0.5]).max() < 2.5
+    behind = data.cam_xpos[renderer.camera_id] + data.cam_xmat[renderer.camera_id].reshape(3, 3)[:, 2]
+    assert np.isnan(renderer.project(behind)).all()  # +z of the camera is behind it
     env.close()
 
 

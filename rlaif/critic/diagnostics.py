@@ -8,6 +8,13 @@ that is low is the stage that holds the critic back:
 * :func:`frame_oracle_scores`: the ground-truth rule recomputed from the god's-eye
   facts of the *shown frames only* (:func:`rlaif.data.outcome.frame_oracle`):
   the ceiling the frames allow.
+* :func:`instant_oracle_scores`: the same rule on the *states at the shown
+  instants* only: a success that happened between two shown frames is not
+  credited, since no picture shows it. The ceiling of a reader that sees each
+  shown state exactly.
+* :func:`decided_by_scores`: the share of pairs that success, speed (time of
+  first success) and progress decide, and the accuracy of the oracles and the
+  critic on each: which kind of pair the critic loses.
 * :func:`vision_scores`: the frozen vision encoder's pretraining head on frames
   of held-out episodes of the training tasks and of the test tasks, per target
   (compact backbones only).
@@ -39,12 +46,13 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from rlaif.critic.data import encode_split
-from rlaif.critic.evaluate import binary_prefix, pick_pairs, wilson_interval
+from rlaif.critic.evaluate import binary_prefix, both_orders_verdict, pick_pairs, wilson_interval
 from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
-from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict
+from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict, shown_frames
 
-__all__ = ["accuracy_record", "verdict_record", "frame_oracle_scores", "vision_scores", "feature_probe",
+__all__ = ["accuracy_record", "verdict_record", "frame_oracle_scores", "instant_verdicts", "instant_oracle_scores",
+           "DECIDERS", "decided_by_scores", "vision_scores", "feature_probe",
            "frame_reader_probe",
            "binding_scores",
            "verdict_source", "run_diagnostics", "diagnostics_lines"]
@@ -86,6 +94,81 @@ def frame_oracle_scores(dataset: InstructionDataset) -> dict:
     truth = [dataset.entries[i]["verdict"] for i in idx]
     return accuracy_record(sum(v == t for v, t in zip(verdicts, truth)), len(idx),
                            said_tie=sum(v == 0 for v in verdicts))
+
+
+def _episode_steps(store, cache: dict, episode_id: str):
+    if episode_id not in cache:
+        cache[episode_id] = store.load(episode_id)["steps"].select(("next", "success"), ("next", "env_reward"))\
+            .to_tensordict()
+    return cache[episode_id]
+
+
+def instant_verdicts(dataset: InstructionDataset, store, ids: Sequence[int] | None = None) -> dict[int, int]:
+    """The rule recomputed from the *states at the shown instants* (:func:`shown_frames` with ``instant``):
+    success only where the shown state itself succeeds. ``{entry index: verdict}`` for ``ids`` (default:
+    the non-tie entries)."""
+    ids = _non_tie(dataset.entries) if ids is None else ids
+    cache: dict = {}
+    out = {}
+    for i in ids:
+        e = dataset.entries[i]
+        shown = [shown_frames(_episode_steps(store, cache, eid), start, [start + t for t in s["steps"]], instant=True)
+                 for eid, start, s in zip(e["episodes"], e["starts"], e["shown"])]
+        out[i] = preference_to_verdict(frame_oracle(*shown))
+    return out
+
+
+def instant_oracle_scores(dataset: InstructionDataset, store) -> dict:
+    """Accuracy of the rule on the shown *instants'* states (:func:`instant_verdicts`) against the full-rate
+    ground truth, on non-tie pairs, per task: the ceiling of a reader that sees each shown state exactly (the
+    frame oracle also credits a success between two shown frames, which no picture shows)."""
+    return _instant_record(dataset, instant_verdicts(dataset, store))
+
+
+def _instant_record(dataset: InstructionDataset, said: dict[int, int]) -> dict:
+    ids = list(said)
+    return {**verdict_record(torch.tensor([said[i] for i in ids], dtype=torch.long), dataset.entries, ids),
+            "said_tie": sum(v == 0 for v in said.values())}
+
+
+DECIDERS = ("success", "speed", "progress")
+"""What decides a non-tie pair (:attr:`rlaif.data.outcome.Comparison.reason`)."""
+
+
+def _record_verdicts(records: Sequence[dict]) -> dict[str, dict[int, int]]:
+    """The critic's verdicts per reading, ``{reading: {entry index: verdict}}``: its free generation, and the
+    binary verdict read in both orders after the binary judgement prompt (``direct``) and after its own
+    analysis (``binary``), where the records hold them."""
+    out: dict[str, dict[int, int]] = {"free": {r["index"]: r["verdict"] for r in records}}
+    for reading, key in (("direct", "direct_logp"), ("binary", "binary_logp")):
+        both = [r for r in records if key in r and key in (r.get("swapped") or {})]
+        if both:
+            out[reading] = {r["index"]: both_orders_verdict(r, key) for r in both}
+    return out
+
+
+def decided_by_scores(dataset: InstructionDataset, *, records: Sequence[dict] | None = None,
+                      instant: dict[int, int] | None = None) -> dict:
+    """Per deciding reason (:data:`DECIDERS`): its share of the split's non-tie pairs, and on those pairs the
+    accuracy of the frame oracle, the instant oracle (``instant``, :func:`instant_verdicts`) and each of the
+    critic's readings in ``records`` (Table 1's, :func:`_record_verdicts`; on the pairs judged)."""
+    ids = _non_tie(dataset.entries)
+    entries = dataset.entries
+    readings = {"frame_oracle": {i: entries[i]["frame_oracle"] for i in ids if "frame_oracle" in entries[i]}}
+    if instant:
+        readings["instant_oracle"] = instant
+    if records:
+        readings.update({f"critic_{k}": v for k, v in _record_verdicts(records).items()})
+    out = {}
+    for reason in DECIDERS:
+        mine = [i for i in ids if entries[i]["reason"] == reason]
+        row = {"pairs": len(mine), "share": len(mine) / len(ids) if ids else float("nan")}
+        for name, said in readings.items():
+            judged = [i for i in mine if i in said]
+            if judged:
+                row[name] = accuracy_record(sum(said[i] == entries[i]["verdict"] for i in judged), len(judged))
+        out[reason] = row
+    return out
 
 
 # ------------------------------------------------------------------ vision
@@ -273,11 +356,15 @@ def run_diagnostics(critic: CriticGPT, datasets: dict[str, InstructionDataset], 
     """Every diagnostic for a critic on a dataset's splits (``datasets`` must hold ``"train"``)."""
     if "train" not in datasets:
         raise ValueError("the diagnostics need the training split (for the feature probe)")
-    out: dict = {"frame_oracle": {s: frame_oracle_scores(d) for s, d in datasets.items()}}
-    if backbone_dir is not None:
-        from rlaif.collect import TrajectoryStore
+    from rlaif.collect import TrajectoryStore
 
-        store = TrajectoryStore(datasets["train"].manifest["store"]["root"])
+    out: dict = {"frame_oracle": {s: frame_oracle_scores(d) for s, d in datasets.items()}}
+    store = TrajectoryStore(datasets["train"].manifest["store"]["root"])
+    instant = {s: instant_verdicts(d, store) for s, d in datasets.items()}
+    out["instant_oracle"] = {s: _instant_record(d, instant[s]) for s, d in datasets.items()}
+    out["decided_by"] = {s: decided_by_scores(d, records=(records or {}).get(s), instant=instant[s])
+                         for s, d in datasets.items()}
+    if backbone_dir is not None:
         episodes = {s: sorted({e for x in d.entries for e in x["episodes"]}) for s, d in datasets.items() if s != "train"}
         by_task: dict[str, set] = {}
         for x in datasets["test"].entries if "test" in datasets else []:
@@ -312,6 +399,18 @@ def diagnostics_lines(diag: dict, splits: Sequence[str] | None = None) -> list[s
 
     lines = [f"- **Frame oracle** (the rule on the shown frames' facts; the frames' ceiling): "
              f"{per_split(diag.get('frame_oracle', {}))}"]
+    if diag.get("instant_oracle"):
+        lines.append(f"- **Instant oracle** (the rule on the shown states only; a success between frames is not "
+                     f"seen): {per_split(diag['instant_oracle'])}")
+    decided = diag.get("decided_by", {})
+    if decided:
+        def reason_cell(row: dict) -> str:
+            names = [k for k in ("critic_direct", "critic_free", "instant_oracle") if k in row]
+            return (f"{row['share']:.2f} of pairs" + "".join(f", {k.replace('_', ' ')} {acc(row[k])}" for k in names)
+                    if row["pairs"] else "no pairs")
+        lines.append("- **Decided by** (share of decided pairs; accuracy on them): " + "; ".join(
+            f"{s}: " + ", ".join(f"{r} {reason_cell(decided[s][r])}" for r in DECIDERS if r in decided[s])
+            for s in splits if s in decided))
     vision = diag.get("vision")
     if vision:
         parts = [f"{g} success {v['success_balanced_accuracy']:.2f} (balanced), progress R² {v['progress_r2']:.2f}"

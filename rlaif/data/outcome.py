@@ -138,12 +138,16 @@ class ShownFrames:
                    tuple(float(x) for x in d["progress"]))
 
 
-def shown_frames(steps: TensorDictBase, start: int, frame_steps) -> ShownFrames:
+def shown_frames(steps: TensorDictBase, start: int, frame_steps, *, instant: bool = False) -> ShownFrames:
     """The facts of frames showing the states after absolute env steps ``frame_steps`` of a segment at ``start``.
 
     A frame at absolute step ``t`` shows the state after ``t`` actions, so its
     facts are those of ``steps["next"][t - 1]`` (step 0, the reset state, has
-    none: it reads as not successful, with the first step's reward).
+    none: it reads as not successful, with the first step's reward). A frame's
+    ``success`` is true when success held at any step since the previous shown
+    frame (the dataset's convention: the analysis names a success the frames
+    passed); ``instant``: only when it holds in the shown state itself, which is
+    all a picture can show (success is often transient under graded policies).
     """
     nxt = steps["next"]
     success = nxt["success"].reshape(-1)
@@ -151,7 +155,7 @@ def shown_frames(steps: TensorDictBase, start: int, frame_steps) -> ShownFrames:
     ts = [int(t) for t in frame_steps]
     out_s, out_p = [], []
     for j, t in enumerate(ts):
-        lo = max(0, (ts[j - 1] if j > 0 else t - 1))
+        lo = max(0, t - 1 if instant or j == 0 else ts[j - 1])
         hi = max(t, 1)
         out_s.append(bool(success[lo:hi].any()) if t > 0 else False)
         out_p.append(max(0.0, min(1.0, float(reward[hi - 1]) / MAX_REWARD)))

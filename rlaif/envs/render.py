@@ -96,7 +96,7 @@ class FrameRenderer:
         self.camera = camera
         self.camera_id = names.index(camera)
         self.height, self.width = height, width
-        self._data = data
+        self._model, self._data = model, data
         self._renderer = None
         try:
             self._renderer = mujoco.Renderer(model, height, width)
@@ -126,6 +126,25 @@ class FrameRenderer:
         if self.rotate180:
             frame = frame[::-1, ::-1]
         return np.ascontiguousarray(frame)
+
+    def project(self, points) -> np.ndarray:
+        """Where world points ``[..., 3]`` (metres) fall in this renderer's upright frames: ``[..., 2]`` float
+        ``(row, col)`` pixel coordinates (pixel ``(i, j)`` covers ``[i, i + 1) x [j, j + 1)``), from the camera's
+        pose in the current state and its vertical field of view (MuJoCo's pinhole: the camera looks along its
+        -z axis with +y up). Points behind the camera come out NaN. With the hand's position (the first three
+        numbers of a Meta-World observation) this says where the gripper is in a frame."""
+        cid = self.camera_id
+        fovy = float(self._model.cam_fovy[cid])
+        rot = self._data.cam_xmat[cid].reshape(3, 3)
+        cam = (np.asarray(points, dtype=np.float64) - self._data.cam_xpos[cid]) @ rot  # camera-frame coordinates
+        depth = -cam[..., 2]
+        depth = np.where(depth > 1e-9, depth, np.nan)
+        focal = 0.5 * self.height / np.tan(np.radians(fovy) / 2)
+        row = 0.5 * self.height - focal * cam[..., 1] / depth
+        col = 0.5 * self.width + focal * cam[..., 0] / depth
+        if self.rotate180:
+            row, col = self.height - row, self.width - col
+        return np.stack([row, col], -1)
 
     def close(self) -> None:
         """Free this renderer's GL objects in its own context, then the context.
