@@ -11,7 +11,9 @@ from typing import Callable, Sequence
 
 import torch
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = Path(os.environ.get("RLAIF_BENCH_RESULTS") or Path(__file__).resolve().parent / "results")
+"""Where :func:`write_json` writes (``RLAIF_BENCH_RESULTS`` overrides it: a driver of many runs keeps their files
+in its work directory and commits one summary)."""
 
 
 def best_rate(fn: Callable[[], int], repeats: int) -> float:
@@ -34,7 +36,7 @@ def print_table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> Non
 
 
 def write_json(name: str, payload: dict) -> Path:
-    RESULTS.mkdir(exist_ok=True)
+    RESULTS.mkdir(parents=True, exist_ok=True)
     payload = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__},
         **payload,

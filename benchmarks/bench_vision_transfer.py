@@ -165,6 +165,8 @@ def main() -> None:
                         "the two needs more training tasks")
     parser.add_argument("--probe-tasks", default="", help="comma-separated training tasks whose pairs the linear "
                         "probe is fitted on (default: all of the dataset's)")
+    parser.add_argument("--probe-pairs", type=int, default=0, help="fit the probe on this many of those non-tie "
+                        "pairs (drawn by --seed; 0: all): the task count at a fixed pair count")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--name", default="vision_transfer", help="results/<name>.json")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -187,6 +189,9 @@ def main() -> None:
         if wrong:
             parser.error(f"{flag}: {wrong} are not training tasks of {args.dataset} ({meta['train_tasks']})")
         subsets[flag] = set(chosen or meta["train_tasks"])
+    n_probe = sum(e["task"] in subsets["--probe-tasks"] and e["verdict"] != 0 for e in data["train"].entries)
+    if args.probe_pairs > n_probe:
+        parser.error(f"--probe-pairs {args.probe_pairs}: the probe's training tasks have {n_probe} non-tie pairs")
     train_ids = [e for e in train_ids if store.meta(e).task in subsets["--encoder-tasks"]]
     frames, targets, owner = vision_targets((store.load(e) for e in train_ids), with_episode=True)
     held = heldout_mask(len(train_ids), args.holdout, args.seed)
@@ -217,7 +222,7 @@ def main() -> None:
     os.makedirs(args.work, exist_ok=True)
     key = {"dataset": os.path.abspath(args.dataset), "extra_stores": [os.path.abspath(r) for r in extra],
            "encoder_tasks": sorted(subsets["--encoder-tasks"]), "probe_tasks": sorted(subsets["--probe-tasks"]),
-           "seed": args.seed, "holdout": args.holdout}
+           "seed": args.seed, "holdout": args.holdout, **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {})}
     done = {}
     if os.path.exists(work):
         for line in open(work):
@@ -272,6 +277,10 @@ def main() -> None:
             ids = [i for i, e in enumerate(data["test"].entries) if e["task"] == task]
             evals[f"test:{task}"] = (feats["test"][ids], [data["test"].entries[i] for i in ids])
         probe_ids = [i for i, e in enumerate(data["train"].entries) if e["task"] in subsets["--probe-tasks"]]
+        if args.probe_pairs:  # that many of the non-tie pairs (the ones the probe fits)
+            probe_ids = [i for i in probe_ids if data["train"].entries[i]["verdict"] != 0]
+            keep = torch.randperm(len(probe_ids), generator=torch.Generator().manual_seed(args.seed))
+            probe_ids = sorted(probe_ids[i] for i in keep[:args.probe_pairs].tolist())
         probe = feature_probe(feats["train"][probe_ids], [data["train"].entries[i] for i in probe_ids], evals)
         record = {"variant": name, **v, "size": size, "pretrain_seconds": seconds, "heldout_episodes": heldout,
                   "heldout_tasks": transfer, "probe": probe, "key": key}
@@ -293,6 +302,7 @@ def main() -> None:
                  "probe ratio vs preset"], rows)
     write_json(args.name, {"dataset": args.dataset, "store": data["train"].manifest["store"]["settings"],
                            "encoder_tasks": key["encoder_tasks"], "probe_tasks": key["probe_tasks"],
+                           "probe_pairs": args.probe_pairs or None,
                            "seed": args.seed, "train_tasks": meta.get("train_tasks"),
                            "heldout_tasks": meta.get("test_tasks"), "baseline": "preset", "variants": records})
 

@@ -1,0 +1,179 @@
+"""Select critic designs on folds of the training tasks, never on the test tasks.
+
+The 16 training tasks are cut into ``--folds`` folds (sorted, task ``i`` in fold ``i % k``: 4 folds of 4 by
+default). For each fold a dataset is built from the training store with the other tasks as its training split and
+the fold's tasks as its ``test`` split (the cpu preset's pairing, no per-task sets, no videos), so every design is
+scored on tasks it did not see, and each of the 16 is held out once. The test tasks' episodes are never read.
+
+Per fold the script records the ceilings of the shown frames (the frame oracle and the instant-state oracle, from
+the store's god's-eye facts) and the share of pairs each reason decides; then, per design and seed, it runs
+``bench_vision_transfer.py`` on the fold (the vision encoder pretrained on the fold's training tasks, the linear
+Bradley-Terry probe on their pairs; the compact critic reads as well as that probe, docs/experiments/critic.md)
+and reads the probe's accuracy on the held-out fold. A design's score for a seed is the mean over folds; over
+seeds the table gives the mean, the spread (max - min) and the difference from the baseline ``preset`` seed by
+seed: a difference within the seed spread is a tie.
+
+    python benchmarks/critic_folds.py --store runs/pipeline/dataset/trajectories [--variants preset,px96]
+        [--seeds 0,1,2] [--folds 4] [--probe-tasks 3 --probe-pairs 700] [--name critic_folds]
+
+``--probe-tasks T``: fit the probe on the pairs of only T of each fold's training tasks (the first T after a
+seeded shuffle); with ``--probe-pairs N`` on N of them, so the task count can be varied at a fixed pair count.
+Resumable: datasets and finished (fold, seed) runs are kept under ``--work``. Writes
+``benchmarks/results/<name>.json`` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import statistics
+import subprocess
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _common import print_table, write_json  # noqa: E402
+
+from rlaif.collect import TrajectoryStore  # noqa: E402
+from rlaif.critic.diagnostics import DECIDERS, decided_by_scores, frame_oracle_scores, instant_oracle_scores  # noqa: E402
+from rlaif.data.builder import DatasetConfig, build_dataset  # noqa: E402
+from rlaif.data.dataset import InstructionDataset  # noqa: E402
+from rlaif.envs.tasks import TEST_TASKS, TRAIN_TASKS  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+# the cpu preset's pairing (recipes/dataset.py PRESETS["cpu"]); every fold's held-out tasks get Test's pair count
+FOLD_DATASET = dict(segment_length=250, frame_stride=10, num_frames=8, pairs_per_task=300, test_pairs_per_task=300,
+                    hard_pairs_per_task=30, analysis_style="grounded", per_task_sets=(), write_videos=False)
+
+
+def task_folds(tasks, k: int) -> list[tuple[str, ...]]:
+    """``k`` disjoint folds of ``tasks`` (sorted; task ``i`` in fold ``i % k``)."""
+    tasks = sorted(tasks)
+    if not 2 <= k <= len(tasks):
+        raise ValueError(f"--folds must be between 2 and {len(tasks)}, got {k}")
+    return [tuple(tasks[i::k]) for i in range(k)]
+
+
+def build_folds(store: str, work: str, k: int, seed: int) -> list[dict]:
+    """Each fold's dataset (built once) and its ceilings."""
+    folds = []
+    for f, held in enumerate(task_folds(TRAIN_TASKS, k)):
+        out = os.path.join(work, f"fold{f}")
+        train = tuple(t for t in sorted(TRAIN_TASKS) if t not in held)
+        config = DatasetConfig(train_tasks=train, test_tasks=held, seed=seed, **FOLD_DATASET)
+        build_dataset(store, out, config, progress=False)
+        ceil_file = os.path.join(out, "ceilings.json")
+        if not os.path.exists(ceil_file):
+            tstore = TrajectoryStore(store)
+            ceilings = {}
+            for split in ("train", "test"):
+                ds = InstructionDataset(out, split, check_videos=False)
+                ceilings[split] = {"frame_oracle": frame_oracle_scores(ds),
+                                   "instant_oracle": instant_oracle_scores(ds, tstore),
+                                   "decided_by": decided_by_scores(ds)}
+            with open(ceil_file, "w") as fh:
+                json.dump(ceilings, fh)
+        folds.append({"fold": f, "heldout_tasks": list(held), "train_tasks": list(train), "dataset": out,
+                      "ceilings": json.load(open(ceil_file))})
+    return folds
+
+
+def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
+             threads: int) -> list[dict]:
+    """``bench_vision_transfer.py`` on one fold and seed (resumable: it keeps its per-variant records)."""
+    name = f"fold{fold['fold']}_s{seed}" + (f"_t{probe_tasks}" if probe_tasks else "") + \
+        (f"_p{probe_pairs}" if probe_pairs else "")
+    cmd = [sys.executable, os.path.join(HERE, "bench_vision_transfer.py"), "--dataset", fold["dataset"],
+           "--variants", variants, "--seed", str(seed), "--name", name, "--work", os.path.join(work, "records"),
+           "--threads", str(threads)]
+    if probe_tasks:
+        chosen = list(fold["train_tasks"])
+        random.Random(seed).shuffle(chosen)
+        cmd += ["--probe-tasks", ",".join(sorted(chosen[:probe_tasks]))]
+    if probe_pairs:
+        cmd += ["--probe-pairs", str(probe_pairs)]
+    subprocess.run(cmd, check=True, env={**os.environ, "RLAIF_BENCH_RESULTS": os.path.join(work, "results")})
+    records = {}
+    for line in open(os.path.join(work, "records", f"{name}.jsonl")):
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue
+        records[r["variant"]] = r  # the latest record of each variant
+    return [records[v] for v in variants.split(",")]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--store", required=True, help="a trajectory store holding the 16 training tasks' episodes "
+                        "(e.g. the pipeline's dataset/trajectories)")
+    parser.add_argument("--variants", default="preset", help="bench_vision_transfer.py variants, 'preset' first")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--folds", type=int, default=4)
+    parser.add_argument("--probe-tasks", type=int, default=0, help="fit the probe on T of each fold's training tasks")
+    parser.add_argument("--probe-pairs", type=int, default=0, help="... and on N of their non-tie pairs")
+    parser.add_argument("--dataset-seed", type=int, default=0, help="seed of the fold datasets' pairing")
+    parser.add_argument("--work", default="runs/critic_folds")
+    parser.add_argument("--name", default="critic_folds", help="benchmarks/results/<name>.json")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    if not os.path.exists(os.path.join(args.store, "store.json")):
+        parser.error(f"--store {args.store}: no trajectory store there (collect one with `rlaif dataset` or "
+                     "`rlaif collect`)")
+    have = {m.task for m in TrajectoryStore(args.store).metas()}
+    missing = sorted(set(TRAIN_TASKS) - have)
+    if missing:
+        parser.error(f"--store {args.store} lacks the training tasks {missing}")
+    if args.variants.split(",")[0] != "preset":
+        parser.error("--variants must start with the baseline 'preset'")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+        task_folds(TRAIN_TASKS, args.folds)
+    except ValueError as exc:
+        parser.error(str(exc))
+    assert not set(TEST_TASKS) & set(TRAIN_TASKS)
+    folds = build_folds(args.store, args.work, args.folds, args.dataset_seed)
+    variants = args.variants.split(",")
+    scores: dict[str, dict[int, list[float]]] = {v: {} for v in variants}
+    runs = []
+    for seed in seeds:
+        for fold in folds:
+            for r in run_fold(fold, args.variants, seed, args.work, args.probe_tasks, args.probe_pairs, args.threads):
+                acc = r["probe"]["test"]["accuracy"]
+                scores[r["variant"]].setdefault(seed, []).append(acc)
+                runs.append({"variant": r["variant"], "seed": seed, "fold": fold["fold"], "heldout": acc,
+                             "train": r["probe"]["train"]["accuracy"], "heldout_pairs": r["probe"]["test"]["pairs"],
+                             "pretrain_seconds": r["pretrain_seconds"]})
+    summary, rows = {}, []
+    base = {s: statistics.mean(a) for s, a in scores["preset"].items()}
+    for v in variants:
+        per_seed = {s: statistics.mean(a) for s, a in scores[v].items()}
+        diffs = [per_seed[s] - base[s] for s in seeds]
+        spread = max(per_seed.values()) - min(per_seed.values())
+        base_spread = max(base.values()) - min(base.values())
+        tie = v == "preset" or abs(statistics.mean(diffs)) <= max(spread, base_spread)
+        summary[v] = {"per_seed": per_seed, "mean": statistics.mean(per_seed.values()), "spread": spread,
+                      "vs_preset_per_seed": diffs, "vs_preset": statistics.mean(diffs), "tie": tie}
+        rows.append([v, summary[v]["mean"], spread, statistics.mean(diffs), "tie" if tie else "differs",
+                     " / ".join(f"{per_seed[s]:.3f}" for s in seeds)])
+    print_table(["variant", "held-out folds (mean of seeds)", "seed spread", "- preset", "", "per seed"], rows)
+    ceilings = {f["fold"]: {"heldout_tasks": f["heldout_tasks"],
+                            **{k: f["ceilings"]["test"][k]["accuracy"] for k in ("frame_oracle", "instant_oracle")},
+                            "decided_by": {r: f["ceilings"]["test"]["decided_by"][r]["share"] for r in DECIDERS}}
+                for f in folds}
+    for f, c in ceilings.items():
+        print(f"fold {f} {c['heldout_tasks']}: frame oracle {c['frame_oracle']:.3f}, instant oracle "
+              f"{c['instant_oracle']:.3f}, decided by " + ", ".join(f"{r} {c['decided_by'][r]:.2f}" for r in DECIDERS))
+    write_json(args.name, {"store": args.store, "folds": [
+        {k: f[k] for k in ("fold", "heldout_tasks", "train_tasks")} for f in folds],
+        "dataset": FOLD_DATASET, "dataset_seed": args.dataset_seed, "seeds": seeds,
+        "probe_tasks": args.probe_tasks or None, "probe_pairs": args.probe_pairs or None,
+        "ceilings": ceilings, "baseline": "preset", "summary": summary, "runs": runs,
+        "command": "python benchmarks/critic_folds.py " + " ".join(sys.argv[1:])})
+
+
+if __name__ == "__main__":
+    main()
