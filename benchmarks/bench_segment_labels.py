@@ -15,8 +15,10 @@ against the ground truth (the dataset's rule on the simulator's god's-eye keys, 
 
     python benchmarks/bench_segment_labels.py --run RUN --critic-run CRITIC [--lengths 125,250] [--pairs 256]
 
-``RUN``: a ``rlaif train-policy --agent sac --reward preference`` output (its ``checkpoint/latest`` replay keeps
-the frames and the god's-eye keys). Prints a table; writes ``benchmarks/results/<--name>.json``.
+``RUN``: a ``rlaif train-policy --agent sac`` output whose ``checkpoint/latest`` replay keeps the god's-eye keys and
+either the frames (``--reward preference`` taught by the critic) or the simulator states (``--sim-state``, any
+reward: the drawn segments are rendered from them at the run's camera and size). Prints a table; writes
+``benchmarks/results/<--name>.json``.
 """
 from __future__ import annotations
 
@@ -34,8 +36,9 @@ from _common import print_table, write_json  # noqa: E402
 
 
 def load_run_replay(run: Path, scratch: Path):
-    """The replay of a SAC preference run's latest checkpoint (memory-mapped under ``scratch``), and the run's
-    config."""
+    """The replay of a SAC run's latest checkpoint (memory-mapped under ``scratch``), and the run's config. The
+    replay holds the frames (a preference run whose teacher watched the video) or the simulator states
+    (``--sim-state``: the segments are rendered here)."""
     from rlaif.agents.checkpoint import latest_checkpoint
     from rlaif.agents.training import make_policy_replay
 
@@ -43,22 +46,34 @@ def load_run_replay(run: Path, scratch: Path):
         raise SystemExit(f"{run}: no config.json; pass a `rlaif train-policy` output directory as --run")
     config = json.loads((run / "config.json").read_text())
     ckpt = latest_checkpoint(run / "checkpoint")
-    if ckpt is None or config.get("agent") != "sac" or config.get("reward") != "preference":
-        raise SystemExit(f"{run}: need a `rlaif train-policy --agent sac --reward preference` run with a checkpoint "
-                         f"(found agent={config.get('agent')!r}, reward={config.get('reward')!r}, checkpoint={ckpt})")
+    states = bool(config.get("sim_state"))
+    framed = config.get("reward") == "preference" and config.get("teacher") != "oracle"
+    if ckpt is None or config.get("agent") != "sac" or not (states or framed):
+        raise SystemExit(f"{run}: need a `rlaif train-policy --agent sac` run with a checkpoint whose replay keeps "
+                         "the frames (--reward preference taught by the critic) or the simulator states "
+                         f"(--sim-state); found agent={config.get('agent')!r}, reward={config.get('reward')!r}, "
+                         f"teacher={config.get('teacher')!r}, sim_state={states}, checkpoint={ckpt}")
     meta = json.loads((ckpt / "replay" / "replay.json").read_text())
-    replay = make_policy_replay("sac", meta["capacity"], streams=meta["streams"], frames=True, scratch=scratch)
+    replay = make_policy_replay("sac", meta["capacity"], streams=meta["streams"], frames=framed, sim_state=states,
+                                scratch=scratch)
     replay.loads(ckpt / "replay")
     return replay, config
 
 
-def draw(replay, n: int, length: int, frames: int, action_repeat: int, seed: int):
+def draw(replay, n: int, length: int, frames: int, action_repeat: int, seed: int, renderer=None):
+    """``n`` pairs of ``length``-step segments seen as ``frames`` frames (rendered from the stored simulator
+    states by ``renderer``, a :class:`~rlaif.envs.StateRenderer`, when the replay keeps no frames)."""
     from rlaif.reward.online import draw_segment_pairs
 
     if length % frames:
         raise SystemExit(f"segment length {length} is not a multiple of --frames {frames}")
-    return draw_segment_pairs(replay, n, length, stride=length // frames,
-                              generator=torch.Generator().manual_seed(seed), env_reward_scale=1.0 / action_repeat)
+    pairs = draw_segment_pairs(replay, n, length, stride=length // frames, keys=None if renderer is None else
+                               ["sim_state"], generator=torch.Generator().manual_seed(seed),
+                               env_reward_scale=1.0 / action_repeat)
+    if renderer is not None:
+        for seg in ("segment_0", "segment_1"):
+            pairs.set((seg, "pixels"), renderer(pairs.get((seg, "sim_state"))), inplace=False)
+    return pairs
 
 
 def reasons(pairs) -> list[str]:
@@ -105,13 +120,18 @@ def main(argv=None) -> int:
     scratch = tempfile.TemporaryDirectory(prefix="bench_segment_labels_")
     replay, config = load_run_replay(args.run, Path(scratch.name))
     task = config["task"]
+    renderer = None
+    if config.get("sim_state") and replay.frame_key is None:
+        from rlaif.envs import StateRenderer
+
+        renderer = StateRenderer(task, camera=config["camera"], image_size=config["image_size"])
     critic = make_teacher("criticgpt", task=task, critic_run=args.critic_run, critic_verdict=args.critic_verdict,
                           critic_swap=not args.no_swap, batch_size=16)
     truth_rule = make_teacher("oracle", task=task)
     margin0 = make_teacher("oracle", task=task, oracle_margin=0.0)
     rows = {}
     for length in lengths:
-        pairs = draw(replay, args.pairs, length, args.frames, config["action_repeat"], args.seed)
+        pairs = draw(replay, args.pairs, length, args.frames, config["action_repeat"], args.seed, renderer)
         truth = truth_rule(pairs.clone())["preference"]
         exact = margin0(pairs.clone())["preference"]
         start = time.perf_counter()

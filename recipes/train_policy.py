@@ -106,6 +106,9 @@ class TrainPolicyConfig:
     tau: Optional[float] = cfg(None, "target soft-update rate (drqv2 0.01, sac 0.005)")
     workers: int = cfg(1, "env processes (>1: TorchRL MultiSyncCollector)")
     camera: str = cfg("corner2", "Meta-World camera")
+    sim_state: bool = cfg(False, "keep each step's simulator state in the replay (about 300 float64 numbers), so "
+                                 "its segments can be rendered later without rendering every step (e.g. "
+                                 "benchmarks/bench_segment_labels.py on a state-only run)")
     eval_video: bool = cfg(True, "write a video of the first episode of each evaluation")
     logger: str = cfg("csv", "csv | tensorboard | wandb")
     device: str = cfg("auto", "auto | cpu | cuda")
@@ -309,7 +312,8 @@ def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
                            reward_normalise=config.reward_normalise and reward in ("reward_model", "liv"),
                            reward_std=config.reward_std,
                            image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
-                           frame_stack=config.frame_stack if config.agent == "drqv2" else None)
+                           frame_stack=config.frame_stack if config.agent == "drqv2" else None,
+                           sim_state=config.sim_state)
 
 
 def _device(config: TrainPolicyConfig) -> torch.device:
@@ -333,7 +337,7 @@ def replay_for(config: TrainPolicyConfig, scratch: Path):
     return make_policy_replay(config.agent, capacity, streams=config.workers,
                               frame_stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma,
                               scratch=scratch, frames=online and config.pixels_needed,
-                              states=online and config.reward_input != "pixels")
+                              states=online and config.reward_input != "pixels", sim_state=config.sim_state)
 
 
 def make_feedback(config: TrainPolicyConfig, out: Path):

@@ -4,6 +4,7 @@ import sys
 import textwrap
 
 import numpy as np
+import torch
 import pytest
 
 from rlaif.envs import CAMERAS, RenderConfig, make_metaworld_env
@@ -143,3 +144,23 @@ def test_missing_gl_backend_error_names_the_fix():
     assert proc.returncode != 0
     assert "GLBackendError" in proc.stderr
     assert "apt-get install -y libosmesa6" in proc.stderr
+
+
+@pytest.mark.parametrize("task", ["reach", "button-press"])  # a goal site / a moved body set at reset
+def test_stored_sim_states_render_the_frames_the_env_showed(task):
+    from rlaif.envs import StateRenderer
+
+    env = make_metaworld_env(task, image_size=48, seed=3, sim_state=True)
+    rollout = env.rollout(12)
+    env.reset()  # another episode's layout: the states must carry their own
+    assert rollout["next", "sim_state"].dtype == torch.float64
+    renderer = StateRenderer(task, image_size=48)
+    frames = renderer(rollout["next", "sim_state"][::3])
+    assert frames.shape == (4, 3, 48, 48) and frames.dtype == torch.uint8
+    assert torch.equal(frames, rollout["next", "pixels"][::3])
+    other = StateRenderer("door-close", image_size=48)
+    with pytest.raises(ValueError, match="another task"):
+        other(rollout["next", "sim_state"][:1])
+    other.close()
+    renderer.close()
+    env.close()

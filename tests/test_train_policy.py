@@ -438,3 +438,36 @@ def test_a_truncated_safetensors_file_names_the_file_and_the_fix(tmp_path):
     (liv / "liv.safetensors").write_bytes(b"\x08\x00")
     with pytest.raises(ValueError, match="liv.safetensors is not a readable safetensors file"):
         load_liv(liv)
+
+
+def test_a_state_run_keeps_simulator_states_that_render_its_segments_later(tmp_path):
+    """--sim-state: a state-only SAC run renders nothing, and every replayed state can be drawn afterwards."""
+    from rlaif.agents.checkpoint import latest_checkpoint
+    from rlaif.agents.training import make_policy_replay
+    from rlaif.envs import StateRenderer
+    from rlaif_recipes.train_policy import TrainPolicyConfig, run
+
+    out = tmp_path / "run"
+    config = TrainPolicyConfig(out=str(out), task="reach", agent="sac", reward="env", frames=240, seed_frames=120,
+                               eval_every=240, eval_episodes=1, hidden_dim=16, batch_size=8, action_repeat=4,
+                               progress=False, eval_video=False, sim_state=True, image_size=32)
+    assert not config.pixels_needed
+    run(config)
+    ckpt = latest_checkpoint(out / "checkpoint")
+    meta = json.loads((ckpt / "replay" / "replay.json").read_text())
+    replay = make_policy_replay("sac", meta["capacity"], streams=meta["streams"], scratch=tmp_path / "scratch",
+                                sim_state=True)
+    replay.loads(ckpt / "replay")
+    from rlaif.reward import ORACLE_KEYS
+
+    pairs = replay.sample_segments(3, 6, generator=torch.Generator().manual_seed(0), stride=2,
+                                   keys=["observation", "sim_state"], extra_keys=ORACLE_KEYS)  # the truth's keys too
+    states = pairs["segment_0", "sim_state"]
+    assert states.shape[:2] == (3, 3) and states.dtype == torch.float64
+    renderer = StateRenderer("reach", image_size=32)
+    frames = renderer(states)
+    assert frames.shape == (3, 3, 3, 32, 32) and frames.float().std() > 5
+    for state, obs in zip(states.reshape(-1, states.shape[-1]), pairs["segment_0", "observation"].reshape(-1, 39)):
+        renderer.env.set_sim_state(state.numpy())  # the stored state is the one the stored observation saw
+        np.testing.assert_allclose(renderer.env._mw._get_obs()[:7], obs[:7].numpy(), atol=1e-5)
+    renderer.close()

@@ -132,10 +132,11 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
         seconds["total"] = seconds.get("total", 0.0) + now - wall
         wall = now
     extend_kwargs = {}
-    if feedback is not None:
+    if feedback is not None or env_config.sim_state:
         from rlaif.reward import ORACLE_KEYS
 
-        extend_kwargs = {"extra_keys": ORACLE_KEYS}  # the ground truth of each segment, for the logs
+        # the ground truth of each segment, for the logs (and for judging a teacher on the stored states later)
+        extend_kwargs = {"extra_keys": ORACLE_KEYS}
 
     def frame_now() -> int:
         return counters["steps"] * loop.action_repeat

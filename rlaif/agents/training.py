@@ -62,6 +62,10 @@ class PolicyEnvConfig:
     std over the frames it was trained on), TorchRL's ``RewardScaling`` after the reward transform."""
     reward_std: float = 1.0
     """With ``reward_normalise``: the standardised reward's standard deviation (its scale per step)."""
+    sim_state: bool = False
+    """The training env also returns each state's ``sim_state`` (:meth:`~rlaif.envs.MetaWorldEnv.sim_state`),
+    which the replay keeps: its segments can be rendered later (:class:`~rlaif.envs.StateRenderer`) without
+    rendering every step."""
 
     def __post_init__(self) -> None:
         if self.reward not in REWARDS:
@@ -121,9 +125,11 @@ def make_policy_env(config: PolicyEnvConfig, *, seed: int, pixels: bool | None =
 
     from rlaif.envs import make_metaworld_env
 
+    training = pixels is None and reward  # the training env; evaluation and video envs keep no states
     pixels = config.pixels if pixels is None else pixels
     base = make_metaworld_env(config.task, from_pixels=pixels, image_size=config.image_size,
-                              action_repeat=config.action_repeat, camera=config.camera, seed=seed)
+                              action_repeat=config.action_repeat, camera=config.camera, seed=seed,
+                              sim_state=config.sim_state and training)
     transforms = [StepCounter()]
     rt = (make_reward_transform(config.reward, config.reward_path, normalise=config.reward_normalise,
                                 reward_std=config.reward_std) if reward else None)
@@ -227,18 +233,20 @@ def make_agent(agent: str, action_spec, device: torch.device, *, obs_dim: int = 
 
 def make_policy_replay(agent: str, capacity: int, *, streams: int = 1, frame_stack: int = 3, n_step: int = 3,
                        gamma: float = 0.99, scratch: str | Path | None = None, frames: bool = False,
-                       states: bool = False):
+                       states: bool = False, sim_state: bool = False):
     """The :class:`~rlaif.agents.FrameReplay` of an agent: frames stacked and n-step returns at sample time
     (``drqv2``; with ``states`` it keeps the state vector too, for a state reward learnt during training), or
     the state with 1-step returns (``sac``; with ``frames`` it keeps the rendered frames too, for a pixel reward
-    or a teacher that watches the video). A stale ``scratch`` directory is cleared."""
+    or a teacher that watches the video). ``sim_state``: each row's simulator state too
+    (:attr:`PolicyEnvConfig.sim_state`). A stale ``scratch`` directory is cleared."""
     from rlaif.agents.replay import FrameReplay
 
     if scratch is not None:
         shutil.rmtree(scratch, ignore_errors=True)  # memmap scratch of a killed process; checkpoints hold the data
+    keep = ("sim_state",) if sim_state else ()
     if agent == "drqv2":
-        return FrameReplay(capacity, streams=streams, frame_key="pixels", obs_keys=("observation",) if states else (),
-                           stack=frame_stack,
+        return FrameReplay(capacity, streams=streams, frame_key="pixels",
+                           obs_keys=(*(("observation",) if states else ()), *keep), stack=frame_stack,
                            n_step=n_step, gamma=gamma, scratch_dir=scratch)
-    return FrameReplay(capacity, streams=streams, frame_key="pixels" if frames else None, obs_keys=("observation",),
-                       stack=1, n_step=1, gamma=gamma, scratch_dir=scratch)
+    return FrameReplay(capacity, streams=streams, frame_key="pixels" if frames else None,
+                       obs_keys=("observation", *keep), stack=1, n_step=1, gamma=gamma, scratch_dir=scratch)

@@ -15,7 +15,7 @@ from rlaif.envs.gl import select_gl_backend
 from rlaif.envs.render import FrameRenderer, RenderConfig
 from rlaif.envs.tasks import get_task
 
-__all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "check_camera", "make_metaworld_env"]
+__all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "StateRenderer", "check_camera", "make_metaworld_env"]
 
 INFO_KEYS: tuple[str, ...] = (
     "near_object",
@@ -93,6 +93,8 @@ class MetaWorldEnv(EnvBase):
         terminate_on_success: end the episode (``terminated``) on success.
         render_config: shadows / reflections / multisampling, see :class:`RenderConfig`.
         gl_backend: ``"egl"``, ``"osmesa"``, ``"glfw"`` or ``None`` (auto).
+        sim_state: also return ``"sim_state"`` (float64, :meth:`sim_state`) at every step: what
+            :class:`StateRenderer` draws a frame from later, so a state-only run can render what it needs.
         device: torch device of the outputs.
 
     Examples:
@@ -117,6 +119,7 @@ class MetaWorldEnv(EnvBase):
         terminate_on_success: bool = False,
         render_config: RenderConfig | None = None,
         gl_backend: str | None = None,
+        sim_state: bool = False,
         device: torch.device | str = "cpu",
     ) -> None:
         self.task = get_task(task)
@@ -128,6 +131,7 @@ class MetaWorldEnv(EnvBase):
         self.action_repeat = int(action_repeat)
         self.from_pixels = bool(from_pixels)
         self.terminate_on_success = bool(terminate_on_success)
+        self.with_sim_state = bool(sim_state)
         super().__init__(device=device, batch_size=torch.Size([]))
 
         # Meta-World imports mujoco: pick the GL backend first.
@@ -162,6 +166,8 @@ class MetaWorldEnv(EnvBase):
         if self.from_pixels:
             h, w = self.image_hw
             obs["pixels"] = Bounded(0, 255, (3, h, w), dtype=torch.uint8, device=self.device)
+        if self.with_sim_state:
+            obs["sim_state"] = Unbounded((self.sim_state().size,), dtype=torch.float64, device=self.device)
         self.observation_spec = Composite(obs, device=self.device)
         self.action_spec = Bounded(-1.0, 1.0, (ACTION_DIM,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded((1,), dtype=torch.float32, device=self.device)
@@ -187,6 +193,33 @@ class MetaWorldEnv(EnvBase):
             self._make_renderer()
         return self._renderer.render()
 
+    def sim_state(self) -> np.ndarray:
+        """Everything a frame of the current state depends on, as one float64 vector: the joint positions and
+        velocities, the mocap (the hand's target) and the scene's layout that a reset draws (the bodies' and
+        sites' positions, e.g. the button's box or reach's goal). :class:`StateRenderer` draws a frame from it,
+        so a run can keep this instead of the frame and render only what it needs later."""
+        m, d = self._mw.model, self._mw.data
+        return np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), m.body_pos.ravel(),
+                               m.body_quat.ravel(), m.site_pos.ravel()]).astype(np.float64)
+
+    def set_sim_state(self, state) -> None:
+        """Put the simulator in the state :meth:`sim_state` returned (this task's), positions computed (no step
+        taken). Changes this env's episode: use a separate env to render stored states (:class:`StateRenderer`)."""
+        import mujoco
+
+        m, d = self._mw.model, self._mw.data
+        state = np.asarray(state, dtype=np.float64)
+        sizes = [m.nq, m.nv, 3 * m.nmocap, 4 * m.nmocap, 3 * m.nbody, 4 * m.nbody, 3 * m.nsite]
+        if state.shape != (sum(sizes),):
+            raise ValueError(f"a sim_state of {self.task.name} has {sum(sizes)} numbers, got shape "
+                             f"{tuple(state.shape)}: it was recorded on another task")
+        parts = np.split(state, np.cumsum(sizes)[:-1])
+        d.qpos[:], d.qvel[:] = parts[0], parts[1]
+        d.mocap_pos[:], d.mocap_quat[:] = parts[2].reshape(-1, 3), parts[3].reshape(-1, 4)
+        m.body_pos[:], m.body_quat[:], m.site_pos[:] = (parts[4].reshape(-1, 3), parts[5].reshape(-1, 4),
+                                                        parts[6].reshape(-1, 3))
+        mujoco.mj_forward(m, d)
+
     def _pack(self, obs: np.ndarray, env_reward: float, success: bool, info: dict) -> TensorDict:
         out = {
             "observation": torch.as_tensor(obs, dtype=torch.float32),
@@ -196,6 +229,8 @@ class MetaWorldEnv(EnvBase):
         }
         if self.from_pixels:
             out["pixels"] = torch.from_numpy(self.render_frame()).permute(2, 0, 1).contiguous()
+        if self.with_sim_state:
+            out["sim_state"] = torch.from_numpy(self.sim_state())
         return TensorDict(out, batch_size=[]).to(self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -249,7 +284,7 @@ def make_metaworld_env(task: str, **kwargs) -> MetaWorldEnv:
 
     Takes the arguments of :class:`MetaWorldEnv` (``camera``, ``image_size``,
     ``action_repeat``, ``from_pixels``, ``seed``, ``random_init``,
-    ``terminate_on_success``, ``render_config``, ``gl_backend``, ``device``),
+    ``terminate_on_success``, ``render_config``, ``gl_backend``, ``sim_state``, ``device``),
     all keyword-only.
 
     Examples:
@@ -259,3 +294,39 @@ def make_metaworld_env(task: str, **kwargs) -> MetaWorldEnv:
         torch.Size([2, 1])
     """
     return MetaWorldEnv(task, **kwargs)
+
+
+class StateRenderer:
+    """Frames of stored simulator states (:meth:`MetaWorldEnv.sim_state`), from an env of its own.
+
+    A run that keeps ``sim_state`` in its replay instead of frames (``MetaWorldEnv(sim_state=True)``, no
+    rendering per step) renders only the states it needs later, e.g. the segments a teacher that watches video is
+    asked about. The frames equal those the env would have rendered at the same camera and size.
+
+    Args:
+        task: the task the states were recorded on.
+
+    Keyword Args:
+        camera, image_size, render_config, gl_backend: as :class:`MetaWorldEnv`'s.
+    """
+
+    def __init__(self, task: str, *, camera: str = "corner2", image_size: int | Sequence[int] = 84,
+                 render_config: RenderConfig | None = None, gl_backend: str | None = None) -> None:
+        self.env = MetaWorldEnv(task, camera=camera, image_size=image_size, from_pixels=True, seed=0,
+                                render_config=render_config, gl_backend=gl_backend)
+        self.env.reset()
+
+    def __call__(self, states) -> torch.Tensor:
+        """uint8 frames ``[..., 3, H, W]`` of float64 states ``[..., D]``."""
+        states = torch.as_tensor(states, dtype=torch.float64)
+        flat = states.reshape(-1, states.shape[-1])
+        frames = []
+        for state in flat.numpy():
+            self.env.set_sim_state(state)
+            frames.append(torch.from_numpy(self.env.render_frame()).permute(2, 0, 1))
+        h, w = self.env.image_hw
+        out = torch.stack(frames) if frames else torch.zeros(0, 3, h, w, dtype=torch.uint8)
+        return out.reshape(*states.shape[:-1], 3, h, w)
+
+    def close(self) -> None:
+        self.env.close()
