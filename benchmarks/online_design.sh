@@ -6,6 +6,9 @@
 # `python benchmarks/online_design_summary.py OUT` (JSON and a markdown table).
 #
 #   DESIGNS=env,sa_ret_std5 TASKS=handle-press,button-press-topdown SEEDS=0,1,2 bash benchmarks/online_design.sh [OUT]
+#
+# EXTRA: flags that leave the computation alone, given to every run (e.g. EXTRA=--sim-state keeps the simulator
+# states in the replay, so the critic can be judged on the agent's segments later: bench_segment_labels.py).
 set -euo pipefail
 OUT=${1:-runs/online_design}
 DESIGNS=${DESIGNS:-env,sa_ret_std5}
@@ -59,7 +62,7 @@ for seed in ${SEEDS//,/ }; do
     for design in ${DESIGNS//,/ }; do
       run="$OUT/$design/$task/seed$seed"
       [ -f "$run/metrics.json" ] && continue
-      cmd="rlaif train-policy --out $run --task $task --seed $seed $COMMON $(flags "$design")"
+      cmd="rlaif train-policy --out $run --task $task --seed $seed $COMMON $(flags "$design") ${EXTRA:-}"
       jobs+=("$(echo $cmd) > $run.log 2>&1")  # one line: echo joins the flags' lines
       mkdir -p "$(dirname "$run")"
     done
