@@ -86,6 +86,9 @@ VARIANTS = {
     "preset-bt": {"steps": 500, "weighting": "positions", "centre": True, "pairs": 1.0},
     "preset-bt3": {"steps": 500, "weighting": "positions", "centre": True, "pairs": 3.0},
     "preset-bt1000": {"steps": 1000, "weighting": "positions", "centre": True, "pairs": 1.0},
+    "preset-crop32": {"steps": 500, "weighting": "positions", "centre": True, "crop": 32},
+    "preset-crop64": {"steps": 500, "weighting": "positions", "centre": True, "crop": 64},
+    "preset-crop48": {"steps": 500, "weighting": "positions", "centre": True, "crop": 48},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
@@ -100,16 +103,27 @@ success and progress 1x, the rule weighting turned round; ``members``: that many
 different seeds (``seed + 1000 * j``), their pooled features concatenated for the probe and their heads' figures
 averaged (a seed ensemble, against the vision stage's seed spread); ``pairs``: the weight of a Bradley–Terry
 objective on the training pairs whose two episodes are both fitted (``pretrain_vision(pairs=...)``: the critic's
-own question joins the pretraining; the probe is still fitted afresh on the frozen features)."""
+own question joins the pretraining; the probe is still fitted afresh on the frozen features); ``crop``: a second
+view of every frame, the ``crop x crop`` window of the stored frame (at the store's resolution) centred on the
+gripper (the observation's hand position projected by the camera's matrix, ``MetaWorldEnv.camera_matrix``), resized
+to ``size`` like the whole frame: the encoder is pretrained on both views with the frame's targets, and the probe
+reads both views' pooled features side by side (a store of 64 px makes the window an enlargement; one of 128 px
+gives it twice the detail)."""
 
 DEFAULT_SIZE = 64
 
 
-def resize(frames: torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 ``(..., 3, H, W)`` -> ``(..., 3, size, size)`` by area averaging (the frames unchanged at that size)."""
+def resize(frames: torch.Tensor, size: int, *, upscale: bool = False) -> torch.Tensor:
+    """uint8 ``(..., 3, H, W)`` -> ``(..., 3, size, size)`` by area averaging (the frames unchanged at that size);
+    ``upscale``: frames smaller than ``size`` are enlarged bilinearly (a crop shown at the whole frame's size)."""
     h, w = frames.shape[-2:]
     if (h, w) == (size, size):
         return frames
+    if upscale and size > max(h, w):
+        lead = frames.shape[:-3]
+        x = torch.nn.functional.interpolate(frames.reshape(-1, *frames.shape[-3:]).float(), size=(size, size),
+                                            mode="bilinear", align_corners=False)
+        return x.round().clamp(0, 255).to(torch.uint8).reshape(*lead, 3, size, size)
     if size > min(h, w):
         raise SystemExit(f"frames of {h}x{w} cannot be shown at {size} px: collect the store with "
                          f"`rlaif collect --image-size {size}` (or larger) and rebuild the dataset")
@@ -141,6 +155,41 @@ def heldout_mask(n: int, share: float, seed: int) -> torch.Tensor:
 
 def episodes_of(ds: InstructionDataset) -> list[str]:
     return sorted({e for entry in ds.entries for e in entry["episodes"]})
+
+
+HAND = slice(8, 11)
+"""The hand's xyz among :data:`~rlaif.critic.compact.VISION_TARGETS`' columns."""
+TCP_OFFSET = (0.0, 0.0, -0.045)
+"""The fingertips' centre from the observation's hand position (Meta-World's gripper always points down; measured
+``tcp_center - hand`` on reach: 4.5 cm below): the crops are centred there."""
+
+
+def hand_of_pairs(ds: InstructionDataset, store) -> torch.Tensor:
+    """The hand's xyz ``(N, 2, K, 3)`` at every shown frame of the dataset's pairs, from the store's observations
+    (the state a frame at absolute step ``t`` shows is observation ``t``: the reset's for 0)."""
+    cache, out = {}, []
+    for e in ds.entries:
+        both = []
+        for eid, start, shown in zip(e["episodes"], e["starts"], e["shown"]):
+            if eid not in cache:
+                steps = store.load(eid)["steps"]
+                cache[eid] = torch.cat([steps["observation"][:1, :3], steps["next", "observation"][:, :3]]).double()
+            both.append(cache[eid][[start + t for t in shown["steps"]]])
+        out.append(torch.stack(both))
+    return torch.stack(out)
+
+
+def views(frames: torch.Tensor, hand: torch.Tensor | None, v: dict, size: int, matrix) -> list[torch.Tensor]:
+    """The frames as the variant's encoder sees them: the whole frame resized to ``size``, and with ``crop`` the
+    window around the projected hand (``hand``: xyz per frame) resized to ``size`` too."""
+    out = [resize(frames, size)]
+    if v.get("crop"):
+        from rlaif.envs import project_points
+        from rlaif.utils.image import crop_around
+
+        centres = torch.from_numpy(project_points(matrix, hand.numpy() + TCP_OFFSET))
+        out.append(resize(crop_around(frames, centres, v["crop"]), size, upscale=True))
+    return out
 
 
 @torch.no_grad()
@@ -217,6 +266,18 @@ def main() -> None:
     test_frames, test_targets = vision_targets(store.load(e) for e in episodes_of(data["test"]))
     pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
              for s, d in data.items()}
+    matrix, hands = None, {s: None for s in pairs}
+    crops = [VARIANTS[n]["crop"] for n in names if VARIANTS[n].get("crop")]
+    if crops:  # the gripper's pixel in every stored frame: the camera's matrix at the store's frame size
+        from rlaif.envs import MetaWorldEnv
+
+        native = min(frames.shape[-2:])
+        if max(crops) > native:
+            parser.error(f"a crop of {max(crops)} px needs frames at least that large; the store's are {native} px")
+        env = MetaWorldEnv("reach", from_pixels=False, seed=0)
+        matrix = env.camera_matrix(store.settings["camera"], tuple(frames.shape[-2:]))
+        env.close()
+        hands = {s: hand_of_pairs(d, store) for s, d in data.items()}
     rows, records = [], []
     work = os.path.join(args.work, f"{args.name}.jsonl")
     os.makedirs(args.work, exist_ok=True)
@@ -238,16 +299,18 @@ def main() -> None:
             records.append(done[name])
             continue
         size = v.get("size", DEFAULT_SIZE)
-        sized = {s: resize(f, size) for s, f in pairs.items()}
+        sized = {s: views(f, hands[s], v, size, matrix) for s, f in pairs.items()}
         weights = weights_for(v.get("weighting", "rule"), targets.shape[1])
         start = time.perf_counter()
         members, checks = [], []
-        if v["steps"]:  # the pretraining frames, sized once for every member
-            x, y, grp = resize(frames[fit], size), targets[fit], groups[fit]
+        if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
+            x, y, grp = frames[fit], targets[fit], groups[fit]
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
-                x, y = torch.cat([x, resize(extra_frames, size)]), torch.cat([y, extra_targets])
+                x, y = torch.cat([x, extra_frames]), torch.cat([y, extra_targets])
                 grp = torch.cat([grp, extra_groups])
+            seen = views(x, y[:, HAND].double(), v, size, matrix)
+            x, y, grp = torch.cat(seen), y.repeat(len(seen), 1), grp.repeat(len(seen))
         bt = None
         if v.get("pairs"):  # training pairs of fitted episodes only: no held-out episode enters the pretraining
             bt_frames, bt_verdicts = fitted_pairs(data["train"], (e for e, h in zip(train_ids, held.tolist()) if not h))
@@ -270,7 +333,7 @@ def main() -> None:
         mean = lambda rs: {k: sum(r[k] for r in rs) / len(rs) for k in rs[0]}  # noqa: E731
         heldout, transfer = mean([c[0] for c in checks]), mean([c[1] for c in checks])
         seconds = time.perf_counter() - start
-        feats = {s: torch.cat([pair_features(m, f) for m in members], -1) for s, f in sized.items()}
+        feats = {s: torch.cat([pair_features(m, view) for view in f for m in members], -1) for s, f in sized.items()}
         del sized
         evals = {s: (feats[s], data[s].entries) for s in splits if s != "train"}
         for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own

@@ -2,7 +2,7 @@
 
 from rlaif.envs.gl import GLBackendError, select_gl_backend
 from rlaif.envs.metaworld import CAMERAS, INFO_KEYS, MetaWorldEnv, StateRenderer, make_metaworld_env
-from rlaif.envs.render import FrameRenderer, RenderConfig
+from rlaif.envs.render import FrameRenderer, RenderConfig, camera_matrix, project_points
 from rlaif.envs.tasks import ALL_TASKS, TASKS, TEST_TASKS, TRAIN_TASKS, TaskInfo, get_task, task_split
 
 __all__ = [
@@ -18,8 +18,10 @@ __all__ = [
     "TEST_TASKS",
     "TRAIN_TASKS",
     "TaskInfo",
+    "camera_matrix",
     "get_task",
     "make_metaworld_env",
+    "project_points",
     "select_gl_backend",
     "task_split",
 ]

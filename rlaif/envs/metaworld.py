@@ -12,7 +12,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from rlaif.envs.gl import select_gl_backend
-from rlaif.envs.render import FrameRenderer, RenderConfig
+from rlaif.envs.render import FrameRenderer, RenderConfig, camera_matrix
 from rlaif.envs.tasks import get_task
 
 __all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "StateRenderer", "check_camera", "make_metaworld_env"]
@@ -201,6 +201,19 @@ class MetaWorldEnv(EnvBase):
         m, d = self._mw.model, self._mw.data
         return np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel(), m.body_pos.ravel(),
                                m.body_quat.ravel(), m.site_pos.ravel()]).astype(np.float64)
+
+    def camera_matrix(self, camera: str | None = None, image_size: int | Sequence[int] | None = None) -> np.ndarray:
+        """:func:`~rlaif.envs.render.camera_matrix` of ``camera`` (default: this env's) for frames of
+        ``image_size`` (default: this env's): world points to the pixels of its upright frames, no rendering."""
+        import mujoco
+
+        m = self._mw.model
+        name = self.camera if camera is None else check_camera(camera)
+        h, w = self.image_hw if image_size is None else _image_hw(image_size)
+        scratch = mujoco.MjData(m)  # the env's own data keeps its solver state
+        scratch.qpos[:] = self._mw.data.qpos
+        mujoco.mj_forward(m, scratch)
+        return camera_matrix(m, scratch, m.camera(name).id, h, w)
 
     def set_sim_state(self, state) -> None:
         """Put the simulator in the state :meth:`sim_state` returned (this task's), positions computed (no step

@@ -19,7 +19,34 @@ import numpy as np
 
 from rlaif.envs.gl import GLBackendError, fix_message, import_mujoco, select_gl_backend
 
-__all__ = ["RenderConfig", "FrameRenderer"]
+__all__ = ["RenderConfig", "FrameRenderer", "camera_matrix", "project_points"]
+
+
+def camera_matrix(model, data, camera_id: int, height: int, width: int) -> np.ndarray:
+    """The ``3 x 4`` matrix ``P`` that maps a world point ``x`` (metres) to the pixel ``(row, col) = (u / w, v / w)``
+    with ``(u, v, w) = P @ [x, 1]`` in the *upright* ``height x width`` frames :class:`FrameRenderer` returns (pixel
+    ``(i, j)`` covers ``[i, i + 1) x [j, j + 1)``): MuJoCo's pinhole camera (looking along its -z axis, +y up,
+    ``cam_fovy`` the vertical field of view) at its pose in ``data`` (after ``mj_forward``), with the 180-degree
+    rotation of cameras rolled upside-down folded in. No GL context is needed. Meta-World's corner cameras are fixed
+    in the world and the same in every task, so one matrix per camera and frame size serves every state."""
+    rot = np.asarray(data.cam_xmat[camera_id], dtype=np.float64).reshape(3, 3)  # columns: camera x, y, z in world
+    pos = np.asarray(data.cam_xpos[camera_id], dtype=np.float64)
+    focal = 0.5 * height / np.tan(np.radians(float(model.cam_fovy[camera_id])) / 2)
+    # camera frame c = rot.T (x - pos); depth = -c_z; row = h/2 - f c_y / depth; col = w/2 + f c_x / depth
+    extrinsic = np.concatenate([rot.T, (-rot.T @ pos)[:, None]], 1)  # 3 x 4: world -> camera frame
+    # rotated by 180 degrees (image "up" below the horizon): row -> height - row, col -> width - col
+    sign = -1.0 if rot[2, 1] < 0.0 else 1.0
+    intrinsic = np.array([[0.0, -sign * focal, -0.5 * height], [sign * focal, 0.0, -0.5 * width], [0.0, 0.0, -1.0]])
+    return intrinsic @ extrinsic
+
+
+def project_points(matrix: np.ndarray, points) -> np.ndarray:
+    """``(row, col)`` pixels ``[..., 2]`` of world points ``[..., 3]`` under :func:`camera_matrix`'s ``matrix``;
+    points behind the camera are NaN."""
+    pts = np.asarray(points, dtype=np.float64)
+    uvw = pts @ matrix[:, :3].T + matrix[:, 3]
+    w = np.where(uvw[..., 2:] > 1e-9, uvw[..., 2:], np.nan)
+    return uvw[..., :2] / w
 
 
 @dataclass
@@ -129,22 +156,10 @@ class FrameRenderer:
 
     def project(self, points) -> np.ndarray:
         """Where world points ``[..., 3]`` (metres) fall in this renderer's upright frames: ``[..., 2]`` float
-        ``(row, col)`` pixel coordinates (pixel ``(i, j)`` covers ``[i, i + 1) x [j, j + 1)``), from the camera's
-        pose in the current state and its vertical field of view (MuJoCo's pinhole: the camera looks along its
-        -z axis with +y up). Points behind the camera come out NaN. With the hand's position (the first three
-        numbers of a Meta-World observation) this says where the gripper is in a frame."""
-        cid = self.camera_id
-        fovy = float(self._model.cam_fovy[cid])
-        rot = self._data.cam_xmat[cid].reshape(3, 3)
-        cam = (np.asarray(points, dtype=np.float64) - self._data.cam_xpos[cid]) @ rot  # camera-frame coordinates
-        depth = -cam[..., 2]
-        depth = np.where(depth > 1e-9, depth, np.nan)
-        focal = 0.5 * self.height / np.tan(np.radians(fovy) / 2)
-        row = 0.5 * self.height - focal * cam[..., 1] / depth
-        col = 0.5 * self.width + focal * cam[..., 0] / depth
-        if self.rotate180:
-            row, col = self.height - row, self.width - col
-        return np.stack([row, col], -1)
+        ``(row, col)`` pixel coordinates in the current state (:func:`camera_matrix`, :func:`project_points`);
+        points behind the camera are NaN. With the hand's position (the first three numbers of a Meta-World
+        observation) this says where the gripper is in a frame."""
+        return project_points(camera_matrix(self._model, self._data, self.camera_id, self.height, self.width), points)
 
     def close(self) -> None:
         """Free this renderer's GL objects in its own context, then the context.

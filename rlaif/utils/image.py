@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["CLIP_MEAN", "CLIP_STD", "RandomShiftsAug", "random_colour"]
+__all__ = ["CLIP_MEAN", "CLIP_STD", "RandomShiftsAug", "random_colour", "crop_around"]
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 """CLIP's per-channel image mean (RGB, 0-1 scale): LLaVA-1.5's tower and the official LIV encoder."""
@@ -83,3 +83,24 @@ def random_colour(x: torch.Tensor, strength: float, generator: torch.Generator |
     gain = 1.0 + strength * (2.0 * torch.rand(n, 3, 1, 1, generator=generator) - 1.0)
     offset = 255.0 * strength / 4.0 * (2.0 * torch.rand(n, 1, 1, 1, generator=generator) - 1.0)
     return (y * gain.to(y.device) + offset.to(y.device)).clamp_(0, 255).to(torch.uint8)
+
+
+def crop_around(frames: torch.Tensor, centres: torch.Tensor, size: int) -> torch.Tensor:
+    """``size x size`` windows of ``frames [..., C, H, W]`` centred on ``centres [..., 2]`` (``(row, col)`` pixels,
+    e.g. the projected gripper); a window that would leave the frame is shifted back inside it (a NaN centre takes
+    the frame's middle). Returns ``[..., C, size, size]`` in the frames' dtype."""
+    h, w = frames.shape[-2:]
+    if not 1 <= size <= min(h, w):
+        raise ValueError(f"crop size must be between 1 and {min(h, w)} for {h}x{w} frames, got {size}")
+    lead = frames.shape[:-3]
+    if tuple(centres.shape) != (*lead, 2):
+        raise ValueError(f"centres must have shape {(*lead, 2)} for frames {tuple(frames.shape)}, got "
+                         f"{tuple(centres.shape)}")
+    flat, c = frames.reshape(-1, *frames.shape[-3:]), centres.reshape(-1, 2).double()
+    c = torch.where(torch.isnan(c), torch.tensor([h / 2, w / 2], dtype=torch.float64), c)
+    top = (c[:, 0] - size / 2).round().long().clamp(0, h - size)
+    left = (c[:, 1] - size / 2).round().long().clamp(0, w - size)
+    rows = (top[:, None] + torch.arange(size))[:, None, :, None]  # N, 1, size, 1
+    cols = (left[:, None] + torch.arange(size))[:, None, None, :]  # N, 1, 1, size
+    out = flat[torch.arange(len(flat))[:, None, None, None], torch.arange(flat.shape[1])[None, :, None, None], rows, cols]
+    return out.reshape(*lead, frames.shape[-3], size, size)
