@@ -164,3 +164,31 @@ def test_stored_sim_states_render_the_frames_the_env_showed(task):
     other.close()
     renderer.close()
     env.close()
+
+
+def test_crops_follow_the_centre_and_stay_inside_the_frame():
+    from rlaif.utils.image import crop_around
+
+    frames = torch.arange(2 * 3 * 10 * 12, dtype=torch.int32).reshape(2, 3, 10, 12)
+    out = crop_around(frames, torch.tensor([[5.0, 6.0], [0.0, 100.0]]), 4)
+    assert torch.equal(out[0], frames[0, :, 3:7, 4:8])  # centred on (5, 6)
+    assert torch.equal(out[1], frames[1, :, 0:4, 8:12])  # off the corner: shifted back inside
+    middle = crop_around(frames[:1], torch.tensor([[float("nan"), 1.0]]), 4)
+    assert torch.equal(middle[0], frames[0, :, 3:7, 4:8])  # no centre: the frame's middle
+    with pytest.raises(ValueError, match="crop size"):
+        crop_around(frames, torch.zeros(2, 2), 11)
+
+
+def test_one_camera_matrix_projects_every_task_without_rendering():
+    from rlaif.envs import MetaWorldEnv, project_points
+
+    reach = make_metaworld_env("reach", image_size=64, seed=0)
+    reach.reset()
+    matrix = reach.camera_matrix()
+    hand = reach._mw.data.body("hand").xpos
+    np.testing.assert_allclose(project_points(matrix, hand), reach._renderer.project(hand))
+    other = MetaWorldEnv("door-close", from_pixels=False, seed=1)  # no renderer at all
+    np.testing.assert_allclose(other.camera_matrix("corner2", 64), matrix)  # the camera is fixed in the world
+    assert other.camera_matrix("corner2", 128)[0, 0] == pytest.approx(2 * matrix[0, 0])  # rows scale with the size
+    reach.close()
+    other.close()

@@ -97,7 +97,7 @@ def crop_around(frames: torch.Tensor, centres: torch.Tensor, size: int) -> torch
         raise ValueError(f"centres must have shape {(*lead, 2)} for frames {tuple(frames.shape)}, got "
                          f"{tuple(centres.shape)}")
     flat, c = frames.reshape(-1, *frames.shape[-3:]), centres.reshape(-1, 2).double()
-    c = torch.where(torch.isnan(c), torch.tensor([h / 2, w / 2], dtype=torch.float64), c)
+    c = torch.where(torch.isnan(c).any(-1, keepdim=True), torch.tensor([h / 2, w / 2], dtype=torch.float64), c)
     top = (c[:, 0] - size / 2).round().long().clamp(0, h - size)
     left = (c[:, 1] - size / 2).round().long().clamp(0, w - size)
     rows = (top[:, None] + torch.arange(size))[:, None, :, None]  # N, 1, size, 1
