@@ -37,7 +37,7 @@ def load_rounds(run: Path) -> list:
     files = sorted((run / "feedback").glob("round_*.safetensors"))
     if len(files) < 2:
         raise SystemExit(f"{run}/feedback: fewer than 2 labelled rounds; pass a finished online run")
-    return [OnlineFeedback._load_round(f) for f in files]
+    return [OnlineFeedback.load_round(f) for f in files]
 
 
 def replay_fits(rounds: list, passes: int, width: int, *, config: dict, seed: int) -> dict:

@@ -363,7 +363,9 @@ class OnlineFeedback:
         atomic_save_tensors(self.root / f"round_{n_round:04d}.safetensors", tensors)
 
     @staticmethod
-    def _load_round(path: Path) -> TensorDict:
+    def load_round(path: str | Path) -> TensorDict:
+        """One saved round's labelled pairs (``OUT/feedback/round_XXXX.safetensors``): the segments' reward-model
+        inputs, ``preference`` (the teacher's) and ``truth`` (the rule's), ``[N]``; no pickle."""
         from safetensors.torch import load_file
 
         t = load_file(str(path))
@@ -398,7 +400,7 @@ class OnlineFeedback:
         self.model.eval()
         self.optim.load_state_dict(torch.load(state / "optimizer.pt", weights_only=True))
         self.rounds = json.loads((state / "rounds.json").read_text())
-        parts = [self._load_round(self.root / f"round_{r:04d}.safetensors") for r in range(len(self.rounds))]
+        parts = [self.load_round(self.root / f"round_{r:04d}.safetensors") for r in range(len(self.rounds))]
         self.labelled = torch.cat(parts) if parts else None
         self.norm = json.loads((state / "reward_model" / "model.json").read_text()).get("reward_norm", self.norm)
         # rounds.jsonl is a log: keep the rounds this state holds (a kill after a round's line, before its save)
