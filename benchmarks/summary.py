@@ -109,11 +109,13 @@ def policy_rows(results_dir: Path) -> list[str]:
     dense = mean.get("env")
     rows = [[w, *(f"{cell[w, t][0]:.2f} ({cell[w, t][1]})" if cell[w, t] else "–" for t in tasks),
              f"{mean[w]:.2f}" if w in mean else "–",
-             f"{mean[w] / dense:.2f}x" if w in mean and dense else "–"] for w in rewards]
+             f"{mean[w] / dense:.3f}x" if w in mean and dense else "–"] for w in rewards]
     frames = sorted({int(r["frames"]) for r in runs})
-    return [f"**Policies** (SAC on state, the reward read from rendered frames, "
-            f"{'/'.join(f'{f // 1000}K' for f in frames)} frames) from `{_rel(path)}`: final success rate, mean over "
-            "seeds (number of seeds in brackets), and the mean over tasks as a multiple of the dense reward's:", "",
+    episodes = sorted({int(r["eval_episodes"]) for r in runs if "eval_episodes" in r})
+    return [f"**Policies** (SAC on state, {'/'.join(f'{f // 1000}K' for f in frames)} frames) from `{_rel(path)}`: "
+            f"final success rate{f' over {episodes[0]} evaluation episodes' if len(episodes) == 1 else ''}, mean "
+            "over seeds (number of seeds in brackets), and the mean over tasks as a multiple of the dense reward's:",
+            "",
             *_table(["reward", *tasks, "mean", "vs dense (env)"], rows)]
 
 

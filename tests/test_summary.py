@@ -53,6 +53,6 @@ def test_policy_rows_reads_the_runs_list_schema(tmp_path):
     for payload in ({"runs": runs}, runs):
         (tmp_path / "online_preference" / "results.json").write_text(json.dumps(payload))
         lines = _summary().policy_rows(tmp_path)
-        assert any(line.startswith("| env | 0.80 (2) | 0.80 (2) | 0.80 | 1.00x |") for line in lines), lines
-        assert any(line.startswith("| oracle-online | 0.40 (2) | 0.40 (2) | 0.40 | 0.50x |") for line in lines), lines
-        assert any("30K frames" in line for line in lines)
+        assert any(line.startswith("| env | 0.80 (2) | 0.80 (2) | 0.80 | 1.000x |") for line in lines), lines
+        assert any(line.startswith("| oracle-online | 0.40 (2) | 0.40 (2) | 0.40 | 0.500x |") for line in lines), lines
+        assert any("30K frames" in line and "over 5 evaluation episodes" in line for line in lines)
