@@ -89,6 +89,8 @@ VARIANTS = {
     "preset-crop32": {"steps": 500, "weighting": "positions", "centre": True, "crop": 32},
     "preset-crop64": {"steps": 500, "weighting": "positions", "centre": True, "crop": 64},
     "preset-crop48": {"steps": 500, "weighting": "positions", "centre": True, "crop": 48},
+    "preset-grid2": {"steps": 500, "weighting": "positions", "centre": True, "grid": 2},
+    "preset-agnostic": {"steps": 500, "weighting": "positions", "centre": True, "agnostic": True},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
@@ -108,7 +110,10 @@ view of every frame, the ``crop x crop`` window of the stored frame (at the stor
 gripper (the observation's hand position projected by the camera's matrix, ``MetaWorldEnv.camera_matrix``), resized
 to ``size`` like the whole frame: the encoder is pretrained on both views with the frame's targets, and the probe
 reads both views' pooled features side by side (a store of 64 px makes the window an enlargement; one of 128 px
-gives it twice the detail)."""
+gives it twice the detail); ``grid``: the probe reads each view's features average-pooled on a ``grid x grid``
+layout of the frame instead of one token (spatial tokens); ``agnostic``: task-agnostic targets in place of two
+task-bound ones: the object's displacement from its episode's first frame (xyz) instead of its position, and the
+hand-object distance instead of the unscaled reward (progress, contact and success stay)."""
 
 DEFAULT_SIZE = 64
 
@@ -192,13 +197,38 @@ def views(frames: torch.Tensor, hand: torch.Tensor | None, v: dict, size: int, m
     return out
 
 
+OBJ, UNSCALED = slice(12, 15), 7
+"""The object's xyz and the unscaled reward among the targets' columns (replaced by ``agnostic``)."""
+
+
+def agnostic_targets(targets: torch.Tensor, owner: torch.Tensor) -> torch.Tensor:
+    """``targets`` with the object's position replaced by its displacement from the first frame of its episode
+    (``owner``: each frame's episode number, frames in episode order) and the unscaled reward by the hand-object
+    distance: what means the same in every task."""
+    out = targets.clone()
+    first = torch.zeros(int(owner.max()) + 1, dtype=torch.long)
+    order = torch.arange(len(owner))
+    first.scatter_reduce_(0, owner.long(), order, reduce="amin", include_self=False)
+    out[:, OBJ] = targets[:, OBJ] - targets[first[owner.long()], OBJ]
+    out[:, UNSCALED] = (targets[:, HAND] - targets[:, OBJ]).norm(dim=1)
+    return out
+
+
 @torch.no_grad()
-def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: int = 512, head=None) -> torch.Tensor:
+def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: int = 512, head=None,
+                  grid: int = 1) -> torch.Tensor:
     """``(N, 2, K, 3, H, W)`` uint8 -> ``(N, 2, K, 1, C)`` pooled features (the probe's input layout); with a
-    :class:`~rlaif.critic.compact.VisionHead` ``head``, its standardised predictions of the targets instead."""
+    :class:`~rlaif.critic.compact.VisionHead` ``head``, its standardised predictions of the targets instead;
+    ``grid > 1``: the features average-pooled on a ``grid x grid`` layout, ``grid ** 2 * C`` numbers a frame."""
     flat = frames.flatten(0, 2)
     read = (lambda x: x) if head is None else head
-    out = torch.cat([read(encoder(flat[i:i + batch]).mean((1, 2))) for i in range(0, len(flat), batch)])
+
+    def pool(x: torch.Tensor) -> torch.Tensor:  # (n, h, w, C)
+        if grid == 1:
+            return x.mean((1, 2))
+        return torch.nn.functional.adaptive_avg_pool2d(x.permute(0, 3, 1, 2), grid).flatten(1)
+
+    out = torch.cat([read(pool(encoder(flat[i:i + batch]))) for i in range(0, len(flat), batch)])
     return out.reshape(*frames.shape[:3], 1, -1)
 
 
@@ -263,7 +293,8 @@ def main() -> None:
         for t in extra_tasks:
             task_index.setdefault(t, len(task_index))
         print(json.dumps({"extra_frames": len(extra_frames)}), flush=True)
-    test_frames, test_targets = vision_targets(store.load(e) for e in episodes_of(data["test"]))
+    test_frames, test_targets, test_owner = vision_targets((store.load(e) for e in episodes_of(data["test"])),
+                                                           with_episode=True)
     pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
              for s, d in data.items()}
     matrix, hands = None, {s: None for s in pairs}
@@ -304,10 +335,11 @@ def main() -> None:
         start = time.perf_counter()
         members, checks = [], []
         if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
-            x, y, grp = frames[fit], targets[fit], groups[fit]
+            x, y, grp = frames[fit], (agnostic_targets(targets, owner) if v.get("agnostic") else targets)[fit], groups[fit]
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
-                x, y = torch.cat([x, extra_frames]), torch.cat([y, extra_targets])
+                more = agnostic_targets(extra_targets, extra_owner) if v.get("agnostic") else extra_targets
+                x, y = torch.cat([x, extra_frames]), torch.cat([y, more])
                 grp = torch.cat([grp, extra_groups])
             seen = views(x, y[:, HAND].double(), v, size, matrix)
             x, y, grp = torch.cat(seen), y.repeat(len(seen), 1), grp.repeat(len(seen))
@@ -323,8 +355,10 @@ def main() -> None:
                                           centre_groups=v.get("centre", False), adversary=v.get("adversary", 0.0),
                                           ema=v.get("ema", 0.0), pairs=bt, pair_weight=v.get("pairs", 1.0),
                                           progress=False)
-                checks.append((evaluate_vision(encoder, head, resize(frames[~fit], size), targets[~fit]),
-                               evaluate_vision(encoder, head, resize(test_frames, size), test_targets)))
+                own = agnostic_targets(targets, owner) if v.get("agnostic") else targets
+                test_own = agnostic_targets(test_targets, test_owner) if v.get("agnostic") else test_targets
+                checks.append((evaluate_vision(encoder, head, resize(frames[~fit], size), own[~fit]),
+                               evaluate_vision(encoder, head, resize(test_frames, size), test_own)))
             else:  # an untrained encoder: only the probe (a frozen random CNN's features) is meaningful
                 encoder.eval()
                 nan = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
@@ -333,7 +367,8 @@ def main() -> None:
         mean = lambda rs: {k: sum(r[k] for r in rs) / len(rs) for k in rs[0]}  # noqa: E731
         heldout, transfer = mean([c[0] for c in checks]), mean([c[1] for c in checks])
         seconds = time.perf_counter() - start
-        feats = {s: torch.cat([pair_features(m, view) for view in f for m in members], -1) for s, f in sized.items()}
+        feats = {s: torch.cat([pair_features(m, view, grid=v.get("grid", 1)) for view in f for m in members], -1)
+                 for s, f in sized.items()}
         del sized
         evals = {s: (feats[s], data[s].entries) for s in splits if s != "train"}
         for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own
