@@ -16,6 +16,9 @@
 #
 #   [CRITIC=RUN/critic] [REWARDS=env,preference] bash benchmarks/online_preference.sh [OUT] [TASKS] [SEEDS]
 #
+# ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's); a changed design needs its
+# own OUT and RECORD (the record of finished runs, default benchmarks/results/online_preference/finished).
+#
 # CRITIC is a `rlaif finetune` run (e.g. `rlaif pipeline --out runs/pipeline --stages dataset,finetune`'s
 # runs/pipeline/critic); its verdicts are read after the binary judgement prompt in both orders. Everything is
 # resumable: rerun the same command after a kill; runs with a metrics.json are kept. Results: OUT/results.{json,md},
@@ -27,13 +30,15 @@ TASKS=${2:-reach,reach-wall}
 SEEDS=${3:-0,1,2,3,4}
 CRITIC=${CRITIC:-}
 FRAMES=${FRAMES:-30000}
+SCALE=${ONLINE_SCALE:-1}    # the online reward: SCALE x the ensemble's tanh-bounded mean
+PASSES=${ONLINE_PASSES:-50}  # the most passes over the labels per refit
 WORKERS=${WORKERS:-2}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 
 # Finished runs are recorded (their metrics.json and final frames, a few KB) under RECORD, which is committed: a
 # run recorded there is copied into OUT and not run again, so the comparison resumes on a fresh checkout.
 # RECORD_ONLY=1 records the runs finished so far in OUT and stops (e.g. while the comparison goes on).
-RECORD=benchmarks/results/online_preference/finished
+RECORD=${RECORD:-benchmarks/results/online_preference/finished}
 copy_finished() {  # SRC DST: every SRC/TASK/LABEL/seedN with a metrics.json that DST lacks
   [ -d "$1" ] || return 0
   (cd "$1" && find . -name metrics.json) | while read -r f; do
@@ -65,8 +70,8 @@ fi
 rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$FRAMES" --seed-frames 2000 \
   --eval-every 3000 --eval-episodes 5 --final-eval-episodes 50 --rewards "$REWARDS" --online-teachers "$TEACHERS" \
   --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
-  --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs 50 --reward-hidden 128 \
-  --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale 1 \
+  --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden 128 \
+  --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 mkdir -p benchmarks/results/online_preference
 copy_finished "$OUT/runs" "$RECORD"
