@@ -17,7 +17,8 @@
 #   [CRITIC=RUN/critic] [REWARDS=env,preference] bash benchmarks/online_preference.sh [OUT] [TASKS] [SEEDS]
 #
 # ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's); a changed design needs its
-# own OUT and RECORD (the record of finished runs, default benchmarks/results/online_preference/finished).
+# own OUT, RECORD (the record of finished runs, default benchmarks/results/online_preference/finished) and RESULTS
+# (where the tables and figures are copied, default benchmarks/results/online_preference).
 #
 # CRITIC is a `rlaif finetune` run (e.g. `rlaif pipeline --out runs/pipeline --stages dataset,finetune`'s
 # runs/pipeline/critic); its verdicts are read after the binary judgement prompt in both orders. Everything is
@@ -73,8 +74,8 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden 128 \
   --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
-mkdir -p benchmarks/results/online_preference
+RESULTS=${RESULTS:-benchmarks/results/online_preference}
+mkdir -p "$RESULTS"
 copy_finished "$OUT/runs" "$RECORD"
-cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/frames_strip_*.png \
-  benchmarks/results/online_preference/
-[ -f "$OUT/feedback_rounds.png" ] && cp "$OUT/feedback_rounds.png" benchmarks/results/online_preference/
+cp "$OUT"/results.json "$OUT"/results.md "$OUT"/success_curves.png "$OUT"/frames_strip_*.png "$RESULTS"/
+[ -f "$OUT/feedback_rounds.png" ] && cp "$OUT/feedback_rounds.png" "$RESULTS"/
