@@ -51,6 +51,7 @@ flags() {
     s_ret_scale5_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 5" ;;
     s_ret_scale1_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1" ;;
     s_ret_scale1_l2048_p10) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --reward-epochs 10" ;;
+    s_ret_scale5_l2048_p10) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 5 --reward-epochs 10" ;;
     pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     *) echo "unknown design $1" >&2; return 1 ;;
   esac
