@@ -46,8 +46,13 @@ def load_run_replay(run: Path, scratch: Path):
         raise SystemExit(f"{run}: no config.json; pass a `rlaif train-policy` output directory as --run")
     config = json.loads((run / "config.json").read_text())
     ckpt = latest_checkpoint(run / "checkpoint")
-    states = bool(config.get("sim_state"))
-    framed = config.get("reward") == "preference" and config.get("teacher") != "oracle"
+    stored = set()
+    if ckpt is not None and (ckpt / "replay" / "stream_0.safetensors").exists():
+        from safetensors import safe_open
+
+        with safe_open(str(ckpt / "replay" / "stream_0.safetensors"), "pt") as f:
+            stored = set(f.keys())
+    states, framed = "sim_state" in stored, "pixels" in stored
     if ckpt is None or config.get("agent") != "sac" or not (states or framed):
         raise SystemExit(f"{run}: need a `rlaif train-policy --agent sac` run with a checkpoint whose replay keeps "
                          "the frames (--reward preference taught by the critic) or the simulator states "
@@ -121,7 +126,7 @@ def main(argv=None) -> int:
     replay, config = load_run_replay(args.run, Path(scratch.name))
     task = config["task"]
     renderer = None
-    if config.get("sim_state") and replay.frame_key is None:
+    if replay.frame_key is None:  # a state-only run: its segments are rendered from the stored simulator states
         from rlaif.envs import StateRenderer
 
         renderer = StateRenderer(task, camera=config["camera"], image_size=config["image_size"])
