@@ -11,7 +11,7 @@ the store's god's-eye facts) and the share of pairs each reason decides; then, p
 Bradley-Terry probe on their pairs; the compact critic reads as well as that probe, docs/experiments/critic.md)
 and reads the probe's accuracy on the held-out fold. A design's score for a seed is the mean over folds; over
 seeds the table gives the mean, the spread (max - min) and the difference from the baseline ``preset`` seed by
-seed: a difference within the seed spread is a tie.
+seed: a difference within the seed spread is a tie (at least 3 seeds are needed to call it).
 
     python benchmarks/critic_folds.py --store runs/pipeline/dataset/trajectories [--variants preset,px96]
         [--seeds 0,1,2] [--folds 4] [--probe-tasks 3 --probe-pairs 700] [--name critic_folds]
@@ -40,7 +40,7 @@ from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.diagnostics import DECIDERS, decided_by_scores, frame_oracle_scores, instant_oracle_scores  # noqa: E402
 from rlaif.data.builder import DatasetConfig, build_dataset  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
-from rlaif.envs.tasks import TEST_TASKS, TRAIN_TASKS  # noqa: E402
+from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -64,7 +64,11 @@ def build_folds(store: str, work: str, k: int, seed: int) -> list[dict]:
         out = os.path.join(work, f"fold{f}")
         train = tuple(t for t in sorted(TRAIN_TASKS) if t not in held)
         config = DatasetConfig(train_tasks=train, test_tasks=held, seed=seed, **FOLD_DATASET)
-        build_dataset(store, out, config, progress=False)
+        try:
+            build_dataset(store, out, config, progress=False)
+        except ValueError as exc:  # e.g. the store gained episodes since the fold was built
+            raise SystemExit(f"critic_folds.py: fold {f}: {exc}. The folds are built from the store as it is: "
+                             "pass another --work, or delete that fold's directory to rebuild it") from None
         ceil_file = os.path.join(out, "ceilings.json")
         if not os.path.exists(ceil_file):
             tstore = TrajectoryStore(store)
@@ -134,7 +138,6 @@ def main() -> None:
         task_folds(TRAIN_TASKS, args.folds)
     except ValueError as exc:
         parser.error(str(exc))
-    assert not set(TEST_TASKS) & set(TRAIN_TASKS)
     folds = build_folds(args.store, args.work, args.folds, args.dataset_seed)
     variants = args.variants.split(",")
     scores: dict[str, dict[int, list[float]]] = {v: {} for v in variants}
@@ -154,10 +157,12 @@ def main() -> None:
         diffs = [per_seed[s] - base[s] for s in seeds]
         spread = max(per_seed.values()) - min(per_seed.values())
         base_spread = max(base.values()) - min(base.values())
-        tie = v == "preset" or abs(statistics.mean(diffs)) <= max(spread, base_spread)
+        # a difference within either seed spread is a tie; with fewer than 3 seeds there is no spread to read
+        tie = None if len(seeds) < 3 else v == "preset" or abs(statistics.mean(diffs)) <= max(spread, base_spread)
         summary[v] = {"per_seed": per_seed, "mean": statistics.mean(per_seed.values()), "spread": spread,
                       "vs_preset_per_seed": diffs, "vs_preset": statistics.mean(diffs), "tie": tie}
-        rows.append([v, summary[v]["mean"], spread, statistics.mean(diffs), "tie" if tie else "differs",
+        rows.append([v, summary[v]["mean"], spread, statistics.mean(diffs),
+                     "n/a (< 3 seeds)" if tie is None else "tie" if tie else "differs",
                      " / ".join(f"{per_seed[s]:.3f}" for s in seeds)])
     print_table(["variant", "held-out folds (mean of seeds)", "seed spread", "- preset", "", "per seed"], rows)
     ceilings = {f["fold"]: {"heldout_tasks": f["heldout_tasks"],
