@@ -115,7 +115,7 @@ def write_diagnostics(config: EvaluateCriticConfig, out: Path, rows, datasets: d
         datasets = {"train": InstructionDataset(config.dataset, "train"), **datasets}
     key = {"checkpoint": str(ckpt.resolve()), "step": json.loads((ckpt / "meta.json").read_text())["step"],
            "dataset": str(Path(config.dataset).resolve()), "splits": sorted(datasets),
-           "pairs": config.diagnostic_pairs, "version": 3}  # 3: with the instant oracle
+           "pairs": config.diagnostic_pairs, "version": 4}  # 4: with the free generation's analysis
     path = out / "diagnostics.json"
     if path.exists() and json.loads(path.read_text()).get("key") == key:
         return

@@ -162,3 +162,56 @@ def test_unknown_analysis_style_is_refused():
 
     with pytest.raises(ValueError, match="analysis_style"):
         DatasetConfig(analysis_style="verbose")
+
+
+def test_claims_parse_back_from_every_grounded_phrasing():
+    from rlaif.data.templates import Claim, claims_verdict, parse_claims
+
+    s1, s2 = _shown([False, True, True], [0.2, 1, 1]), _shown([False] * 3, [0.1, 0.3, 0.6])
+    both = _shown([False, False, True], [0.1, 0.2, 1])
+    cases = [((s1, _o(True, 15, 1.0)), (s2, _o(False, progress=0.6)), 1),
+             ((s2, _o(False, progress=0.6)), (s1, _o(True, 15, 1.0)), 2),
+             ((both, _o(True, 30, 1.0)), (s1, _o(True, 15, 1.0)), 2)]
+    for (a, oa), (b, ob), verdict in cases:
+        cmp = compare_outcomes(oa, ob)
+        for seed in range(20):  # every phrasing of each sentence
+            claims = parse_claims(render_grounded_analysis(a, b, oa, ob, cmp, random.Random(seed), {}))
+            assert set(claims) == {1, 2} and claims_verdict(claims) == verdict
+    claims = parse_claims(render_grounded_analysis(s1, s2, _o(True, 15, 1.0), _o(False, progress=0.6),
+                                                   compare_outcomes(_o(True, 15, 1.0), _o(False, progress=0.6)),
+                                                   random.Random(0), {}))
+    assert claims == {1: Claim(True, frame=2), 2: Claim(False, level="good")}
+    assert parse_claims("Trajectory 2 is better.") == {} and parse_claims(None) == {}
+    assert claims_verdict({1: Claim(True, frame=2)}) is None  # one trajectory undescribed
+    assert claims_verdict({1: Claim(False, level="some"), 2: Claim(False, level="some")}) == 0
+
+
+def test_generation_scores_split_free_generation_errors():
+    from types import SimpleNamespace
+
+    from rlaif.critic.diagnostics import generation_scores
+
+    win = "Trajectory 1 completes the task; it is done from frame 2 of 8."
+    fail = "In trajectory 2 the robot does not succeed and ends with some progress."
+    truth_text = f"{win} {fail} Only trajectory 1 completes the task, so trajectory 1 is better."
+    entries = [{"verdict": 1, "analysis": truth_text} for _ in range(4)] + [{"verdict": 0, "analysis": ""}]
+    swapped = ("Trajectory 1 does not complete the task; it ends with little progress. "
+               "Trajectory 2 completes the task; it is done from frame 3 of 8.")
+    records = [
+        {"index": 0, "truth": 1, "verdict": 1, "binary_verdict": 1, "reply": f"{truth_text}\nAnswer: 1"},  # right
+        {"index": 1, "truth": 1, "verdict": 2, "binary_verdict": 2, "reply": f"{swapped}\nAnswer: 2"},  # wrong claims
+        {"index": 2, "truth": 1, "verdict": 2, "binary_verdict": 1, "reply": f"{truth_text}\nAnswer: 2"},  # ignores them
+        {"index": 3, "truth": 1, "verdict": 0, "binary_verdict": 1,
+         "reply": "Trajectory 1 does not complete the task; it ends with some progress. " + fail + "\nAnswer: 0"},
+        {"index": 4, "truth": 0, "verdict": 0, "reply": "Answer: 0"},  # a true tie: not scored
+    ]
+    g = generation_scores(SimpleNamespace(entries=entries), records)
+    assert g["pairs"] == 4 and g["said_tie"] == 0.25 and g["abstained"] == 0.0
+    assert g["accuracy"]["correct"] == 1 and g["committed"]["pairs"] == 3 and g["committed"]["correct"] == 1
+    assert g["says_1"] == pytest.approx(1 / 3) and g["truth_1"] == 1.0
+    assert g["claims_true"] == pytest.approx(5 / 8) and g["both_claims_true"] == 0.5
+    assert g["follows_claims"] == 0.75  # all but record 2 state the verdict their claims imply
+    assert g["accuracy_claims_true"]["pairs"] == 2 and g["accuracy_claims_true"]["correct"] == 1
+    assert g["accuracy_claims_wrong"]["correct"] == 0 and g["tie_from_claims"] == 1.0
+    assert g["binary_agrees"] == pytest.approx(2 / 3)
+    assert generation_scores(SimpleNamespace(entries=entries), records[4:]) == {"pairs": 0}

@@ -210,6 +210,9 @@ def test_evaluate_critic_writes_table1(reference, dataset, tmp_path):
         assert b["true_answer"] > 0 and b["other_answer"] > 0
         own = diag["verdict_source"][split]["after_own_analysis"]
         assert own["correct"] == binary["CriticGPT"][split]["correct"]
+    gen = diag["generation"]["test"]  # free generation's errors, split (the records are the replies above)
+    assert gen["pairs"] == 3 and gen["accuracy"]["correct"] == table["CriticGPT"]["test"]["correct"]
+    assert gen["said_tie"] == pytest.approx(table["CriticGPT"]["test"]["said_tie"] / 3)
     assert "Frame oracle" in (out / "diagnostics.md").read_text() and "Decided by" in (out / "diagnostics.md").read_text()
     assert json.loads((out / "per_task.json").read_text()) == {}  # one task per split here: nothing to split
     again = subprocess.run(cmd, capture_output=True, text=True)  # cached replies: same table, no generation

@@ -15,6 +15,11 @@ that is low is the stage that holds the critic back:
 * :func:`decided_by_scores`: the share of pairs that success, speed (time of
   first success) and progress decide, and the accuracy of the oracles and the
   critic on each: which kind of pair the critic loses.
+* :func:`generation_scores`: why free generation (the analysis, then the
+  verdict) reads what it reads: how often it says "comparable" on a decided
+  pair, its accuracy where it commits, its position bias, how often each
+  trajectory's claim in its own analysis is true, and whether its verdict
+  follows from its own claims (a verdict copied from a wrong analysis) or not.
 * :func:`vision_scores`: the frozen vision encoder's pretraining head on frames
   of held-out episodes of the training tasks and of the test tasks, per target
   (compact backbones only).
@@ -50,9 +55,10 @@ from rlaif.critic.evaluate import binary_prefix, both_orders_verdict, pick_pairs
 from rlaif.critic.model import CriticGPT
 from rlaif.data.dataset import InstructionDataset
 from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict, shown_frames
+from rlaif.data.templates import claims_verdict, parse_claims
 
 __all__ = ["accuracy_record", "verdict_record", "frame_oracle_scores", "instant_verdicts", "instant_oracle_scores",
-           "DECIDERS", "decided_by_scores", "vision_scores", "feature_probe",
+           "DECIDERS", "decided_by_scores", "generation_scores", "vision_scores", "feature_probe",
            "frame_reader_probe",
            "binding_scores",
            "verdict_source", "run_diagnostics", "diagnostics_lines"]
@@ -168,6 +174,58 @@ def decided_by_scores(dataset: InstructionDataset, *, records: Sequence[dict] | 
             if judged:
                 row[name] = accuracy_record(sum(said[i] == entries[i]["verdict"] for i in judged), len(judged))
         out[reason] = row
+    return out
+
+
+def generation_scores(dataset: InstructionDataset, records: Sequence[dict]) -> dict:
+    """Why free generation reads what it reads, from Table 1's ``records`` (decided pairs) and the dataset's
+    ground-truth analyses (``grounded`` style: :func:`~rlaif.data.templates.parse_claims`):
+
+    * ``said_tie`` / ``abstained``: shares of the pairs answered "comparable" / not parsed; ``committed``:
+      accuracy where it named a trajectory;
+    * ``says_1`` against ``truth_1``: the share of committed verdicts and of true verdicts naming trajectory 1
+      (a position bias);
+    * ``claims_true``: the share of its own claims on success that are true (per trajectory, against the
+      true analysis), and ``both_claims_true`` the share of pairs where both are;
+    * ``follows_claims``: the share of verdicts that its own claims imply (:func:`claims_verdict`), with the
+      accuracy where the two success claims are true / where one is not;
+    * ``tie_from_claims``: of its "comparable" answers, the share its own claims imply;
+    * ``binary_agrees``: the share of committed verdicts equal to its binary verdict after the same analysis.
+    """
+    entries = dataset.entries
+    recs = [r for r in records if entries[r["index"]]["verdict"] != 0]
+    n = len(recs)
+    if not n:
+        return {"pairs": 0}
+    said = [r["verdict"] for r in recs]
+    truth = [r["truth"] for r in recs]
+    own = [parse_claims(r.get("reply")) for r in recs]
+    true = [parse_claims(entries[r["index"]].get("analysis")) for r in recs]
+    committed = [i for i in range(n) if said[i] in (1, 2)]
+    ties = [i for i in range(n) if said[i] == 0]
+    claim_pairs = [(o[k], t[k]) for o, t in zip(own, true) for k in (1, 2) if k in o and k in t]
+    both_true = [i for i in range(n) if all(k in own[i] and k in true[i] and own[i][k].success == true[i][k].success
+                                            for k in (1, 2))]
+    wrong = [i for i in range(n) if i not in set(both_true)]
+    implied = [claims_verdict(o) for o in own]
+
+    def acc(ids: Sequence[int]) -> dict:
+        return accuracy_record(sum(said[i] == truth[i] for i in ids), len(ids))
+
+    out = {"pairs": n, "said_tie": len(ties) / n, "abstained": sum(v is None for v in said) / n,
+           "accuracy": acc(range(n)), "committed": acc(committed),
+           "says_1": sum(said[i] == 1 for i in committed) / len(committed) if committed else float("nan"),
+           "truth_1": sum(t == 1 for t in truth) / n,
+           "claims_true": (sum(o.success == t.success for o, t in claim_pairs) / len(claim_pairs)
+                           if claim_pairs else float("nan")),
+           "claims_parsed": sum(len(o) for o in own) / (2 * n),
+           "both_claims_true": len(both_true) / n,
+           "follows_claims": sum(implied[i] is not None and implied[i] == said[i] for i in range(n)) / n,
+           "accuracy_claims_true": acc(both_true), "accuracy_claims_wrong": acc(wrong),
+           "tie_from_claims": sum(implied[i] == 0 for i in ties) / len(ties) if ties else float("nan")}
+    binary = [i for i in committed if "binary_verdict" in recs[i]]
+    if binary:
+        out["binary_agrees"] = sum(recs[i]["binary_verdict"] == said[i] for i in binary) / len(binary)
     return out
 
 
@@ -364,6 +422,8 @@ def run_diagnostics(critic: CriticGPT, datasets: dict[str, InstructionDataset], 
     out["instant_oracle"] = {s: _instant_record(d, instant[s]) for s, d in datasets.items()}
     out["decided_by"] = {s: decided_by_scores(d, records=(records or {}).get(s), instant=instant[s])
                          for s, d in datasets.items()}
+    if records:
+        out["generation"] = {s: generation_scores(d, records[s]) for s, d in datasets.items() if records.get(s)}
     if backbone_dir is not None:
         episodes = {s: sorted({e for x in d.entries for e in x["episodes"]}) for s, d in datasets.items() if s != "train"}
         by_task: dict[str, set] = {}
@@ -411,6 +471,12 @@ def diagnostics_lines(diag: dict, splits: Sequence[str] | None = None) -> list[s
         lines.append("- **Decided by** (share of decided pairs; accuracy on them): " + "; ".join(
             f"{s}: " + ", ".join(f"{r} {reason_cell(decided[s][r])}" for r in DECIDERS if r in decided[s])
             for s in splits if s in decided))
+    gen = {s: g for s, g in diag.get("generation", {}).items() if g.get("pairs")}
+    if gen:
+        lines.append("- **Free generation** (said comparable on decided pairs; accuracy where it commits; says 1 / "
+                     "truth 1; its success claims true; verdict follows its claims): " + "; ".join(
+                         f"{s} {g['said_tie']:.2f}; {acc(g['committed'])}; {g['says_1']:.2f} / {g['truth_1']:.2f}; "
+                         f"{g['claims_true']:.2f}; {g['follows_claims']:.2f}" for s in splits if (g := gen.get(s))))
     vision = diag.get("vision")
     if vision:
         parts = [f"{g} success {v['success_balanced_accuracy']:.2f} (balanced), progress R² {v['progress_r2']:.2f}"

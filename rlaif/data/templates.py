@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import random
 import re
+from dataclasses import dataclass
 
 from rlaif.data.outcome import Comparison, SegmentOutcome, ShownFrames
 from rlaif.envs.tasks import TaskInfo
@@ -44,6 +45,9 @@ __all__ = [
     "binary_prompt",
     "binary_turns",
     "parse_verdict",
+    "Claim",
+    "parse_claims",
+    "claims_verdict",
 ]
 
 VIDEO_TOKEN = "<video>"
@@ -325,3 +329,58 @@ def parse_verdict(text: str | None) -> int | None:
         return int(found[-1])
     found = _BETTER_RE.findall(text)
     return int(found[-1]) if found else None
+
+
+@dataclass(frozen=True)
+class Claim:
+    """What a ``grounded`` analysis says of one trajectory: ``success``, the shown ``frame`` (1-based) it is
+    done from, and its progress ``level`` (a word of :data:`PROGRESS_LEVELS`) where it fails."""
+
+    success: bool
+    frame: int | None = None
+    level: str | None = None
+
+
+_LEVELS = "|".join(word for _, word in PROGRESS_LEVELS)
+_CLAIM_SUCCESS_RE = re.compile(
+    r"trajectory (\d) completes the task; it is done from frame (\d+)|"
+    r"in trajectory (\d) the robot succeeds, from frame (\d+)", re.IGNORECASE)
+_CLAIM_FAILURE_RE = re.compile(
+    rf"trajectory (\d) does not complete the task; it ends with ({_LEVELS}) progress|"
+    rf"in trajectory (\d) the robot does not succeed and ends with ({_LEVELS}) progress", re.IGNORECASE)
+
+
+def parse_claims(text: str | None) -> dict[int, Claim]:
+    """``{trajectory: Claim}`` for each trajectory (1, 2) that a ``grounded`` analysis (:func:`describe_shown`'s
+    sentences) describes; the first sentence about a trajectory counts. A trajectory with no such sentence is
+    absent (the critic did not say)."""
+    found: list[tuple[int, int, Claim]] = []
+    for m in _CLAIM_SUCCESS_RE.finditer(text or ""):
+        k, j = (m.group(1), m.group(2)) if m.group(1) else (m.group(3), m.group(4))
+        found.append((m.start(), int(k), Claim(True, frame=int(j))))
+    for m in _CLAIM_FAILURE_RE.finditer(text or ""):
+        k, word = (m.group(1), m.group(2)) if m.group(1) else (m.group(3), m.group(4))
+        found.append((m.start(), int(k), Claim(False, level=word.lower())))
+    out: dict[int, Claim] = {}
+    for _, k, claim in sorted(found, key=lambda f: f[0]):
+        if k in (1, 2):
+            out.setdefault(k, claim)
+    return out
+
+
+def claims_verdict(claims: dict[int, Claim]) -> int | None:
+    """The verdict that two claims imply under the rule as the grounded analysis states it (success, then the
+    earlier shown frame, then the higher progress level; 0 where the claims do not separate the two), or
+    ``None`` when a trajectory has no claim."""
+    if 1 not in claims or 2 not in claims:
+        return None
+    a, b = claims[1], claims[2]
+    if a.success != b.success:
+        return 1 if a.success else 2
+    if a.success:
+        if a.frame is None or b.frame is None or a.frame == b.frame:
+            return 0
+        return 1 if a.frame < b.frame else 2
+    order = [word for _, word in PROGRESS_LEVELS]
+    la, lb = order.index(a.level), order.index(b.level)
+    return 0 if la == lb else (1 if la > lb else 2)
