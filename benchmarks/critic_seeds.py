@@ -1,0 +1,137 @@
+"""The critic of a pipeline preset at several seeds, the whole chain (dataset, vision backbone, fine-tuning), scored
+on the test tasks and on the agent's own segments.
+
+For each seed the script runs ``rlaif pipeline --preset P --seed S --stages dataset,finetune,evaluate-critic`` into
+``WORK/seedS`` (resumable: a finished stage is kept), then reads from its Table 1:
+
+- ``train``, ``test``, ``hard_test``: the binary judgement read in both orders (ties excluded), as the headline;
+- ``test_pairs``: the decided test pairs;
+- ``free_test``: free generation (the analysis, then the verdict) on Test;
+
+and asks the seed's critic about pairs of the agent's own segments drawn from the replays of online runs on
+training tasks (``--agent-runs``; ``rlaif train-policy --sim-state`` runs or runs whose replay keeps the frames),
+with ``benchmarks/bench_segment_labels.py``: ``agent_segments`` is the share of the pairs the truth decides that
+the critic gets right (a tie counts as wrong), ``agent_segments_pairs`` their number, over all runs.
+
+    python benchmarks/critic_seeds.py --seeds 0,1,2 --agent-runs RUN_A,RUN_B [--preset cpu] [--work runs/critic_seeds]
+
+Writes ``benchmarks/results/<--name>.json``: ``{"preset", "seeds": [{"seed", "train", "test", "hard_test",
+"test_pairs", "free_test", "agent_segments", "agent_segments_pairs", ...}], "mean": {...}, "command"}`` and prints
+the table. The test tasks are only scored here; nothing is selected on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from _common import print_table, write_json  # noqa: E402
+
+from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+SPLITS = ("train", "test", "hard_test")
+
+
+def check_agent_runs(runs: list[Path]) -> list[str]:
+    """The runs' tasks; a clear exit unless they are finished SAC runs on at least two distinct training tasks."""
+    tasks = []
+    for run in runs:
+        config = run / "config.json"
+        if not config.exists():
+            raise SystemExit(f"--agent-runs: {run} has no config.json; pass `rlaif train-policy` output directories")
+        task = json.loads(config.read_text()).get("task")
+        if task not in TRAIN_TASKS:
+            raise SystemExit(f"--agent-runs: {run} is a run on {task!r}, not a training task; the agent's segments "
+                             f"are read on training tasks only ({', '.join(TRAIN_TASKS)})")
+        tasks.append(task)
+    if len(set(tasks)) < 2:
+        raise SystemExit(f"--agent-runs: need runs on at least two training tasks, got {sorted(set(tasks))}")
+    return tasks
+
+
+def table1_reading(table1: Path) -> dict:
+    """The seed's Table 1 figures: the binary judgement in both orders per split, free generation on Test."""
+    both = json.loads((table1 / "table1_direct_both_orders.json").read_text())["CriticGPT"]
+    free = json.loads((table1 / "table1.json").read_text())["CriticGPT"]
+    out = {split: both[split]["accuracy"] for split in SPLITS}
+    out["test_pairs"] = both["test"]["pairs"]
+    out["free_test"] = free["test"]["accuracy"]
+    out["free_test_said_tie"] = free["test"]["said_tie"] / free["test"]["pairs"]
+    return out
+
+
+def agent_segments(critic: Path, runs: list[Path], work: Path, *, length: int, frames: int, pairs: int,
+                   threads: int) -> dict:
+    """The critic's accuracy on the truth-decided pairs of the runs' own segments, summed over the runs."""
+    right = decided = 0
+    per_run = {}
+    for i, run in enumerate(runs):
+        name = f"segments_{critic.parent.name}_{i}"
+        out = work / "results" / f"{name}.json"
+        if not out.exists():
+            subprocess.run([sys.executable, str(HERE / "bench_segment_labels.py"), "--run", str(run),
+                            "--critic-run", str(critic), "--lengths", str(length), "--baseline", str(length),
+                            "--frames", str(frames), "--pairs", str(pairs), "--threads", str(threads),
+                            "--name", name], check=True,
+                           env={**os.environ, "RLAIF_BENCH_RESULTS": str(work / "results")})
+        row = json.loads(out.read_text())["results"][0]
+        per_run[str(run)] = {"task": json.loads(out.read_text())["config"]["task"], "agreement": row["agreement"],
+                             "decided": row["truth_decided"]}
+        right += round(row["agreement"] * row["truth_decided"]) if row["truth_decided"] else 0
+        decided += row["truth_decided"]
+    return {"agent_segments": right / decided if decided else float("nan"), "agent_segments_pairs": decided,
+            "agent_segments_per_run": per_run}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--agent-runs", required=True, help="comma-separated `rlaif train-policy` runs on >= 2 "
+                        "training tasks (--sim-state, or a replay with the frames)")
+    parser.add_argument("--segment", type=int, default=125, help="agent segment length in env steps (the online default)")
+    parser.add_argument("--frames", type=int, default=25, help="frames per agent segment")
+    parser.add_argument("--pairs", type=int, default=256, help="agent segment pairs per run")
+    parser.add_argument("--overrides", default="", help="passed to `rlaif pipeline --overrides`")
+    parser.add_argument("--work", default="runs/critic_seeds", type=Path)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--name", default="critic_seeds", help="benchmarks/results/<name>.json")
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    runs = [Path(r) for r in args.agent_runs.split(",") if r]
+    check_agent_runs(runs)
+    rows = []
+    for seed in seeds:
+        out = args.work / f"seed{seed}"
+        cmd = ["rlaif", "pipeline", "--out", str(out), "--preset", args.preset, "--seed", str(seed),
+               "--stages", "dataset,finetune,evaluate-critic", "--no-progress"]
+        if args.overrides:
+            cmd += ["--overrides", args.overrides]
+        subprocess.run(cmd, check=True)
+        row = {"seed": seed, **table1_reading(out / "table1")}
+        row.update(agent_segments(out / "critic", runs, args.work, length=args.segment, frames=args.frames,
+                                  pairs=args.pairs, threads=args.threads))
+        manifest = json.loads((out / "manifest.json").read_text())["stages"]
+        row["stage_seconds"] = {s: manifest[s]["seconds"] for s in ("dataset", "finetune", "evaluate-critic")}
+        rows.append(row)
+    keys = ("train", "test", "hard_test", "free_test", "agent_segments")
+    mean = {k: statistics.fmean(r[k] for r in rows) for k in keys}
+    print_table(["seed", *keys, "test pairs", "agent pairs"],
+                [[r["seed"], *(r[k] for k in keys), r["test_pairs"], r["agent_segments_pairs"]] for r in rows]
+                + [["mean", *(mean[k] for k in keys), "", ""]])
+    write_json(args.name, {"preset": args.preset, "seeds": rows, "mean": mean,
+                           "command": "python benchmarks/critic_seeds.py " + shlex.join(argv or sys.argv[1:])})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
