@@ -57,13 +57,14 @@ def task_folds(tasks, k: int) -> list[tuple[str, ...]]:
     return [tuple(tasks[i::k]) for i in range(k)]
 
 
-def build_folds(store: str, work: str, k: int, seed: int) -> list[dict]:
-    """Each fold's dataset (built once) and its ceilings."""
+def build_folds(store: str, work: str, k: int, seed: int, dataset: dict | None = None) -> list[dict]:
+    """Each fold's dataset (built once, with ``dataset``'s settings: :data:`FOLD_DATASET`'s by default) and its
+    ceilings."""
     folds = []
     for f, held in enumerate(task_folds(TRAIN_TASKS, k)):
         out = os.path.join(work, f"fold{f}")
         train = tuple(t for t in sorted(TRAIN_TASKS) if t not in held)
-        config = DatasetConfig(train_tasks=train, test_tasks=held, seed=seed, **FOLD_DATASET)
+        config = DatasetConfig(train_tasks=train, test_tasks=held, seed=seed, **(dataset or FOLD_DATASET))
         try:
             build_dataset(store, out, config, progress=False)
         except ValueError as exc:  # e.g. the store gained episodes since the fold was built
@@ -123,6 +124,12 @@ def main() -> None:
     parser.add_argument("--work", default="runs/critic_folds")
     parser.add_argument("--name", default="critic_folds", help="benchmarks/results/<name>.json")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--num-frames", type=int, default=FOLD_DATASET["num_frames"],
+                        help="frames shown per segment in the fold datasets (the 'more frames' lever)")
+    parser.add_argument("--frame-stride", type=int, default=FOLD_DATASET["frame_stride"],
+                        help="env steps between candidate frames (a multiple of the store's frame stride)")
+    parser.add_argument("--ceilings-only", action="store_true",
+                        help="build the folds and report their ceilings (frame and instant oracles), train nothing")
     args = parser.parse_args()
     if not os.path.exists(os.path.join(args.store, "store.json")):
         parser.error(f"--store {args.store}: no trajectory store there (collect one with `rlaif dataset` or "
@@ -138,7 +145,28 @@ def main() -> None:
         task_folds(TRAIN_TASKS, args.folds)
     except ValueError as exc:
         parser.error(str(exc))
-    folds = build_folds(args.store, args.work, args.folds, args.dataset_seed)
+    dataset = {**FOLD_DATASET, "num_frames": args.num_frames, "frame_stride": args.frame_stride}
+    candidates = FOLD_DATASET["segment_length"] // args.frame_stride + 1
+    if not 1 <= args.num_frames <= candidates:
+        parser.error(f"--num-frames {args.num_frames}: a segment of {FOLD_DATASET['segment_length']} steps at "
+                     f"--frame-stride {args.frame_stride} has {candidates} candidate frames")
+    folds = build_folds(args.store, args.work, args.folds, args.dataset_seed, dataset)
+    ceilings = {f["fold"]: {"heldout_tasks": f["heldout_tasks"],
+                            **{k: f["ceilings"]["test"][k]["accuracy"] for k in ("frame_oracle", "instant_oracle")},
+                            "train_instant_oracle": f["ceilings"]["train"]["instant_oracle"]["accuracy"],
+                            "decided_by": {r: f["ceilings"]["test"]["decided_by"][r]["share"] for r in DECIDERS}}
+                for f in folds}
+    for f, c in ceilings.items():
+        print(f"fold {f} {c['heldout_tasks']}: frame oracle {c['frame_oracle']:.3f}, instant oracle "
+              f"{c['instant_oracle']:.3f} (training tasks {c['train_instant_oracle']:.3f}), decided by "
+              + ", ".join(f"{r} {c['decided_by'][r]:.2f}" for r in DECIDERS))
+    record = {"store": args.store, "folds": [{k: f[k] for k in ("fold", "heldout_tasks", "train_tasks")}
+                                             for f in folds],
+              "dataset": dataset, "dataset_seed": args.dataset_seed, "ceilings": ceilings,
+              "command": "python benchmarks/critic_folds.py " + " ".join(sys.argv[1:])}
+    if args.ceilings_only:
+        write_json(args.name, record)
+        return
     variants = args.variants.split(",")
     scores: dict[str, dict[int, list[float]]] = {v: {} for v in variants}
     runs = []
@@ -165,19 +193,9 @@ def main() -> None:
                      "n/a (< 3 seeds)" if tie is None else "tie" if tie else "differs",
                      " / ".join(f"{per_seed[s]:.3f}" for s in seeds)])
     print_table(["variant", "held-out folds (mean of seeds)", "seed spread", "- preset", "", "per seed"], rows)
-    ceilings = {f["fold"]: {"heldout_tasks": f["heldout_tasks"],
-                            **{k: f["ceilings"]["test"][k]["accuracy"] for k in ("frame_oracle", "instant_oracle")},
-                            "decided_by": {r: f["ceilings"]["test"]["decided_by"][r]["share"] for r in DECIDERS}}
-                for f in folds}
-    for f, c in ceilings.items():
-        print(f"fold {f} {c['heldout_tasks']}: frame oracle {c['frame_oracle']:.3f}, instant oracle "
-              f"{c['instant_oracle']:.3f}, decided by " + ", ".join(f"{r} {c['decided_by'][r]:.2f}" for r in DECIDERS))
-    write_json(args.name, {"store": args.store, "folds": [
-        {k: f[k] for k in ("fold", "heldout_tasks", "train_tasks")} for f in folds],
-        "dataset": FOLD_DATASET, "dataset_seed": args.dataset_seed, "seeds": seeds,
-        "probe_tasks": args.probe_tasks or None, "probe_pairs": args.probe_pairs or None,
-        "ceilings": ceilings, "baseline": "preset", "summary": summary, "runs": runs,
-        "command": "python benchmarks/critic_folds.py " + " ".join(sys.argv[1:])})
+    write_json(args.name, {**record, "seeds": seeds, "probe_tasks": args.probe_tasks or None,
+                           "probe_pairs": args.probe_pairs or None, "baseline": "preset", "summary": summary,
+                           "runs": runs})
 
 
 if __name__ == "__main__":
