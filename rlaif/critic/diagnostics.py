@@ -206,7 +206,8 @@ def generation_scores(dataset: InstructionDataset, records: Sequence[dict]) -> d
     claim_pairs = [(o[k], t[k]) for o, t in zip(own, true) for k in (1, 2) if k in o and k in t]
     both_true = [i for i in range(n) if all(k in own[i] and k in true[i] and own[i][k].success == true[i][k].success
                                             for k in (1, 2))]
-    wrong = [i for i in range(n) if i not in set(both_true)]
+    right_claims = set(both_true)
+    wrong = [i for i in range(n) if i not in right_claims]
     implied = [claims_verdict(o) for o in own]
 
     def acc(ids: Sequence[int]) -> dict:
