@@ -215,3 +215,6 @@ def test_generation_scores_split_free_generation_errors():
     assert g["accuracy_claims_wrong"]["correct"] == 0 and g["tie_from_claims"] == 1.0
     assert g["binary_agrees"] == pytest.approx(2 / 3)
     assert generation_scores(SimpleNamespace(entries=entries), records[4:]) == {"pairs": 0}
+    simulator = [{**e, "analysis": "Trajectory 1 completes the task at step 40 of 250."} for e in entries]
+    g = generation_scores(SimpleNamespace(entries=simulator), records)
+    assert "follows_claims" not in g and "claims_true" not in g and g["said_tie"] == 0.25  # no grounded claims

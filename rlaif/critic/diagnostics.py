@@ -224,6 +224,10 @@ def generation_scores(dataset: InstructionDataset, records: Sequence[dict]) -> d
            "follows_claims": sum(implied[i] is not None and implied[i] == said[i] for i in range(n)) / n,
            "accuracy_claims_true": acc(both_true), "accuracy_claims_wrong": acc(wrong),
            "tie_from_claims": sum(implied[i] == 0 for i in ties) / len(ties) if ties else float("nan")}
+    if not any(true):  # a ``simulator``-style dataset: its analyses have no grounded claims to read
+        for k in ("claims_true", "claims_parsed", "both_claims_true", "follows_claims", "accuracy_claims_true",
+                  "accuracy_claims_wrong", "tie_from_claims"):
+            out.pop(k)
     binary = [i for i in committed if "binary_verdict" in recs[i]]
     if binary:
         out["binary_agrees"] = sum(recs[i]["binary_verdict"] == said[i] for i in binary) / len(binary)
@@ -477,7 +481,8 @@ def diagnostics_lines(diag: dict, splits: Sequence[str] | None = None) -> list[s
         lines.append("- **Free generation** (said comparable on decided pairs; accuracy where it commits; says 1 / "
                      "truth 1; its success claims true; verdict follows its claims): " + "; ".join(
                          f"{s} {g['said_tie']:.2f}; {acc(g['committed'])}; {g['says_1']:.2f} / {g['truth_1']:.2f}; "
-                         f"{g['claims_true']:.2f}; {g['follows_claims']:.2f}" for s in splits if (g := gen.get(s))))
+                         f"{g.get('claims_true', float('nan')):.2f}; {g.get('follows_claims', float('nan')):.2f}"
+                         for s in splits if (g := gen.get(s))))
     vision = diag.get("vision")
     if vision:
         parts = [f"{g} success {v['success_balanced_accuracy']:.2f} (balanced), progress R² {v['progress_r2']:.2f}"
