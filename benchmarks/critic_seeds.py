@@ -112,8 +112,8 @@ def main(argv=None) -> int:
     rows = []
     for seed in seeds:
         out = args.work / f"seed{seed}"
-        cmd = [sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--out", str(out), "--preset", args.preset, "--seed", str(seed),
-               "--stages", "dataset,finetune,evaluate-critic", "--no-progress"]
+        cmd = [sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--out", str(out), "--preset", args.preset,
+               "--seed", str(seed), "--stages", "dataset,finetune,evaluate-critic", "--no-progress"]
         if args.overrides:
             cmd += ["--overrides", args.overrides]
         subprocess.run(cmd, check=True)
