@@ -98,7 +98,8 @@ def main(argv=None) -> int:
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--agent-runs", required=True, help="comma-separated `rlaif train-policy` runs on >= 2 "
                         "training tasks (--sim-state, or a replay with the frames)")
-    parser.add_argument("--segment", type=int, default=125, help="agent segment length in env steps (the online default)")
+    parser.add_argument("--segment", type=int, default=125,
+                        help="agent segment length in env steps (the online default)")
     parser.add_argument("--frames", type=int, default=25, help="frames per agent segment")
     parser.add_argument("--pairs", type=int, default=256, help="agent segment pairs per run")
     parser.add_argument("--overrides", default="", help="passed to `rlaif pipeline --overrides`")
