@@ -23,6 +23,7 @@ the table. The test tasks are only scored here; nothing is selected on them.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shlex
@@ -74,8 +75,9 @@ def agent_segments(critic: Path, runs: list[Path], work: Path, *, length: int, f
     """The critic's accuracy on the truth-decided pairs of the runs' own segments, summed over the runs."""
     right = decided = 0
     per_run = {}
-    for i, run in enumerate(runs):
-        name = f"segments_{critic.parent.name}_{i}"
+    for run in runs:
+        # keyed by the run's own path, so reordering --agent-runs cannot pair a cached result with another run
+        name = f"segments_{critic.parent.name}_{hashlib.sha256(str(run.resolve()).encode()).hexdigest()[:12]}"
         out = work / "results" / f"{name}.json"
         if not out.exists():
             subprocess.run([sys.executable, str(HERE / "bench_segment_labels.py"), "--run", str(run),
@@ -83,8 +85,9 @@ def agent_segments(critic: Path, runs: list[Path], work: Path, *, length: int, f
                             "--frames", str(frames), "--pairs", str(pairs), "--threads", str(threads),
                             "--name", name], check=True,
                            env={**os.environ, "RLAIF_BENCH_RESULTS": str(work / "results")})
-        row = json.loads(out.read_text())["results"][0]
-        per_run[str(run)] = {"task": json.loads(out.read_text())["config"]["task"], "agreement": row["agreement"],
+        result = json.loads(out.read_text())
+        row = result["results"][0]
+        per_run[str(run)] = {"task": result["config"]["task"], "agreement": row["agreement"],
                              "decided": row["truth_decided"]}
         right += round(row["agreement"] * row["truth_decided"]) if row["truth_decided"] else 0
         decided += row["truth_decided"]
