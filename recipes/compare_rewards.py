@@ -76,6 +76,9 @@ class CompareRewardsConfig:
     hidden_dim: Optional[int] = cfg(None, "policy MLP width; preset cpu 256, paper 1024")
     batch_size: Optional[int] = cfg(None, "replay batch; preset cpu 128, paper 256")
     action_repeat: Optional[int] = cfg(None, "Meta-World steps per env step; preset cpu 2, paper 2")
+    alpha_lr: float = cfg(1e-4, "sac: Adam learning rate of the learned temperature, every row (train-policy's "
+                                "--alpha-lr)")
+    init_alpha: float = cfg(0.1, "sac: the temperature's initial value, every row (train-policy's --init-alpha)")
     reward_episodes: int = cfg(24, "episodes collected to train the oracle reward model / LIV")
     reward_epochs: int = cfg(6, "epochs of the oracle reward model")
     liv_steps: int = cfg(300, "training steps of the compact LIV")
@@ -314,7 +317,8 @@ def run(config: CompareRewardsConfig) -> dict:
         frames=config.frames, seed_frames=config.seed_frames, eval_every=config.eval_every,
         eval_episodes=config.eval_episodes, final_eval_episodes=config.final_eval_episodes,
         image_size=config.image_size, hidden_dim=config.hidden_dim,
-        batch_size=config.batch_size, action_repeat=config.action_repeat, camera=config.camera, device=config.device,
+        batch_size=config.batch_size, action_repeat=config.action_repeat, alpha_lr=config.alpha_lr,
+        init_alpha=config.init_alpha, camera=config.camera, device=config.device,
         threads=config.threads, progress=config.progress, **overrides)
         for seed in config.seeds for task in config.tasks for label, overrides in rows[task]
         if _runs_on(config, label, seed) and not (run_dir(task, label, seed) / "metrics.json").exists()]

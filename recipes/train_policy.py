@@ -104,6 +104,9 @@ class TrainPolicyConfig:
     frames_per_batch: Optional[int] = cfg(None, "env steps per collector batch (per worker); preset cpu 50, paper 2")
     gamma: float = cfg(0.99, "discount")
     tau: Optional[float] = cfg(None, "target soft-update rate (drqv2 0.01, sac 0.005)")
+    alpha_lr: float = cfg(1e-4, "sac: Adam learning rate of the learned temperature (PEBBLE's 0.0001, tuned for 1M "
+                                "updates; the temperature moves about alpha_lr x updates in log)")
+    init_alpha: float = cfg(0.1, "sac: the temperature's initial value (PEBBLE's 0.1)")
     workers: int = cfg(1, "env processes (>1: TorchRL MultiSyncCollector)")
     camera: str = cfg("corner2", "Meta-World camera")
     sim_state: bool = cfg(False, "keep each step's simulator state in the replay (about 300 float64 numbers), so "
@@ -210,6 +213,9 @@ class TrainPolicyConfig:
             self.n_step = 1  # TorchRL's SACLoss bootstraps one step
         if self.tau is None:
             self.tau = 0.01 if self.agent == "drqv2" else 0.005
+        for k in ("alpha_lr", "init_alpha"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k} must be > 0, got {getattr(self, k)}")
         for k in ("frames", "image_size", "action_repeat", "batch_size", "update_every", "eval_every",
                   "eval_episodes", "frames_per_batch", "frame_stack", "n_step"):
             if getattr(self, k) < 1:
@@ -327,7 +333,8 @@ def agent_for(config: TrainPolicyConfig, action_spec, device: torch.device):
     return make_agent(config.agent, action_spec, device, frame_stack=config.frame_stack,
                       image_size=config.image_size, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim,
                       lr=config.lr, tau=config.tau, gamma=config.gamma, std_steps=config.std_steps,
-                      channels_last=config.channels_last, compile=config.compile)
+                      channels_last=config.channels_last, compile=config.compile, alpha_lr=config.alpha_lr,
+                      init_alpha=config.init_alpha)
 
 
 def replay_for(config: TrainPolicyConfig, scratch: Path):

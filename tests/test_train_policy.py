@@ -369,6 +369,23 @@ def test_two_env_workers_use_a_multisync_collector(tmp_path):
     assert m["episodes_started"] == 2 and m["replay_rows"] == 200 + 2
 
 
+def test_sac_temperature_settings_reach_the_agent():
+    """--alpha-lr and --init-alpha set SAC's temperature optimiser and start; a non-positive one is refused."""
+    from torchrl.data import Bounded
+
+    from rlaif.agents import make_agent
+    from rlaif_recipes.train_policy import TrainPolicyConfig, agent_for
+
+    config = TrainPolicyConfig(agent="sac", reward="env", alpha_lr=1e-3, init_alpha=0.02)
+    agent = agent_for(config, Bounded(-1.0, 1.0, (4,)), torch.device("cpu"))
+    assert agent.alpha_optim.param_groups[0]["lr"] == pytest.approx(1e-3)
+    assert float(agent.loss.log_alpha.exp()) == pytest.approx(0.02)
+    default = make_agent("sac", Bounded(-1.0, 1.0, (4,)), torch.device("cpu"), hidden_dim=8)
+    assert default.alpha_optim.param_groups[0]["lr"] == pytest.approx(1e-4)  # PEBBLE's
+    with pytest.raises(ValueError, match="alpha_lr must be > 0"):
+        TrainPolicyConfig(agent="sac", reward="env", alpha_lr=0.0)
+
+
 def test_a_tampered_checkpoint_is_refused_not_executed(tmp_path):
     """agent.pt is loaded with weights_only=True: a pickle that would run code raises CheckpointError."""
     import pickle
