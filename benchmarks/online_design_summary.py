@@ -61,13 +61,29 @@ def reward_correlation(run: Path) -> dict | None:
     return out
 
 
+def entropy_by_third(run: Path) -> dict | None:
+    """SAC's policy entropy (mean over each third of the run's logged updates) and its temperature at the end, from
+    the run's CSV logger (``logs/train_policy/scalars/train``); None without them."""
+    scalars = run / "logs" / "train_policy" / "scalars" / "train"
+    if not (scalars / "entropy.csv").exists() or not (scalars / "alpha.csv").exists():
+        return None
+
+    def values(name: str) -> np.ndarray:
+        return np.loadtxt(scalars / f"{name}.csv", delimiter=",", ndmin=2)[:, 1]
+
+    entropy = values("entropy")
+    thirds = np.array_split(entropy, 3)
+    return {"entropy_thirds": [float(t.mean()) for t in thirds], "alpha_last": float(values("alpha")[-1])}
+
+
 def read_run(path: Path, correlation: bool = False) -> dict:
     m = json.loads((path / "metrics.json").read_text())
     evals = m["evals"]
     row = {"seed": m["seed"], "frames": m["frames"], "final_success": evals[-1]["success_rate"],
            "eval_episodes": evals[-1].get("episodes"), "last5_success": float(np.mean([e["success_rate"]
                                                                                        for e in evals[-5:]])),
-           "final_env_return": evals[-1]["env_return"], "seconds": m.get("seconds", {})}
+           "final_env_return": evals[-1]["env_return"], "seconds": m.get("seconds", {}),
+           "temperature": entropy_by_third(path)}
     rounds = (m.get("feedback") or {}).get("rounds") or []
     if rounds:
         last = rounds[-1]
@@ -96,6 +112,8 @@ def summarise(root: Path, correlation: bool = False) -> dict:
             d["final_success_mean"] = float(np.mean(finals))
             d["final_success_ci95"] = bootstrap_ci(finals)
             d["last5_success_mean"] = float(np.mean([r["last5_success"] for r in d["runs"]]))
+            temps = [r["temperature"] for r in d["runs"] if r.get("temperature")]
+            d["entropy_thirds_mean"] = np.mean([t["entropy_thirds"] for t in temps], axis=0).tolist() if temps else None
             d["ratio_to_env"] = float(d["final_success_mean"] / base_final) if base_final else None
             secs = {k: float(np.mean([r["seconds"].get(k, 0.0) for r in d["runs"]]))
                     for k in ("total", "update", "feedback", "eval")}
@@ -105,16 +123,17 @@ def summarise(root: Path, correlation: bool = False) -> dict:
 
 
 def markdown(summary: dict) -> str:
-    lines = ["| task | design | seeds | final success (95% CI) | last 5 evals | x env | s / run (update, feedback, "
-             "eval) | cost x env |", "|---|---|---:|---|---|---|---|---|"]
+    lines = ["| task | design | seeds | final success (95% CI) | last 5 evals | x env | policy entropy by third | "
+             "s / run (update, feedback, eval) | cost x env |", "|---|---|---:|---|---|---|---|---|---|"]
     for task, designs in summary.items():
         for name, d in sorted(designs.items()):
             s = d["seconds_mean"]
             lo, hi = d["final_success_ci95"]
             ratio = "" if d["ratio_to_env"] is None else f"{d['ratio_to_env']:.2f}"
             cost = "" if d["cost_vs_env"] is None else f"{d['cost_vs_env']:.2f}"
+            ent = " / ".join(f"{e:.1f}" for e in d["entropy_thirds_mean"]) if d.get("entropy_thirds_mean") else ""
             lines.append(f"| {task} | {name} | {d['seeds']} | {d['final_success_mean']:.2f} [{lo:.2f}, {hi:.2f}] | "
-                         f"{d['last5_success_mean']:.2f} | {ratio} | {s['total']:.0f} ({s['update']:.0f}, "
+                         f"{d['last5_success_mean']:.2f} | {ratio} | {ent} | {s['total']:.0f} ({s['update']:.0f}, "
                          f"{s['feedback']:.0f}, {s['eval']:.0f}) | {cost} |")
     corr = [(task, name, r["seed"], r["feedback"]["reward_vs_dense"]) for task, designs in summary.items()
             for name, d in sorted(designs.items()) for r in d["runs"]
