@@ -262,7 +262,7 @@ _POLICY_FIELDS = {
     "preset": "preset", "agent": "agent", "frames": "frames", "seed_frames": "seed_frames",
     "eval_every": "eval_every", "eval_episodes": "eval_episodes", "final_eval_episodes": "final_eval_episodes",
     "image_size": "image_size", "hidden_dim": "hidden_dim", "batch_size": "batch_size",
-    "action_repeat": "action_repeat", "device": "device",
+    "action_repeat": "action_repeat", "alpha_lr": "alpha_lr", "init_alpha": "init_alpha", "device": "device",
     "reward_normalise": "reward_normalise", "reward_std": "reward_std", "online_reward_scale": "reward_scale",
     # the online (preference) rows' schedule, reward model and teachers
     "feedback_every": "feedback_every", "feedback_pairs": "feedback_pairs", "feedback_budget": "feedback_budget",
