@@ -16,8 +16,8 @@
 #
 #   [CRITIC=RUN/critic] [REWARDS=env,preference] bash benchmarks/online_preference.sh [OUT] [TASKS] [SEEDS]
 #
-# ALPHA_LR is SAC's temperature learning rate in every row (default 0.0001, PEBBLE's; E52: 0.001 lets the
-# temperature follow a reward of any scale within the run's 7K updates).
+# ALPHA_LR is SAC's temperature learning rate in every row (default 0.0001, PEBBLE's; 0.001 lets the temperature
+# follow a reward of any scale within the run's 7K updates, E52, but lowers the dense row on these tasks, E53).
 # ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's); a changed design needs its
 # own OUT, RECORD (the record of finished runs, default benchmarks/results/online_preference/finished) and RESULTS
 # (where the tables and figures are copied, default benchmarks/results/online_preference).
