@@ -203,12 +203,6 @@ def generation_scores(dataset: InstructionDataset, records: Sequence[dict]) -> d
     true = [parse_claims(entries[r["index"]].get("analysis")) for r in recs]
     committed = [i for i in range(n) if said[i] in (1, 2)]
     ties = [i for i in range(n) if said[i] == 0]
-    claim_pairs = [(o[k], t[k]) for o, t in zip(own, true) for k in (1, 2) if k in o and k in t]
-    both_true = [i for i in range(n) if all(k in own[i] and k in true[i] and own[i][k].success == true[i][k].success
-                                            for k in (1, 2))]
-    right_claims = set(both_true)
-    wrong = [i for i in range(n) if i not in right_claims]
-    implied = [claims_verdict(o) for o in own]
 
     def acc(ids: Sequence[int]) -> dict:
         return accuracy_record(sum(said[i] == truth[i] for i in ids), len(ids))
@@ -216,18 +210,22 @@ def generation_scores(dataset: InstructionDataset, records: Sequence[dict]) -> d
     out = {"pairs": n, "said_tie": len(ties) / n, "abstained": sum(v is None for v in said) / n,
            "accuracy": acc(range(n)), "committed": acc(committed),
            "says_1": sum(said[i] == 1 for i in committed) / len(committed) if committed else float("nan"),
-           "truth_1": sum(t == 1 for t in truth) / n,
-           "claims_true": (sum(o.success == t.success for o, t in claim_pairs) / len(claim_pairs)
-                           if claim_pairs else float("nan")),
-           "claims_parsed": sum(len(o) for o in own) / (2 * n),
-           "both_claims_true": len(both_true) / n,
-           "follows_claims": sum(implied[i] is not None and implied[i] == said[i] for i in range(n)) / n,
-           "accuracy_claims_true": acc(both_true), "accuracy_claims_wrong": acc(wrong),
-           "tie_from_claims": sum(implied[i] == 0 for i in ties) / len(ties) if ties else float("nan")}
-    if not any(true):  # a ``simulator``-style dataset: its analyses have no grounded claims to read
-        for k in ("claims_true", "claims_parsed", "both_claims_true", "follows_claims", "accuracy_claims_true",
-                  "accuracy_claims_wrong", "tie_from_claims"):
-            out.pop(k)
+           "truth_1": sum(t == 1 for t in truth) / n}
+    if any(true):  # a ``simulator``-style dataset's analyses have no grounded claims to read
+        claim_pairs = [(o[k], t[k]) for o, t in zip(own, true) for k in (1, 2) if k in o and k in t]
+        both_true = [i for i in range(n) if all(k in own[i] and k in true[i]
+                                                and own[i][k].success == true[i][k].success for k in (1, 2))]
+        right_claims = set(both_true)
+        implied = [claims_verdict(o) for o in own]
+        out.update({
+            "claims_true": (sum(o.success == t.success for o, t in claim_pairs) / len(claim_pairs)
+                            if claim_pairs else float("nan")),
+            "claims_parsed": sum(len(o) for o in own) / (2 * n),
+            "both_claims_true": len(both_true) / n,
+            "follows_claims": sum(implied[i] is not None and implied[i] == said[i] for i in range(n)) / n,
+            "accuracy_claims_true": acc(both_true),
+            "accuracy_claims_wrong": acc([i for i in range(n) if i not in right_claims]),
+            "tie_from_claims": sum(implied[i] == 0 for i in ties) / len(ties) if ties else float("nan")})
     binary = [i for i in committed if "binary_verdict" in recs[i]]
     if binary:
         out["binary_agrees"] = sum(recs[i]["binary_verdict"] == said[i] for i in binary) / len(binary)
