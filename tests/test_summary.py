@@ -56,3 +56,19 @@ def test_policy_rows_reads_the_runs_list_schema(tmp_path):
         assert any(line.startswith("| env | 0.80 (2) | 0.80 (2) | 0.80 | 1.000x |") for line in lines), lines
         assert any(line.startswith("| oracle-online | 0.40 (2) | 0.40 (2) | 0.40 | 0.500x |") for line in lines), lines
         assert any("30K frames" in line and "over 5 evaluation episodes" in line for line in lines)
+
+
+def test_online_design_summary_reads_the_policy_entropy_by_third(tmp_path):
+    """benchmarks/online_design_summary.py's entropy_by_third: the CSV logger's entropy averaged per third of the
+    run and the last temperature; None for a run without those logs."""
+    spec = importlib.util.spec_from_file_location("online_design_summary",
+                                                  ROOT / "benchmarks" / "online_design_summary.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    scalars = tmp_path / "run" / "logs" / "train_policy" / "scalars" / "train"
+    scalars.mkdir(parents=True)
+    (scalars / "entropy.csv").write_text("".join(f"{100 * i},{v}\n" for i, v in enumerate([3, 3, 1, 1, -4, -2])))
+    (scalars / "alpha.csv").write_text("100,0.1\n200,0.05\n300,0.01\n")
+    got = module.entropy_by_third(tmp_path / "run")
+    assert got == {"entropy_thirds": [3.0, 1.0, -3.0], "alpha_last": 0.01}
+    assert module.entropy_by_third(tmp_path / "missing") is None
