@@ -31,12 +31,15 @@ def test_frames_are_upright(camera):
     env.close()
 
 
-@pytest.mark.parametrize("task,size", [("reach", (64, 64)), ("button-press", (96, 144))])
+@pytest.mark.parametrize("task,size", [("reach", (128, 128)), ("button-press", (96, 144))])
 def test_projected_gripper_lands_on_its_pixels(task, size):
     """FrameRenderer.project against MuJoCo's segmentation render of the same state: the projected centres of
-    the gripper's geoms fall on the gripper's pixels, and their mean on the pixels' centroid."""
+    the gripper's geoms fall on the gripper's pixels, and their mean on the pixels' centroid. The random actions
+    are seeded, and the frames are large enough for the gripper to cover several pixels (at 64 px it covers
+    0-3, which makes a centroid meaningless)."""
     import mujoco
 
+    torch.manual_seed(0)
     env = make_metaworld_env(task, image_size=size, seed=1)
     env.reset()
     for _ in range(10):
