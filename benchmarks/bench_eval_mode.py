@@ -12,7 +12,8 @@ baseline in the same run (its policy narrows).
         --seeds 0,1,2,3,4 [--episodes 50] [--out-name eval_mode_TASK]
 
 ``--runs`` is a pattern with ``{row}`` and ``{seed}``. Prints a table; writes ``benchmarks/results/<out-name>.json``.
-About 80 s per run on one core (50 episodes each way, no rendering).
+About 80 s per run on one core (50 episodes each way, no rendering). The deterministic reading repeats exactly (the
+episodes are the evaluation env's seeds); the sampled one is one draw of the policy's noise.
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from _common import print_table, write_json  # noqa: E402
 def load_final_agent(run: Path):
     """The run's config, its policy env settings and its agent as the last checkpoint left it."""
     from rlaif_recipes.train_policy import TrainPolicyConfig, agent_for, env_config
-    from rlaif.agents.checkpoint import latest_checkpoint
+    from rlaif.agents.checkpoint import _load_tensors, latest_checkpoint
     from rlaif.agents.training import make_policy_env
 
     fields = {f.name for f in dataclasses.fields(TrainPolicyConfig)}
@@ -47,7 +48,7 @@ def load_final_agent(run: Path):
     probe = make_policy_env(envs, seed=0, pixels=False, reward=False)
     agent = agent_for(config, probe.action_spec, torch.device("cpu"))
     probe.close()
-    state = torch.load(ckpt / "agent.pt", weights_only=True)
+    state = _load_tensors(ckpt / "agent.pt")  # tensors and plain data only, with the checkpoint module's errors
     agent.loss.load_state_dict(state["loss"])
     if "policy" in state:
         agent.policy.load_state_dict(state["policy"])
@@ -66,16 +67,21 @@ def sampled_success(policy, env, episodes: int) -> float:
 
 
 def replay_late_success(run: Path) -> float:
-    """Share of the replay's episodes in the last third of training that succeeded at some step."""
+    """Share of the replay's episodes in the last third of training (of each worker's stream) that succeeded at
+    some step."""
     from safetensors.numpy import load_file
 
-    stream = next((run / "checkpoint" / "latest" / "replay").glob("stream_*.safetensors"))
-    d = load_file(str(stream))
-    first, success = d["first"].reshape(-1).astype(bool), d["success"].reshape(-1)
-    starts = np.flatnonzero(first)
-    ends = np.r_[starts[1:], len(first)]
-    wins = np.array([success[a:b].max() for a, b in zip(starts, ends)])
-    return float(wins[2 * len(wins) // 3:].mean())
+    wins = []
+    for stream in sorted((run / "checkpoint" / "latest" / "replay").glob("stream_*.safetensors")):
+        d = load_file(str(stream))
+        first, success = d["first"].reshape(-1).astype(bool), d["success"].reshape(-1)
+        starts = np.flatnonzero(first)
+        ends = np.r_[starts[1:], len(first)]
+        mine = [success[a:b].max() for a, b in zip(starts, ends)]
+        wins += mine[2 * len(mine) // 3:]
+    if not wins:
+        raise SystemExit(f"{run}'s checkpoint holds no replay episodes")
+    return float(np.mean(wins))
 
 
 def main(argv=None) -> None:
