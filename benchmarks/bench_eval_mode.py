@@ -55,17 +55,6 @@ def load_final_agent(run: Path):
     return config, envs, agent
 
 
-def sampled_success(policy, env, episodes: int) -> float:
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    wins = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-        for _ in range(episodes):
-            td = env.rollout(env.base_env.max_episode_steps, policy, break_when_any_done=True)
-            wins.append(bool(td["next", "success"].any()))
-    return float(np.mean(wins))
-
-
 def replay_late_success(run: Path) -> float:
     """Share of the replay's episodes in the last third of training (of each worker's stream) that succeeded at
     some step."""
@@ -109,15 +98,14 @@ def main(argv=None) -> None:
         for seed in seeds:
             run = Path(args.runs.format(row=row, seed=seed))
             config, envs, agent = load_final_agent(run)
-            det_env = make_policy_env(envs, seed=config.seed + 10_000, pixels=False, reward=False)
-            det, _ = evaluate_policy(agent.policy, det_env, args.episodes)
-            det_env.close()
-            sam_env = make_policy_env(envs, seed=config.seed + 10_000, pixels=False, reward=False)  # the same goals
-            sampled = sampled_success(agent.policy, sam_env, args.episodes)
-            sam_env.close()
+            readings = {}
+            for sample in (False, True):  # a fresh env with the same seed each time: the same goals
+                env = make_policy_env(envs, seed=config.seed + 10_000, pixels=False, reward=False)
+                readings[sample] = evaluate_policy(agent.policy, env, args.episodes, sample=sample)[0]["success_rate"]
+                env.close()
             recorded = json.loads((run / "metrics.json").read_text())["final_success_rate"]
             runs.append({"task": config.task, "row": row, "seed": seed, "recorded_final": recorded,
-                         "deterministic": det["success_rate"], "sampled": sampled,
+                         "deterministic": readings[False], "sampled": readings[True],
                          "replay_last_third": replay_late_success(run)})
             r = runs[-1]
             print(f"{row} seed {seed}: deterministic {r['deterministic']:.2f}  sampled {r['sampled']:.2f}  "

@@ -9,8 +9,10 @@ __all__ = ["evaluate_policy", "record_episode"]
 
 
 @torch.no_grad()
-def evaluate_policy(policy, env, episodes: int, *, record: bool = False) -> tuple[dict, np.ndarray | None]:
+def evaluate_policy(policy, env, episodes: int, *, record: bool = False,
+                    sample: bool = False) -> tuple[dict, np.ndarray | None]:
     """Success rate and returns of ``episodes`` deterministic episodes; the frames of the first if ``record``.
+    ``sample`` draws the policy's actions instead of reading its mean (``ExplorationType.RANDOM``).
 
     ``return`` sums ``("next", "reward")`` (the training reward when ``env`` carries it), ``env_return``
     Meta-World's dense reward; success means ``success`` at any step of the episode. ``env`` is a
@@ -21,7 +23,7 @@ def evaluate_policy(policy, env, episodes: int, *, record: bool = False) -> tupl
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     successes, returns, env_returns, video = [], [], [], None
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with set_exploration_type(ExplorationType.RANDOM if sample else ExplorationType.DETERMINISTIC):
         for ep in range(episodes):
             td = env.rollout(env.base_env.max_episode_steps, policy, break_when_any_done=True)
             successes.append(bool(td["next", "success"].any()))
