@@ -52,6 +52,9 @@ flags() {
     s_ret_scale1_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1" ;;
     s_ret_scale1_l2048_p10) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --reward-epochs 10" ;;
     s_ret_scale5_l2048_p10) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 5 --reward-epochs 10" ;;
+    # SAC's temperature scheduled (linear from 0.1 to 0 over the run) instead of learned: wide early, narrow late
+    s_ret_scale1_l2048_a0) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --alpha-end 0" ;;
+    env_a0) echo "--reward env --alpha-end 0" ;;
     pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     *) echo "unknown design $1" >&2; return 1 ;;
   esac

@@ -18,7 +18,8 @@
 #
 # ALPHA_LR is SAC's temperature learning rate in every row (default 0.0001, PEBBLE's; 0.001 lets the temperature
 # follow a reward of any scale within the run's 7K updates, E52, but lowers the dense row on these tasks, E53).
-# ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's); a changed design needs its
+# ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's), ONLINE_ALPHA_END schedules
+# their SAC temperature linearly from 0.1 to it over the run instead of learning it; a changed design needs its
 # own OUT, RECORD (the record of finished runs, default benchmarks/results/online_preference/finished) and RESULTS
 # (where the tables and figures are copied, default benchmarks/results/online_preference).
 #
@@ -36,6 +37,8 @@ FRAMES=${FRAMES:-30000}
 SCALE=${ONLINE_SCALE:-1}    # the online reward: SCALE x the ensemble's tanh-bounded mean
 PASSES=${ONLINE_PASSES:-50}  # the most passes over the labels per refit
 ALPHA_LR=${ALPHA_LR:-0.0001}  # SAC's temperature learning rate, every row
+ALPHA_END=()  # the online rows' temperature schedule, when set
+[ -n "${ONLINE_ALPHA_END:-}" ] && ALPHA_END=(--online-alpha-end "$ONLINE_ALPHA_END")
 WORKERS=${WORKERS:-2}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 
@@ -76,7 +79,7 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
   --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden 128 \
   --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
-  --alpha-lr "$ALPHA_LR" \
+  --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 RESULTS=${RESULTS:-benchmarks/results/online_preference}
 mkdir -p "$RESULTS"

@@ -101,6 +101,9 @@ class CompareRewardsConfig:
     reward_std: float = cfg(1.0, "with --reward-normalise: every learnt reward's per-step std")
     online_reward_scale: Optional[float] = cfg(None, "online rows: a fixed scale of the ensemble's mean reward "
                                                      "instead of --reward-normalise (train-policy's --reward-scale)")
+    online_alpha_end: Optional[float] = cfg(None, "online rows: SAC's temperature scheduled linearly from "
+                                                  "--init-alpha to this value over the run instead of learned "
+                                                  "(train-policy's --alpha-end)")
     feedback_every: int = cfg(1000, "online: frames between queries (0: spread to the end of the run)")
     feedback_pairs: int = cfg(32, "online: pairs per query")
     feedback_budget: int = cfg(256, "online: labels per run")
@@ -220,6 +223,8 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                         "reward_batch": config.reward_batch, **norm}
             if config.online_reward_scale is not None:
                 schedule["reward_scale"] = config.online_reward_scale
+            if config.online_alpha_end is not None:
+                schedule["alpha_end"] = config.online_alpha_end
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,

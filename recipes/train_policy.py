@@ -107,6 +107,9 @@ class TrainPolicyConfig:
     alpha_lr: float = cfg(1e-4, "sac: Adam learning rate of the learned temperature (PEBBLE's 0.0001, tuned for 1M "
                                 "updates; the temperature moves about alpha_lr x updates in log)")
     init_alpha: float = cfg(0.1, "sac: the temperature's initial value (PEBBLE's 0.1)")
+    alpha_end: Optional[float] = cfg(None, "sac: schedule the temperature instead of learning it: linear from "
+                                           "--init-alpha to this value over the run (wide early, narrow late, as "
+                                           "DrQ-v2's exploration std); unset: learned at --alpha-lr (PEBBLE's)")
     workers: int = cfg(1, "env processes (>1: TorchRL MultiSyncCollector)")
     camera: str = cfg("corner2", "Meta-World camera")
     sim_state: bool = cfg(False, "keep each step's simulator state in the replay (about 300 float64 numbers), so "
@@ -216,6 +219,10 @@ class TrainPolicyConfig:
         for k in ("alpha_lr", "init_alpha"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"{k} must be > 0, got {getattr(self, k)}")
+        if self.alpha_end is not None and not (self.agent == "sac" and 0 <= self.alpha_end <= self.init_alpha):
+            raise ValueError(f"--alpha-end schedules SAC's temperature down from --init-alpha "
+                             f"({self.init_alpha}): it needs --agent sac and 0 <= alpha_end <= init_alpha, got "
+                             f"{self.alpha_end} with --agent {self.agent}")
         for k in ("frames", "image_size", "action_repeat", "batch_size", "update_every", "eval_every",
                   "eval_episodes", "frames_per_batch", "frame_stack", "n_step"):
             if getattr(self, k) < 1:
@@ -334,7 +341,7 @@ def agent_for(config: TrainPolicyConfig, action_spec, device: torch.device):
                       image_size=config.image_size, feature_dim=config.feature_dim, hidden_dim=config.hidden_dim,
                       lr=config.lr, tau=config.tau, gamma=config.gamma, std_steps=config.std_steps,
                       channels_last=config.channels_last, compile=config.compile, alpha_lr=config.alpha_lr,
-                      init_alpha=config.init_alpha)
+                      init_alpha=config.init_alpha, alpha_end=config.alpha_end, alpha_steps=config.total_steps)
 
 
 def replay_for(config: TrainPolicyConfig, scratch: Path):

@@ -386,6 +386,40 @@ def test_sac_temperature_settings_reach_the_agent():
         TrainPolicyConfig(agent="sac", reward="env", alpha_lr=0.0)
 
 
+def test_a_scheduled_temperature_follows_its_schedule_and_not_its_optimiser():
+    """--alpha-end: SAC's temperature goes linearly from --init-alpha to alpha_end over the run's env steps, whatever
+    the updates do; the learned one moves with its optimiser. A drqv2 agent or an end above the start is refused."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+
+    from rlaif_recipes.train_policy import TrainPolicyConfig, agent_for
+
+    config = TrainPolicyConfig(agent="sac", reward="env", frames=400, action_repeat=2, init_alpha=0.1, alpha_end=0.0,
+                               alpha_lr=0.1, hidden_dim=16)
+    agent = agent_for(config, Bounded(-1.0, 1.0, (4,)), torch.device("cpu"))
+    learned = agent_for(TrainPolicyConfig(agent="sac", reward="env", alpha_lr=0.1, hidden_dim=16),
+                        Bounded(-1.0, 1.0, (4,)), torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    batch = TensorDict({"observation": torch.randn(16, 39, generator=g),
+                        "action": torch.rand(16, 4, generator=g) * 2 - 1,
+                        "next": {"observation": torch.randn(16, 39, generator=g),
+                                 "reward": torch.randn(16, 1, generator=g),
+                                 "done": torch.zeros(16, 1, dtype=torch.bool),
+                                 "terminated": torch.zeros(16, 1, dtype=torch.bool)}}, [16])
+    for step, alpha in ((0, 0.1), (50, 0.075), (150, 0.025), (200, 0.0), (500, 0.0)):  # 200 env steps in the run
+        agent.set_step(step)
+        for _ in range(3):
+            agent.update(batch)
+            learned.update(batch)
+        assert float(agent.loss.log_alpha.exp()) == pytest.approx(alpha, abs=1e-7), step
+    assert not agent.alpha_optim.state  # never stepped
+    assert abs(float(learned.loss.log_alpha.exp()) - 0.1) > 0.01  # 15 steps at lr 0.1 move a learned one
+    with pytest.raises(ValueError, match="alpha-end"):
+        TrainPolicyConfig(agent="drqv2", reward="env", alpha_end=0.0)
+    with pytest.raises(ValueError, match="alpha-end"):
+        TrainPolicyConfig(agent="sac", reward="env", init_alpha=0.1, alpha_end=0.2)
+
+
 def test_a_tampered_checkpoint_is_refused_not_executed(tmp_path):
     """agent.pt is loaded with weights_only=True: a pickle that would run code raises CheckpointError."""
     import pickle

@@ -18,7 +18,12 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
+from rlaif.agents.drqv2 import LinearSchedule
+
 __all__ = ["SACAgent", "make_sac_agent"]
+
+_MIN_ALPHA = 1e-8
+"""The floor of a scheduled temperature (its log is stored; a schedule may end at 0)."""
 
 
 @dataclass
@@ -31,16 +36,21 @@ class SACAgent:
     actor_optim: torch.optim.Optimizer
     critic_optim: torch.optim.Optimizer
     alpha_optim: torch.optim.Optimizer
+    alpha_schedule: LinearSchedule | None = None
+    """A fixed temperature schedule over env steps in place of the learned temperature (None: learned)."""
     reads_frames = False
     """Its batches need no frames (it acts on state; a pixel reward was written into the replay)."""
 
     def update(self, batch) -> dict[str, float]:
-        """One SAC step on ``batch`` (critic, actor and temperature), then the soft target update."""
+        """One SAC step on ``batch`` (critic, actor and, unless scheduled, temperature), then the soft target
+        update."""
         out = self.loss(batch)
-        for optim in (self.actor_optim, self.critic_optim, self.alpha_optim):
+        optims = (self.actor_optim, self.critic_optim) + ((self.alpha_optim,) if self.alpha_schedule is None else ())
+        for optim in optims:
             optim.zero_grad(set_to_none=True)
-        (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
-        for optim in (self.actor_optim, self.critic_optim, self.alpha_optim):
+        loss = out["loss_actor"] + out["loss_qvalue"]
+        (loss + out["loss_alpha"] if self.alpha_schedule is None else loss).backward()
+        for optim in optims:
             optim.step()
         self.target_updater.step()
         return {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
@@ -64,13 +74,21 @@ class SACAgent:
         self.critic_optim.state.clear()
 
     def set_step(self, step: int) -> None:
-        """SAC has no schedule (its exploration is the learned temperature); the same interface as DrQ-v2's."""
+        """With an ``alpha_schedule``, set the temperature to its value at ``step`` env steps (DrQ-v2's interface:
+        its exploration std schedule); a learned temperature is left to its optimiser."""
+        if self.alpha_schedule is not None:
+            with torch.no_grad():
+                self.loss.log_alpha.fill_(math.log(max(self.alpha_schedule(step), _MIN_ALPHA)))
 
 
 def make_sac_agent(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, depth: int = 3, gamma: float = 0.99,
                    lr: float = 3e-4, alpha_lr: float = 1e-4, init_alpha: float = 0.1, tau: float = 0.005,
+                   alpha_end: float | None = None, alpha_steps: int | None = None,
                    obs_key: str = "observation") -> SACAgent:
     """Build a state-based SAC agent (TorchRL ``SACLoss``, two Q-nets, learned temperature).
+
+    With ``alpha_end`` the temperature is not learned but scheduled: linear from ``init_alpha`` to ``alpha_end``
+    over ``alpha_steps`` env steps (DrQ-v2's exploration schedule in SAC's terms; the loop calls ``set_step``).
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -96,4 +114,10 @@ def make_sac_agent(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, dep
     actor_optim = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=lr)
     critic_optim = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=lr)
     alpha_optim = torch.optim.Adam([loss.log_alpha], lr=alpha_lr)
-    return SACAgent(policy, loss, updater, actor_optim, critic_optim, alpha_optim)
+    schedule = None
+    if alpha_end is not None:
+        if alpha_end < 0 or not alpha_steps or alpha_steps < 1:
+            raise ValueError(f"a temperature schedule needs alpha_end >= 0 and alpha_steps >= 1, got {alpha_end} "
+                             f"and {alpha_steps}")
+        schedule = LinearSchedule(init_alpha, alpha_end, alpha_steps)
+    return SACAgent(policy, loss, updater, actor_optim, critic_optim, alpha_optim, schedule)

@@ -216,9 +216,11 @@ class DrQV2Agent:
 def make_agent(agent: str, action_spec, device: torch.device, *, obs_dim: int = 39, frame_stack: int = 3,
                image_size: int = 84, feature_dim: int = 50, hidden_dim: int = 1024, lr: float = 1e-4,
                tau: float | None = None, gamma: float = 0.99, std_steps: int = 100_000, channels_last: bool = True,
-               compile: bool = False, alpha_lr: float = 1e-4, init_alpha: float = 0.1):
+               compile: bool = False, alpha_lr: float = 1e-4, init_alpha: float = 0.1,
+               alpha_end: float | None = None, alpha_steps: int | None = None):
     """``drqv2`` (:class:`DrQV2Agent`, tau 0.01 by default) or ``sac`` (:func:`~rlaif.agents.make_sac_agent`
-    on the ``obs_dim`` state, tau 0.005; ``alpha_lr`` and ``init_alpha`` are its learned temperature's)."""
+    on the ``obs_dim`` state, tau 0.005; ``alpha_lr`` and ``init_alpha`` are its learned temperature's, or with
+    ``alpha_end`` its temperature is scheduled linearly to ``alpha_end`` over ``alpha_steps`` env steps)."""
     if agent == "drqv2":
         return DrQV2Agent(action_spec, device, frame_stack=frame_stack, image_size=image_size,
                           feature_dim=feature_dim, hidden_dim=hidden_dim, lr=lr, tau=0.01 if tau is None else tau,
@@ -227,7 +229,8 @@ def make_agent(agent: str, action_spec, device: torch.device, *, obs_dim: int = 
         from rlaif.agents.sac import make_sac_agent
 
         return make_sac_agent(obs_dim, action_spec, hidden=hidden_dim, gamma=gamma, lr=lr, alpha_lr=alpha_lr,
-                              init_alpha=init_alpha, tau=0.005 if tau is None else tau)
+                              init_alpha=init_alpha, tau=0.005 if tau is None else tau, alpha_end=alpha_end,
+                              alpha_steps=alpha_steps)
     raise ValueError(f"agent must be one of {', '.join(AGENTS)}, got {agent!r}")
 
 
