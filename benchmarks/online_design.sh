@@ -55,6 +55,10 @@ flags() {
     # SAC's temperature scheduled (linear from 0.1 to 0 over the run) instead of learned: wide early, narrow late
     s_ret_scale1_l2048_a0) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --alpha-end 0" ;;
     env_a0) echo "--reward env --alpha-end 0" ;;
+    # the oracle's soft labels, sigmoid((R1 - R0) / 10), and the agent's reward x10: the dense reward's shape and scale
+    # E46's design with the queries drawn from the latest 5,000 frames (10 episodes) of the replay
+    s_ret_scale1_l2048_w5000) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --feedback-window 5000" ;;
+    s_soft10_scale10_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --oracle-temperature 10 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 10" ;;
     pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     *) echo "unknown design $1" >&2; return 1 ;;
   esac

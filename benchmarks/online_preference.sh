@@ -19,7 +19,10 @@
 # ALPHA_LR is SAC's temperature learning rate in every row (default 0.0001, PEBBLE's; 0.001 lets the temperature
 # follow a reward of any scale within the run's 7K updates, E52, but lowers the dense row on these tasks, E53).
 # ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's), ONLINE_ALPHA_END schedules
-# their SAC temperature linearly from 0.1 to it over the run instead of learning it; a changed design needs its
+# their SAC temperature linearly from 0.1 to it over the run instead of learning it, ORACLE_TEMPERATURE gives the
+# oracle's soft labels (train-policy's --oracle-temperature; with ONLINE_SCALE equal to it the agent gets the learnt
+# reward at the dense reward's scale), ONLINE_WINDOW draws the online rows' queries from the replay's latest frames
+# (train-policy's --feedback-window); a changed design needs its
 # own OUT, RECORD (the record of finished runs, default benchmarks/results/online_preference/finished) and RESULTS
 # (where the tables and figures are copied, default benchmarks/results/online_preference).
 #
@@ -39,6 +42,10 @@ PASSES=${ONLINE_PASSES:-50}  # the most passes over the labels per refit
 ALPHA_LR=${ALPHA_LR:-0.0001}  # SAC's temperature learning rate, every row
 ALPHA_END=()  # the online rows' temperature schedule, when set
 [ -n "${ONLINE_ALPHA_END:-}" ] && ALPHA_END=(--online-alpha-end "$ONLINE_ALPHA_END")
+WINDOW=()  # the online rows' query window, when set
+[ -n "${ONLINE_WINDOW:-}" ] && WINDOW=(--online-feedback-window "$ONLINE_WINDOW")
+SOFT=()  # the oracle's soft labels, when set
+[ -n "${ORACLE_TEMPERATURE:-}" ] && SOFT=(--oracle-temperature "$ORACLE_TEMPERATURE")
 WORKERS=${WORKERS:-2}
 export MUJOCO_GL=${MUJOCO_GL:-osmesa} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-osmesa}
 
@@ -79,7 +86,7 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
   --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden 128 \
   --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
-  --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" \
+  --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" "${SOFT[@]}" "${WINDOW[@]}" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 RESULTS=${RESULTS:-benchmarks/results/online_preference}
 mkdir -p "$RESULTS"

@@ -92,6 +92,10 @@ class CompareRewardsConfig:
                                "rows are then labelled e.g. 'oracle-online (unsup 4000)')")
     oracle_rule: str = cfg("dataset", "online, oracle: dataset | return (PEBBLE's scripted teacher; train-policy's "
                                       "--oracle-rule)")
+    oracle_temperature: Optional[float] = cfg(None, "online, oracle, return rule: soft labels at this temperature "
+                                                    "(train-policy's --oracle-temperature)")
+    online_feedback_window: Optional[int] = cfg(None, "online rows: query candidates from the latest this many "
+                                                      "frames of the replay (train-policy's --feedback-window)")
     reward_input: str = cfg("pixels", "online: what the learnt reward reads: pixels | state | state_action "
                                       "(train-policy's --reward-input)")
     reward_hidden: int = cfg(256, "online, state inputs: reward MLP width")
@@ -225,12 +229,16 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                 schedule["reward_scale"] = config.online_reward_scale
             if config.online_alpha_end is not None:
                 schedule["alpha_end"] = config.online_alpha_end
+            if config.online_feedback_window is not None:
+                schedule["feedback_window"] = config.online_feedback_window
             unsup = f" (unsup {config.unsup_frames})" if config.unsup_frames else ""
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
                          "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
                 if teacher == "oracle":
                     extra.update(oracle_margin=config.oracle_margin, oracle_rule=config.oracle_rule)
+                    if config.oracle_temperature is not None:
+                        extra["oracle_temperature"] = config.oracle_temperature
                 rows.append((f"{'critic' if teacher == 'criticgpt' else teacher}-online{unsup}",
                              {"reward": r, "teacher": teacher, **schedule, **extra}))
         else:

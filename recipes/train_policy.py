@@ -140,6 +140,11 @@ class TrainPolicyConfig:
     oracle_margin: float = cfg(0.1, "online, oracle: the rule's tie margins (0.1: the dataset's rule, which calls "
                                     "most early-training segments comparable; 0: every differing pair decided, "
                                     "as PEBBLE's scripted teacher)")
+    oracle_temperature: Optional[float] = cfg(None, "online, oracle, --oracle-rule return: give the probability "
+                                                    "sigmoid((R1 - R0) / T) of the summed dense rewards as a soft "
+                                                    "label instead of the verdict, so the fit recovers the dense "
+                                                    "reward's shape, not only its order (1/T of its scale per step; "
+                                                    "10 maps Meta-World's 0-10 into the tanh bound); unset: hard")
     unsup_frames: int = cfg(0, "PEBBLE's unsupervised pre-training: frames after the seed phase learnt from the "
                                "state-entropy reward, then the critic is reset (sac only)")
     feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames + "
@@ -147,6 +152,9 @@ class TrainPolicyConfig:
     feedback_every: int = cfg(2000, "online: frames between queries (0: spread the budget's rounds evenly from "
                                     "the first query to the end of the run)")
     feedback_pairs: int = cfg(32, "online: pairs asked per query")
+    feedback_window: Optional[int] = cfg(None, "online: draw the query candidates from the latest this many frames "
+                                               "of the replay only (PEBBLE queries its last 100 episodes); unset: "
+                                               "the whole replay")
     feedback_budget: int = cfg(256, "online: total labels")
     segment: int = cfg(25, "online: env steps per segment (PEBBLE: 50)")
     reward_input: str = cfg("pixels", "online: what the learnt reward reads: pixels (the rendered frame) | state "
@@ -260,8 +268,16 @@ class TrainPolicyConfig:
             raise ValueError(f"reward_input must be one of {', '.join(REWARD_INPUTS)}, got {self.reward_input!r}")
         if self.oracle_rule not in ORACLE_RULES:
             raise ValueError(f"oracle_rule must be one of {', '.join(ORACLE_RULES)}, got {self.oracle_rule!r}")
+        if self.oracle_temperature is not None and (self.oracle_rule != "return" or self.teacher != "oracle"):
+            raise ValueError("--oracle-temperature softens PEBBLE's segment-return teacher: it needs --teacher oracle "
+                             f"--oracle-rule return (got --teacher {self.teacher} --oracle-rule {self.oracle_rule})")
+        if self.oracle_temperature is not None and not self.oracle_temperature > 0:
+            raise ValueError(f"--oracle-temperature must be > 0, got {self.oracle_temperature}")
         if self.feedback_every < 0:
             raise ValueError(f"feedback_every must be >= 0 (0: spread to the end of the run), got {self.feedback_every}")
+        if self.feedback_window is not None and self.feedback_window // self.action_repeat < self.segment:
+            raise ValueError(f"--feedback-window {self.feedback_window} frames holds less than one segment ({self.segment} "
+                             f"env steps of {self.action_repeat} frames)")
         if self.reward_model:
             from rlaif.reward import check_reward_input
 
@@ -294,7 +310,8 @@ class TrainPolicyConfig:
                               normalise=self.reward_normalise and self.reward_scale is None,
                               reward_std=self.reward_std,
                               reward_scale=1.0 if self.reward_scale is None else self.reward_scale, lr=self.reward_lr,
-                              batch_size=self.reward_batch)
+                              batch_size=self.reward_batch,
+                              window=None if self.feedback_window is None else self.feedback_window // ar)
 
     # env steps, the unit of the collector
     @property
@@ -360,7 +377,8 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
     labeller = make_teacher(config.teacher, task=config.task, cache=out / "feedback" / "labels.jsonl",
                             seed=config.seed, mistake_rate=config.mistake_rate, skip_threshold=config.skip_threshold,
                             myopic_fraction=config.myopic_fraction, oracle_margin=config.oracle_margin,
-                            oracle_rule=config.oracle_rule, pixels_key="pixels" if config.teacher_frames or
+                            oracle_rule=config.oracle_rule, oracle_temperature=config.oracle_temperature,
+                            pixels_key="pixels" if config.teacher_frames or
                             config.reward_input == "pixels" else "observation",
                             critic_run=config.critic_run,
                             critic_checkpoint=config.critic_checkpoint, critic_verdict=config.critic_verdict,

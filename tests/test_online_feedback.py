@@ -86,6 +86,20 @@ def test_sample_segments_are_consecutive_steps_of_one_episode(streams):
         rb.sample_segments(4, 13)
 
 
+@pytest.mark.parametrize("streams", [1, 2])
+def test_a_query_window_draws_only_the_latest_episodes(streams):
+    rb = _replay(streams=streams)  # 6 episodes of 12 steps per stream, episode e's pixel and reward = e
+    pairs = rb.sample_segments(200, 5, generator=torch.Generator().manual_seed(0), window=24)
+    episodes = torch.cat([pairs[s, "pixels"][:, :, 0, 0, 0].long() for s in ("segment_0", "segment_1")])
+    assert set(episodes.unique().tolist()) == {4, 5}  # the last 24 rows of each stream: its last 2 episodes
+    whole = rb.sample_segments(200, 5, generator=torch.Generator().manual_seed(0))
+    assert len(whole["segment_0", "pixels"][:, :, 0, 0, 0].unique()) == 6
+    with pytest.raises(ValueError, match="must hold one segment"):
+        rb.sample_segments(4, 5, window=4)
+    with pytest.raises(ValueError, match="feedback window"):
+        FeedbackConfig(segment=25, first_query=25, window=10)
+
+
 def test_select_pairs_follows_b_pref_rules():
     torch.manual_seed(0)
     model = RewardModel(RewardModelConfig(channels=4, hidden=8, ensemble_size=3)).eval()
@@ -366,6 +380,10 @@ def test_online_arguments_are_checked_before_any_work(tmp_path):
         TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", feedback_start=20, segment=25)
     with pytest.raises(ValueError, match="--teacher remote needs --endpoint"):
         TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="remote")
+    with pytest.raises(ValueError, match="--feedback-window 40 frames holds less than one segment"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", segment=25, action_repeat=2, feedback_window=40)
+    assert TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", segment=25, action_repeat=2,
+                             feedback_window=5000).feedback_config().window == 2500
     critic = tmp_path / "critic"  # a critic fine-tuned on another view than the env's
     critic.mkdir()
     (critic / "critic.json").write_text(json.dumps({"backbone": "compact", "path": "x", "camera": "corner3"}))

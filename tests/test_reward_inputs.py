@@ -106,6 +106,73 @@ def test_the_segment_return_teacher_prefers_the_larger_summed_reward():
         make_teacher("oracle", task="reach", oracle_rule="median")
 
 
+def test_the_soft_return_teacher_gives_the_probability_and_its_fit_recovers_the_rewards_shape():
+    def segment(rewards):
+        r = torch.tensor(rewards, dtype=torch.float32).reshape(len(rewards), -1, 1)
+        return TensorDict({"next": {"env_reward": r}, "observation": torch.randn(*r.shape[:2], 39)}, r.shape[:2])
+
+    pairs = TensorDict({"segment_0": segment([[1, 1], [1, 2], [2, 2]]), "segment_1": segment([[0, 3], [3, 0], [0.5, 0.5]])},
+                       [3])
+    soft = CriticLabeller(ReturnBackend(temperature=2.0), pixels_key="observation")(pairs.clone())["preference"]
+    torch.testing.assert_close(soft, torch.sigmoid(torch.tensor([1.0, 0.0, -3.0]) / 2.0))
+    flipped = CriticLabeller(ReturnBackend(temperature=2.0, mistake_rate=1.0), pixels_key="observation")(pairs.clone())
+    torch.testing.assert_close(flipped["preference"], 1 - soft)
+    assert "temperature=2.0" in ReturnBackend(temperature=2.0).name and "temperature" not in ReturnBackend().name
+    teacher = make_teacher("oracle", task="reach", oracle_rule="return", oracle_temperature=5.0, pixels_key="observation")
+    assert teacher.backend.temperature == 5.0
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        ReturnBackend(temperature=0.0)
+
+    # a true per-step reward that is convex in the state (flat far away, steep near the top, as Meta-World's
+    # tolerance rewards): the hard verdicts fix only its order, and the tanh-bounded fit compresses the top;
+    # the soft labels give it back at 1 / temperature of its scale
+    torch.manual_seed(0)
+    n, t, temperature = 256, 5, 4.0
+    g = torch.Generator().manual_seed(1)
+
+    def steps():
+        obs = torch.zeros(n, t, 39)
+        obs[..., 0] = torch.randn(n, t, generator=g)  # the one feature the reward reads
+        return TensorDict({"observation": obs, "next": {"env_reward": 4 * torch.sigmoid(3 * obs[..., :1])}}, [n, t])
+
+    pairs = TensorDict({"segment_0": steps(), "segment_1": steps()}, [n])
+    test = steps()
+    truth = test["next", "env_reward"].reshape(-1)
+
+    def fit(backend):
+        labelled = CriticLabeller(backend, pixels_key="observation")(pairs.clone())
+        model = RewardModel(RewardModelConfig(hidden=32, depth=2, ensemble_size=2, input="state"))
+        train_on_labels(model, torch.optim.Adam(model.trainable_parameters(), lr=3e-3), labelled, max_epochs=80,
+                        target_accuracy=1.0, batch_size=64, generator=torch.Generator().manual_seed(0))
+        learnt = model.predict(model.input_of(test)).reshape(-1).detach()
+        slope = float(torch.linalg.lstsq(torch.stack([truth, torch.ones_like(truth)], 1), learnt[:, None]).solution[0])
+        return float(torch.corrcoef(torch.stack([learnt, truth]))[0, 1]), slope
+
+    hard_r, _ = fit(ReturnBackend())
+    soft_r, soft_slope = fit(ReturnBackend(temperature=temperature))
+    assert soft_r > 0.99 and soft_r > hard_r
+    assert soft_slope == pytest.approx(1 / temperature, rel=0.15)
+
+
+def test_soft_labels_count_by_their_direction():
+    from rlaif.reward.training import label_agreement
+
+    # the fit's accuracy: a soft label is right when the model's order matches the side it leans to
+    model = RewardModel(RewardModelConfig(hidden=8, depth=1, ensemble_size=1, input="state"))
+    seg0, seg1 = _steps(4, 3, pixels=False, seed=5), _steps(4, 3, pixels=False, seed=6)
+    with torch.no_grad():
+        better = (model.predict(model.input_of(seg1)).sum((1, 2)) > model.predict(model.input_of(seg0)).sum((1, 2)))
+    soft = torch.where(better, torch.tensor(0.8), torch.tensor(0.3))
+    out = PreferenceLoss(model)(TensorDict({"segment_0": seg0, "segment_1": seg1, "preference": soft}, [4]))
+    assert float(out["accuracy"]) == 1.0
+    out = PreferenceLoss(model)(TensorDict({"segment_0": seg0, "segment_1": seg1, "preference": 1 - soft}, [4]))
+    assert float(out["accuracy"]) == 0.0
+    agree = label_agreement(torch.tensor([0.9, 0.2, 0.5, 0.6]), torch.zeros(4, dtype=torch.bool),
+                            torch.tensor([1.0, 0.0, 1.0, 0.0]))
+    assert agree["agreement"] == 0.5 and agree["agreement_where_both_decide"] == pytest.approx(2 / 3)
+    assert agree["ties_on_decided"] == 1
+
+
 def test_fit_to_accuracy_stops_at_the_target_and_at_the_cap():
     torch.manual_seed(0)
     seg0, seg1 = _steps(32, 4, pixels=False, seed=3), _steps(32, 4, pixels=False, seed=4)

@@ -522,3 +522,18 @@ def test_a_state_run_keeps_simulator_states_that_render_its_segments_later(tmp_p
         renderer.env.set_sim_state(state.numpy())  # the stored state is the one the stored observation saw
         np.testing.assert_allclose(renderer.env._mw._get_obs()[:7], obs[:7].numpy(), atol=1e-5)
     renderer.close()
+
+
+def test_the_soft_oracle_is_refused_where_it_has_no_meaning():
+    """--oracle-temperature softens the segment-return teacher only; elsewhere it is refused before any work."""
+    from rlaif_recipes.train_policy import TrainPolicyConfig
+
+    ok = TrainPolicyConfig(agent="sac", reward="preference", teacher="oracle", oracle_rule="return",
+                           oracle_temperature=10.0, reward_input="state")
+    assert ok.oracle_temperature == 10.0
+    with pytest.raises(ValueError, match="needs --teacher oracle --oracle-rule return"):
+        TrainPolicyConfig(agent="sac", reward="preference", teacher="oracle", oracle_rule="dataset",
+                          oracle_temperature=10.0, reward_input="state")
+    with pytest.raises(ValueError, match="must be > 0"):
+        TrainPolicyConfig(agent="sac", reward="preference", teacher="oracle", oracle_rule="return",
+                          oracle_temperature=-1.0, reward_input="state")

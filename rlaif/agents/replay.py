@@ -241,9 +241,12 @@ class FrameReplay:
         return out
 
     # -------------------------------------------------------- segment pairs
-    def _segment_starts(self, s: int, length: int) -> torch.Tensor:
-        """Absolute rows of stream ``s`` that start ``length`` consecutive transitions of one episode."""
+    def _segment_starts(self, s: int, length: int, window: int | None = None) -> torch.Tensor:
+        """Absolute rows of stream ``s`` that start ``length`` consecutive transitions of one episode (within its
+        latest ``window`` rows, when given)."""
         lo, hi = max(0, self.written[s] - self.stream_capacity), self.written[s]
+        if window is not None:
+            lo = max(lo, hi - int(window))
         if hi - lo < length:
             return torch.empty(0, dtype=torch.long)
         first = self._get(s, torch.arange(lo, hi), ["first"])["first"].reshape(-1).long()
@@ -254,7 +257,8 @@ class FrameReplay:
 
     def sample_segments(self, num_pairs: int, length: int, generator: torch.Generator | None = None,
                         extra_keys: Sequence[NestedKey] = (), *, stride: int = 1,
-                        reduce: dict | None = None, keys: Sequence[NestedKey] | None = None) -> TensorDict:
+                        reduce: dict | None = None, keys: Sequence[NestedKey] | None = None,
+                        window: int | None = None) -> TensorDict:
         """``num_pairs`` pairs of ``length``-step segments of the stored episodes (PEBBLE's query candidates).
 
         Returns ``[N]`` with ``segment_0`` / ``segment_1`` (each ``[N, length // stride]``:
@@ -267,7 +271,8 @@ class FrameReplay:
         is reduced over each frame's ``stride`` steps by ``reduce[key]``:
         ``"max"``, ``"mean"`` or ``"last"`` (the default), as the trajectory
         store keeps god's-eye keys at its frame rate. The two segments of a pair
-        are drawn independently (they may come from the same episode, as in PEBBLE).
+        are drawn independently (they may come from the same episode, as in PEBBLE). ``window``: draw only from
+        each stream's latest ``window`` rows (PEBBLE queries the last ``max_size`` episodes).
         """
         keys = [self.frame_key] if keys is None else list(keys)
         stored = ([self.frame_key] if self.frame_key is not None else []) + [*self.obs_keys, "action"]
@@ -278,7 +283,9 @@ class FrameReplay:
         if stride < 1 or length % stride:
             raise ValueError(f"the segment length {length} must be a positive multiple of the stride {stride}")
         reduce = dict(reduce or {})
-        starts = [self._segment_starts(s, length) for s in range(self.streams)]
+        if window is not None and window < length:
+            raise ValueError(f"the window ({window} rows) must hold one segment ({length} steps)")
+        starts = [self._segment_starts(s, length, window) for s in range(self.streams)]
         sizes = torch.tensor([float(len(x)) for x in starts], dtype=torch.float64)
         if float(sizes.sum()) == 0:
             raise RuntimeError(f"FrameReplay.sample_segments: no episode has {length} stored transitions yet "

@@ -26,6 +26,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import math
 import os
 import random
 import threading
@@ -118,23 +119,38 @@ class ReturnBackend:
         equal_margin: sums closer than this are a tie (B-Pref's "equal" teacher; 0: only exact ties).
         mistake_rate: probability of flipping a decided label (B-Pref "mistake"), drawn from the pair's hash.
         seed: seed of the mistakes.
+        temperature: give the Bradley-Terry probability ``sigmoid((R1 - R0) / temperature)`` as a soft label
+            instead of the hard verdict (the expectation of B-Pref's stochastic teacher with ``beta = 1 /
+            temperature``). A hard verdict fixes the reward only up to a monotone map of the sums, which a fit
+            bounded by tanh compresses near the task's top; the probability also says by how much a segment is
+            better, so the fit recovers the true reward's shape, at ``1 / temperature`` of its scale. None: hard.
     """
 
     reads_frames = False
     """It judges from the stored rewards alone: the segments need no frames."""
 
-    def __init__(self, *, equal_margin: float = 0.0, mistake_rate: float = 0.0, seed: int = 0) -> None:
+    def __init__(self, *, equal_margin: float = 0.0, mistake_rate: float = 0.0, seed: int = 0,
+                 temperature: float | None = None) -> None:
         if equal_margin < 0 or not 0.0 <= mistake_rate <= 1.0:
             raise ValueError("need equal_margin >= 0 and 0 <= mistake_rate <= 1")
+        if temperature is not None and not temperature > 0:
+            raise ValueError(f"the return teacher's temperature must be > 0 (or None: hard labels), got {temperature}")
         self.equal_margin, self.mistake_rate, self.seed = equal_margin, mistake_rate, seed
-        self.name = f"return(equal={equal_margin},mistake={mistake_rate},seed={seed})"
+        self.temperature = None if temperature is None else float(temperature)
+        soft = "" if temperature is None else f",temperature={self.temperature}"
+        self.name = f"return(equal={equal_margin},mistake={mistake_rate},seed={seed}{soft})"
 
     def label(self, pairs: TensorDictBase, hashes: Sequence[str], segment_keys: tuple, pixels_key) -> list[Label]:
         r0, r1 = (pairs.get((k, "next", "env_reward")).reshape(len(hashes), -1).float().sum(1) for k in segment_keys)
         out = []
         for i, h in enumerate(hashes):
             diff = float(r1[i] - r0[i])
-            pref = 0.5 if abs(diff) <= self.equal_margin else float(diff > 0)
+            if abs(diff) <= self.equal_margin:
+                pref = 0.5
+            elif self.temperature is None:
+                pref = float(diff > 0)
+            else:
+                pref = 1.0 / (1.0 + math.exp(-diff / self.temperature))
             if pref != 0.5 and random.Random(f"{self.seed}:{h}").random() < self.mistake_rate:
                 pref = 1.0 - pref
             out.append(Label(pref, None))
@@ -364,20 +380,22 @@ def make_teacher(kind: str, *, task: str, cache: str | os.PathLike | None = None
                  critic_verdict: str = "generate", critic_swap: bool = False, endpoint: str | None = None,
                  remote_model: str | None = None, batch_size: int = 64,
                  oracle_margin: float | None = None, oracle_rule: str = "dataset",
-                 pixels_key="pixels") -> CriticLabeller:
+                 oracle_temperature: float | None = None, pixels_key="pixels") -> CriticLabeller:
     """The :class:`CriticLabeller` of a recipe's ``--critic`` / ``--teacher`` choice, with its label cache.
 
     ``oracle``: :class:`OracleBackend` with B-Pref's noise modes and, with ``oracle_margin``, the rule's tie
     margins (both; ``None`` keeps the dataset's rule, 0 decides every pair that differs at all, as PEBBLE's
     scripted teacher's ties); with ``oracle_rule="return"`` :class:`ReturnBackend`, PEBBLE's scripted teacher
-    (the larger summed true reward; ``oracle_margin`` its tie margin, ``mistake_rate`` its noise);
+    (the larger summed true reward; ``oracle_margin`` its tie margin, ``mistake_rate`` its noise,
+    ``oracle_temperature`` its soft labels);
     ``criticgpt``: a ``rlaif finetune`` run
     (:class:`~rlaif.critic.backend.CriticGPTBackend`, batched); ``remote``: an OpenAI-compatible endpoint.
     """
     if oracle_rule not in ORACLE_RULES:
         raise ValueError(f"oracle_rule must be one of {', '.join(ORACLE_RULES)}, got {oracle_rule!r}")
     if kind == "oracle" and oracle_rule == "return":
-        backend = ReturnBackend(equal_margin=oracle_margin or 0.0, mistake_rate=mistake_rate, seed=seed)
+        backend = ReturnBackend(equal_margin=oracle_margin or 0.0, mistake_rate=mistake_rate, seed=seed,
+                                temperature=oracle_temperature)
     elif kind == "oracle":
         rule = PreferenceRule() if oracle_margin is None else PreferenceRule(time_margin=oracle_margin,
                                                                              progress_margin=oracle_margin)

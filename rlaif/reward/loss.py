@@ -122,6 +122,6 @@ class PreferenceLoss(LossModule):
         with torch.no_grad():
             mean_logit = logits.mean(0)
             decided = y != 0.5
-            correct = ((mean_logit > 0).float() == y)[decided]
+            correct = ((mean_logit > 0) == (y > 0.5))[decided]  # a soft label's direction
             accuracy = correct.float().mean() if bool(decided.any()) else torch.tensor(float("nan"))
         return TensorDict({"loss_reward": loss, "accuracy": accuracy, "logit_abs": mean_logit.abs().mean()}, [])

@@ -81,6 +81,10 @@ class FeedbackConfig:
     disagreement is noise)."""
     candidate_factor: int = 4
     """Candidates drawn per kept pair for ``disagreement`` / ``entropy`` (B-Pref's ``large_batch``)."""
+    window: int | None = None
+    """Draw the query candidates from the latest ``window`` env steps of each replay stream only (PEBBLE queries
+    the last ``max_size`` = 100 episodes, a small part of its 1M-step runs; late in a run the agent's recent
+    segments are the near-success ones whose order it still needs). None: the whole replay."""
     max_epochs: int = 20
     target_accuracy: float = 0.97
     fit_frames: int | None = None
@@ -118,6 +122,8 @@ class FeedbackConfig:
         if self.fit_frames is not None and not 1 <= self.fit_frames <= self.segment // self.frame_stride:
             raise ValueError(f"fit_frames must lie in [1, {self.segment // self.frame_stride}] (the segment's "
                              f"frames), got {self.fit_frames}")
+        if self.window is not None and self.window < self.segment:
+            raise ValueError(f"feedback window ({self.window} steps) must hold one segment ({self.segment} steps)")
         if self.heldout_pairs < 0:
             raise ValueError(f"feedback heldout_pairs must be >= 0, got {self.heldout_pairs}")
         if self.first_query < self.segment:
@@ -144,14 +150,14 @@ def _member_probabilities(model: RewardModel, pairs: TensorDict, chunk: int = 64
 
 
 def draw_segment_pairs(replay, n: int, segment: int, *, stride: int, generator: torch.Generator,
-                       env_reward_scale: float = 1.0, keys=None) -> TensorDict:
+                       env_reward_scale: float = 1.0, keys=None, window: int | None = None) -> TensorDict:
     """``n`` query candidates from ``replay`` as the online rounds draw them: pairs of ``segment``-step segments
     (``FrameReplay.sample_segments``) with the per-step ``keys`` every ``stride`` steps (default: the replay's
     frames) and the oracle's god's-eye keys (:data:`ORACLE_KEYS`, reduced per frame by :data:`ORACLE_REDUCE`),
     the stored ``env_reward`` multiplied by ``env_reward_scale`` (``1 / action_repeat``: one step's reward, as
-    the rule expects)."""
+    the rule expects); ``window``: from each stream's latest ``window`` steps only."""
     pairs = replay.sample_segments(n, segment, generator=generator, extra_keys=ORACLE_KEYS, stride=stride,
-                                   reduce=ORACLE_REDUCE, keys=keys)
+                                   reduce=ORACLE_REDUCE, keys=keys, window=window)
     for seg in ("segment_0", "segment_1"):
         pairs[seg, "next", "env_reward"] = pairs[seg, "next", "env_reward"] * env_reward_scale
     return pairs
@@ -271,9 +277,10 @@ class OnlineFeedback:
         return self.norm
 
     # --------------------------------------------------------------- query
-    def _draw(self, replay, n: int, generator: torch.Generator) -> TensorDict:
+    def _draw(self, replay, n: int, generator: torch.Generator, window: int | None = None) -> TensorDict:
         return draw_segment_pairs(replay, n, self.config.segment, stride=self.config.frame_stride,
-                                  generator=generator, env_reward_scale=self.env_reward_scale, keys=self.keys)
+                                  generator=generator, env_reward_scale=self.env_reward_scale, keys=self.keys,
+                                  window=window)
 
     def query(self, replay, step: int) -> dict:
         """One round: draw, select, ask, refit, relabel ``replay``. Returns (and appends to ``rounds.jsonl``)
@@ -283,7 +290,7 @@ class OnlineFeedback:
         gen = torch.Generator().manual_seed(self.seed * 100_003 + n_round)
         selection = "uniform" if cfg.first_round_uniform and n_round == 0 else cfg.selection
         pool = n if selection == "uniform" else n * cfg.candidate_factor
-        candidates = self._draw(replay, pool, gen)
+        candidates = self._draw(replay, pool, gen, window=cfg.window)
         chosen = candidates[select_pairs(self.model, candidates, n, selection)]
         calls_before = self.labeller.backend_calls
         start = time.perf_counter()

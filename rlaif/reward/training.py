@@ -84,8 +84,10 @@ def label_agreement(labels: torch.Tensor, abstained: torch.Tensor, truth: torch.
     """How a teacher's labels compare with the ground truth on the pairs the truth decides.
 
     ``agreement`` counts the teacher's "comparable" (0.5) as a miss; ``agreement_where_both_decide`` leaves
-    those pairs out (ties carry no direction, so a reward model learns from the decided labels).
+    those pairs out (ties carry no direction, so a reward model learns from the decided labels). A soft label
+    (a probability) counts by its direction.
     """
+    labels = torch.where(labels == 0.5, labels, (labels > 0.5).float())
     decided = ~abstained & (truth != 0.5)
     both = decided & (labels != 0.5)
 
