@@ -144,7 +144,8 @@ class TrainPolicyConfig:
                                                     "sigmoid((R1 - R0) / T) of the summed dense rewards as a soft "
                                                     "label instead of the verdict, so the fit recovers the dense "
                                                     "reward's shape, not only its order (1/T of its scale per step; "
-                                                    "10 maps Meta-World's 0-10 into the tanh bound); unset: hard")
+                                                    "10 maps Meta-World's 0-10 into the tanh bound; measured to "
+                                                    "teach worse than the verdicts on reach); unset: hard")
     unsup_frames: int = cfg(0, "PEBBLE's unsupervised pre-training: frames after the seed phase learnt from the "
                                "state-entropy reward, then the critic is reset (sac only)")
     feedback_start: Optional[int] = cfg(None, "online: frames before the first query (default: seed_frames + "

@@ -122,6 +122,11 @@ def test_the_soft_return_teacher_gives_the_probability_and_its_fit_recovers_the_
     assert teacher.backend.temperature == 5.0
     with pytest.raises(ValueError, match="temperature must be > 0"):
         ReturnBackend(temperature=0.0)
+    far = TensorDict({"segment_0": segment([[0, 0]]), "segment_1": segment([[500, 500]])}, [1])
+    sharp = CriticLabeller(ReturnBackend(temperature=0.1), pixels_key="observation")
+    assert sharp(far.clone())["preference"].tolist() == [1.0]
+    flip = TensorDict({"segment_0": far["segment_1"], "segment_1": far["segment_0"]}, [1])
+    assert sharp(flip.clone())["preference"].tolist() == [0.0]  # exp(10000) would overflow
 
     # a true per-step reward that is convex in the state (flat far away, steep near the top, as Meta-World's
     # tolerance rewards): the hard verdicts fix only its order, and the tanh-bounded fit compresses the top;

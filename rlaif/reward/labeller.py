@@ -123,7 +123,9 @@ class ReturnBackend:
             instead of the hard verdict (the expectation of B-Pref's stochastic teacher with ``beta = 1 /
             temperature``). A hard verdict fixes the reward only up to a monotone map of the sums, which a fit
             bounded by tanh compresses near the task's top; the probability also says by how much a segment is
-            better, so the fit recovers the true reward's shape, at ``1 / temperature`` of its scale. None: hard.
+            better, so the fit recovers the true reward's shape, at ``1 / temperature`` of its scale (measured on
+            door-close replays), though a policy learnt worse from it on reach (the experiment record's E58-E59).
+            None: hard.
     """
 
     reads_frames = False
@@ -149,8 +151,9 @@ class ReturnBackend:
                 pref = 0.5
             elif self.temperature is None:
                 pref = float(diff > 0)
-            else:
-                pref = 1.0 / (1.0 + math.exp(-diff / self.temperature))
+            else:  # a sigmoid that does not overflow for a large |diff| / temperature
+                z = diff / self.temperature
+                pref = 1.0 / (1.0 + math.exp(-z)) if z >= 0 else math.exp(z) / (1.0 + math.exp(z))
             if pref != 0.5 and random.Random(f"{self.seed}:{h}").random() < self.mistake_rate:
                 pref = 1.0 - pref
             out.append(Label(pref, None))
