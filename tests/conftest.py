@@ -32,3 +32,15 @@ def cli_refusal(capsys, *argv):
     except SystemExit as exc:  # argparse's error path
         code = exc.code
     return code, capsys.readouterr().err
+
+
+def run_bench(script, *args, results, timeout=300):
+    """Run ``benchmarks/SCRIPT`` in a subprocess with its result files written under ``results``."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, RLAIF_BENCH_RESULTS=str(results))
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / script
+    return subprocess.run([sys.executable, str(path), *args], capture_output=True, text=True, timeout=timeout, env=env)

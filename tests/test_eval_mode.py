@@ -3,18 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "benchmarks" / "bench_eval_mode.py"
+from conftest import run_bench
 
 
 def _bench(*args, results):
-    env = dict(os.environ, RLAIF_BENCH_RESULTS=str(results))
-    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=240, env=env)
+    return run_bench("bench_eval_mode.py", *args, results=results, timeout=240)
 
 
 def test_eval_mode_reloads_the_final_agent_and_reads_it_both_ways(tmp_path):

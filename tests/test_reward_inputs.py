@@ -85,14 +85,20 @@ def test_the_input_contract_refuses_a_mismatched_model(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_the_segment_return_teacher_prefers_the_larger_summed_reward():
-    def segment(rewards):
-        r = torch.tensor(rewards, dtype=torch.float32).reshape(len(rewards), -1, 1)
-        return TensorDict({"next": {"env_reward": r}, "observation": torch.randn(*r.shape[:2], 39)}, r.shape[:2])
+def _return_segments(rewards):
+    """Segments ``[N, T]`` whose per-step dense rewards are ``rewards`` (what the return teacher reads)."""
+    r = torch.tensor(rewards, dtype=torch.float32).reshape(len(rewards), -1, 1)
+    return TensorDict({"next": {"env_reward": r}, "observation": torch.randn(*r.shape[:2], 39)}, r.shape[:2])
 
+
+def _three_pairs():
     # pair 0: 1 + 1 < 0 + 3 ; pair 1: equal sums ; pair 2: 2 + 2 > 0.5 + 0.5 (success does not enter)
-    pairs = TensorDict({"segment_0": segment([[1, 1], [1, 2], [2, 2]]), "segment_1": segment([[0, 3], [3, 0], [0.5, 0.5]])},
-                       [3])
+    return TensorDict({"segment_0": _return_segments([[1, 1], [1, 2], [2, 2]]),
+                       "segment_1": _return_segments([[0, 3], [3, 0], [0.5, 0.5]])}, [3])
+
+
+def test_the_segment_return_teacher_prefers_the_larger_summed_reward():
+    pairs = _three_pairs()
     labels = CriticLabeller(ReturnBackend(), pixels_key="observation")(pairs.clone())
     assert labels["preference"].tolist() == [1.0, 0.5, 0.0]
     margin = CriticLabeller(ReturnBackend(equal_margin=1.5), pixels_key="observation")(pairs.clone())
@@ -107,12 +113,7 @@ def test_the_segment_return_teacher_prefers_the_larger_summed_reward():
 
 
 def test_the_soft_return_teacher_gives_the_probability_and_its_fit_recovers_the_rewards_shape():
-    def segment(rewards):
-        r = torch.tensor(rewards, dtype=torch.float32).reshape(len(rewards), -1, 1)
-        return TensorDict({"next": {"env_reward": r}, "observation": torch.randn(*r.shape[:2], 39)}, r.shape[:2])
-
-    pairs = TensorDict({"segment_0": segment([[1, 1], [1, 2], [2, 2]]), "segment_1": segment([[0, 3], [3, 0], [0.5, 0.5]])},
-                       [3])
+    pairs = _three_pairs()
     soft = CriticLabeller(ReturnBackend(temperature=2.0), pixels_key="observation")(pairs.clone())["preference"]
     torch.testing.assert_close(soft, torch.sigmoid(torch.tensor([1.0, 0.0, -3.0]) / 2.0))
     flipped = CriticLabeller(ReturnBackend(temperature=2.0, mistake_rate=1.0), pixels_key="observation")(pairs.clone())
@@ -122,7 +123,7 @@ def test_the_soft_return_teacher_gives_the_probability_and_its_fit_recovers_the_
     assert teacher.backend.temperature == 5.0
     with pytest.raises(ValueError, match="temperature must be > 0"):
         ReturnBackend(temperature=0.0)
-    far = TensorDict({"segment_0": segment([[0, 0]]), "segment_1": segment([[500, 500]])}, [1])
+    far = TensorDict({"segment_0": _return_segments([[0, 0]]), "segment_1": _return_segments([[500, 500]])}, [1])
     sharp = CriticLabeller(ReturnBackend(temperature=0.1), pixels_key="observation")
     assert sharp(far.clone())["preference"].tolist() == [1.0]
     flip = TensorDict({"segment_0": far["segment_1"], "segment_1": far["segment_0"]}, [1])

@@ -4,18 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-SCRIPT = ROOT / "benchmarks" / "bench_reward_precision.py"
+from conftest import run_bench
 
 
 def _bench(*args, results):
-    env = dict(os.environ, RLAIF_BENCH_RESULTS=str(results))
-    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=300, env=env)
+    return run_bench("bench_reward_precision.py", *args, results=results, timeout=300)
 
 
 def test_the_designs_replay_the_runs_rounds_on_its_stream(tmp_path):
