@@ -158,3 +158,22 @@ def test_oracle_margin_zero_decides_the_pairs_the_dataset_rule_calls_comparable(
     pebble = make_teacher("oracle", task="reach", oracle_margin=0.0)(close.clone())
     assert rule["preference"].tolist() == [0.5] * 3
     assert pebble["preference"].tolist() == [1.0] * 3 and "progress_margin=0.0" in pebble["critic"]
+
+
+def test_pairs_without_the_hashed_key_or_the_true_reward_say_what_to_pass(tmp_path):
+    from rlaif.reward.labeller import ReturnBackend
+
+    states = _pairs(n=3).exclude(("segment_0", "pixels"), ("segment_1", "pixels"))
+    with pytest.raises(KeyError, match=r"identifies each pair by its segments.*batch has no.*segment_0.*pixels_key="):
+        CriticLabeller(OracleBackend())(states.clone())
+    for s in ("segment_0", "segment_1"):
+        states.set((s, "observation"), torch.randn(3, 10, 39))
+    out = CriticLabeller(OracleBackend(), pixels_key="observation")(states.clone())
+    assert torch.equal(out["preference"], torch.ones(3))
+    no_reward = states.exclude(("segment_0", "next", "env_reward"))
+    with pytest.raises(KeyError, match=r"sums each segment.s true reward.*env_reward.*OracleBackend"):
+        CriticLabeller(ReturnBackend(), pixels_key="observation")(no_reward)
+    other = tmp_path / "other.jsonl"
+    other.write_text(json.dumps({"id": 1, "score": 0.3}) + "\n")
+    with pytest.raises(ValueError, match=r"other.jsonl is not a label cache: a line lacks 'hash'"):
+        CriticLabeller(OracleBackend(), cache=other)

@@ -295,3 +295,70 @@ def test_float_frames_before_the_transform_say_what_to_change():
     # the model itself, called on float frames, says the same
     with pytest.raises(TypeError, match="raw uint8 frames.*before ToTensorImage"):
         model.predict(torch.zeros(1, 3, 32, 32))
+
+
+def test_the_transform_reads_the_models_own_key_moves_devices_and_resets_a_new_reward_key():
+    """in_key defaults to the model's input key; the model's inputs go to its device (no GPU here: the meta
+    device stands in); a reward written under a new key resets cleanly on an env whose reward spec lacks it."""
+
+    class OnMeta(MeanPixelReward):  # parameters on the meta device: inputs must arrive there
+        in_keys = ["rgb"]
+
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.ones(1, device="meta"))
+            self.seen = None
+
+        def forward(self, td):
+            self.seen = td.get("rgb").device
+            td.set("reward", torch.zeros(td.shape[0], 1))  # a meta tensor holds no values to copy back
+            return td
+
+    model = OnMeta()
+    t = RewardModelTransform(model)
+    assert t.in_keys == ["rgb"]
+    td = TensorDict({"action": torch.zeros(2, 4), "next": {"rgb": torch.zeros(2, 3, 8, 8, dtype=torch.uint8),
+                                                            "reward": torch.ones(2, 1)}}, [2])
+    out = t(td)
+    assert model.seen.type == "meta" and out["next", "reward"].device == torch.device("cpu")
+    # a state model's default key is the observation
+    assert RewardModelTransform(RewardModel(RewardModelConfig(input="state", hidden=8, depth=1))).in_keys == [
+        "observation"]
+    # a new reward key, and the env's reward kept under a key the env does not emit: reset and rollout work
+    env = TransformedEnv(_env(), RewardModelTransform(MeanPixelReward(), out_key="learned_reward",
+                                                      original_reward_key="kept"))
+    roll = env.rollout(2)
+    assert ("next", "learned_reward") in roll.keys(True) and "kept" not in roll.keys(True)
+
+
+def test_channels_last_frames_and_another_camera_say_what_to_change(tmp_path):
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=2))
+    hwc = TensorDict({"next": {"pixels": torch.zeros(2, 32, 32, 3, dtype=torch.uint8), "reward": torch.ones(2, 1)}},
+                     [2])
+    with pytest.raises(ValueError, match=r"channels-first frames \[\.\.\., 3, H, W\].*PermuteTransform"):
+        RewardModelTransform(model)(hwc)
+    save_reward_model(tmp_path, model, frames={"image_size": 32, "camera": "corner2", "frame_stride": 10})
+    loaded = load_reward_model(tmp_path)
+    with pytest.raises(ValueError, match=r"camera='corner2' frames, but this env gives camera='topview'"):
+        TransformedEnv(make_metaworld_env("reach", image_size=32, camera="topview", seed=0),
+                       RewardModelTransform(loaded)).rollout(1)
+    td = TransformedEnv(_env(32), RewardModelTransform(loaded)).rollout(2)
+    assert td["next", "reward"].shape == (2, 1)
+
+
+def test_a_broken_reward_model_directory_says_which_file(tmp_path):
+    import json
+
+    model = RewardModel(RewardModelConfig(channels=8, hidden=16, ensemble_size=2))
+    save_reward_model(tmp_path / "a", model)
+    meta = json.loads((tmp_path / "a" / "model.json").read_text())
+    meta["config"]["hidden"] = 32  # the weights are of another width
+    (tmp_path / "a" / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"does not match the architecture.*other shapes.*different models"):
+        load_reward_model(tmp_path / "a")
+    (tmp_path / "a" / "model.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"model.json is not a reward model's description \(JSONDecodeError"):
+        load_reward_model(tmp_path / "a")
+    (tmp_path / "a" / "model.json").write_text(json.dumps({"config": {"width": 3}}))
+    with pytest.raises(ValueError, match=r"is not a reward model's description \(TypeError"):
+        load_reward_model(tmp_path / "a")

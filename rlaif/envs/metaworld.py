@@ -87,7 +87,8 @@ class MetaWorldEnv(EnvBase):
         image_size: frame side, or ``(H, W)``. Defaults to 84.
         action_repeat: Meta-World steps per env step. Defaults to 1.
         from_pixels: render ``pixels``. Defaults to ``True``.
-        seed: seed for the task's random initial positions; ``set_seed`` re-seeds.
+        seed: seed for the task's random initial positions (``None``: Meta-World's seed 0, so two unseeded envs
+            start alike); ``set_seed`` re-seeds.
         random_init: sample new object/goal positions at each reset (Meta-World's
             ``_freeze_rand_vec=False``). Defaults to ``True``.
         terminate_on_success: end the episode (``terminated``) on success.

@@ -143,6 +143,11 @@ class ReturnBackend:
         self.name = f"return(equal={equal_margin},mistake={mistake_rate},seed={seed}{soft})"
 
     def label(self, pairs: TensorDictBase, hashes: Sequence[str], segment_keys: tuple, pixels_key) -> list[Label]:
+        for k in segment_keys:
+            if (k, "next", "env_reward") not in pairs.keys(True):
+                raise KeyError(f"the return teacher sums each segment's true reward, ({k!r}, 'next', 'env_reward'), "
+                               "which the pairs lack: draw them from a replay of a Meta-World env "
+                               "(make_metaworld_env writes env_reward) or use OracleBackend")
         r0, r1 = (pairs.get((k, "next", "env_reward")).reshape(len(hashes), -1).float().sum(1) for k in segment_keys)
         out = []
         for i, h in enumerate(hashes):
@@ -284,6 +289,10 @@ class LabelCache:
                         row = json.loads(line)
                     except json.JSONDecodeError:
                         continue  # a line cut by a kill: that pair is labelled again
+                    if not isinstance(row, dict) or "hash" not in row or "preference" not in row:
+                        raise ValueError(f"{self.path} is not a label cache: a line lacks 'hash' and 'preference' "
+                                         f"({line.strip()[:80]!r}); point cache= at a new file or at one "
+                                         "CriticLabeller wrote")
                     pref = ABSTAIN if row["preference"] is None else float(row["preference"])
                     self._labels[row["hash"]] = Label(pref, row.get("text"))
 
@@ -316,7 +325,9 @@ class CriticLabeller(Transform):
     Keyword Args:
         cache: JSON-lines label cache file (``None``: no cache).
         segment_keys: the two segment sub-TensorDicts.
-        pixels_key: the frames inside each segment.
+        pixels_key: the per-step entry of each segment that identifies a pair (hashed for the cache and the
+            mistakes) and that a critic reads: the frames; for a backend that reads no frames (the oracles), any
+            per-step key the segments have, e.g. ``"observation"``.
         preference_key: where the label is written.
         batch_size: pairs sent to the backend per call.
 
@@ -339,6 +350,12 @@ class CriticLabeller(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = tuple(self.in_keys)
+        missing = [k for k in keys if k not in tensordict.keys(True)]
+        if missing:
+            raise KeyError(f"CriticLabeller identifies each pair by its segments' {self.pixels_key!r} entries, but "
+                           f"the batch has no {missing}; it has {sorted(map(str, tensordict.keys(True, True)))}. Pass "
+                           "pixels_key=<a per-step key of the segments> (a backend that reads no frames, as the "
+                           "oracles, can be given pixels_key='observation')")
         hashes = pair_hashes(tensordict, keys, self.backend.name)
         labels: dict[int, Label] = {}
         todo, first = [], {}  # a pair drawn twice in one call is asked once

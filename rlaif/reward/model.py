@@ -314,8 +314,8 @@ def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None =
     """Write ``model.safetensors`` and ``model.json`` (config + ``extra``) into the directory ``path``.
 
     ``frames``: a pixel model's input contract, the frames it was trained on (``image_size``, ``camera``,
-    ``frame_stride``); :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse other
-    frames. The input kind (``config.input``) is saved with the config and checked by :func:`check_reward_input`.
+    ``frame_stride``); :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse frames of
+    another size or camera (the stride is recorded for the segments a teacher is shown, not checked per frame). The input kind (``config.input``) is saved with the config and checked by :func:`check_reward_input`.
     """
     from rlaif.utils.io import atomic_save_tensors, atomic_write_text
 
@@ -367,16 +367,27 @@ def load_reward_model(path: str | Path) -> RewardModel:
     meta_path, weights = path / "model.json", path / "model.safetensors"
     if not meta_path.exists() or not weights.exists():
         raise FileNotFoundError(f"{path} is not a reward model directory (needs model.json and model.safetensors)")
-    meta = json.loads(meta_path.read_text())
-    model = RewardModel(RewardModelConfig(**meta["config"]), in_key=meta["in_key"], out_key=meta["out_key"])
+    try:
+        meta = json.loads(meta_path.read_text())
+        model = RewardModel(RewardModelConfig(**meta["config"]), in_key=meta["in_key"], out_key=meta["out_key"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{meta_path} is not a reward model's description ({type(exc).__name__}: {exc}); it "
+                         "should be the model.json that save_reward_model (rlaif train-reward) wrote: retrain the "
+                         "reward model or restore the file") from None
     try:
         state = load_file(str(weights))
     except Exception as exc:  # safetensors' SafetensorError: truncated or not a safetensors file
         raise ValueError(f"{weights} is not a readable safetensors file ({exc}); it may be truncated by a killed "
                          "job: retrain the reward model (rlaif train-reward) or restore the file") from None
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"{weights} does not match the architecture in {meta_path}: "
-                         f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    shapes = [f"{k} {tuple(state[k].shape)} (expected {tuple(v.shape)})" for k, v in expected.items()
+              if k in state and state[k].shape != v.shape]
+    if missing or unexpected or shapes:
+        raise ValueError(f"{weights} does not match the architecture in {meta_path}: missing {missing[:5]}, "
+                         f"unexpected {unexpected[:5]}, other shapes {shapes[:3]}; the two files come from different "
+                         "models: retrain the reward model or restore the pair")
+    model.load_state_dict(state)
     model.frames = meta.get("frames")
     return model

@@ -24,6 +24,13 @@ def _reads_uint8_frames(model) -> bool:
     return bool(getattr(model, "frames", None)) or isinstance(model, (LIVReward, OfficialLIVReward))
 
 
+def _device_of(model) -> torch.device | None:
+    """The device of ``model``'s parameters (None when it has none)."""
+    params = getattr(model, "parameters", None)
+    first = next(iter(params()), None) if callable(params) else None
+    return None if first is None else first.device
+
+
 class RewardModelTransform(Transform):
     """Replace the env's reward by a reward model's prediction on the next frame (or state).
 
@@ -31,7 +38,11 @@ class RewardModelTransform(Transform):
     computed without gradients. A state reward model
     (``RewardModelConfig(input="state")`` or ``"state_action"``) reads
     ``("next", "observation")`` (``in_key`` defaults to it) and, for
-    ``state_action``, the step's ``action``: the env then need not render. The env's own reward is first copied to
+    ``state_action``, the step's ``action``: the env then need not render. The model's inputs are moved to the
+    device of its parameters and its reward back to the env's device, so a CUDA model scores a CPU simulator's
+    frames. A saved model's frames contract (``model.frames``: ``image_size``, ``camera``) is checked against the
+    env when the transform's specs are built (the camera of a Meta-World base env) and against each frame's size,
+    before any reward is computed. The env's own reward is first copied to
     ``("next", original_reward_key)`` (unless that key is already emitted by the
     env, as ``env_reward`` is by :func:`rlaif.envs.make_metaworld_env`), so it
     stays available for analysis. The reward spec becomes unbounded float32
@@ -46,8 +57,10 @@ class RewardModelTransform(Transform):
             has a ``predict(pixels)`` method (frames ``[N, 3, H, W]`` ->
             rewards ``[N, 1]``), as :class:`~rlaif.reward.RewardModel` does,
             that is called instead, sparing a TensorDict per step.
-        in_key: the frame key. Defaults to ``"pixels"``. rlaif's rewards read the env's uint8 frames: put this
-            transform before any that converts them (``ToTensorImage``), or point ``in_key`` at a key that keeps them.
+        in_key: the env's key the model reads. Defaults to the model's own first input key (``in_keys[0]``:
+            ``"pixels"`` for a frame reward, ``"observation"`` for a state one), else ``"pixels"``. rlaif's rewards
+            read the env's uint8 frames ``[..., 3, H, W]``: put this transform before any that converts them
+            (``ToTensorImage``), or point ``in_key`` at a key that keeps them.
         out_key: the reward key written. Defaults to ``"reward"``.
 
     Keyword Args:
@@ -56,7 +69,7 @@ class RewardModelTransform(Transform):
     Examples:
         >>> from torchrl.envs import TransformedEnv
         >>> from rlaif.envs import make_metaworld_env
-        >>> from rlaif.reward import RewardModel
+        >>> from rlaif.reward import RewardModel, RewardModelTransform
         >>> env = TransformedEnv(make_metaworld_env("reach", image_size=64, seed=0),
         ...                      RewardModelTransform(RewardModel()))
         >>> td = env.rollout(3)
@@ -64,9 +77,11 @@ class RewardModelTransform(Transform):
         (torch.Size([3, 1]), torch.Size([3, 1]))
     """
 
-    def __init__(self, reward_model: TensorDictModuleBase, in_key: NestedKey = "pixels", out_key: NestedKey = "reward",
-                 *, original_reward_key: NestedKey | None = "env_reward") -> None:
+    def __init__(self, reward_model: TensorDictModuleBase, in_key: NestedKey | None = None,
+                 out_key: NestedKey = "reward", *, original_reward_key: NestedKey | None = "env_reward") -> None:
         self._input = getattr(reward_model, "input", "pixels")
+        if in_key is None:
+            in_key = (list(getattr(reward_model, "in_keys", None) or ["pixels"]))[0]
         if self._input != "pixels" and in_key == "pixels":
             in_key = "observation"  # a state reward model reads the state the step reached (and the step's action)
         super().__init__(in_keys=[in_key], out_keys=[out_key])
@@ -90,17 +105,25 @@ class RewardModelTransform(Transform):
                 "transform before it converted them (e.g. ToTensorImage). Append RewardModelTransform before that "
                 f"transform, or have it write another key (ToTensorImage(in_keys=[{self.in_keys[0]!r}], "
                 "out_keys=['pixels_float'])) and keep in_key on the uint8 frames")
+        if _reads_uint8_frames(self.reward_model) and (pixels.ndim < 3 or pixels.shape[-3] != 3):
+            raise ValueError(f"RewardModelTransform read {self.in_keys[0]!r} of shape {tuple(pixels.shape)}, but "
+                             f"{type(self.reward_model).__name__} reads channels-first frames [..., 3, H, W]; for "
+                             "an env that gives [..., H, W, 3] (e.g. GymEnv(from_pixels=True)), append torchrl's "
+                             f"PermuteTransform((-1, -3, -2), in_keys=[{self.in_keys[0]!r}]) before it")
         if contract and contract.get("image_size") and tuple(pixels.shape[-2:]) != (contract["image_size"],) * 2:
             raise ValueError(f"the reward model was trained on {contract['image_size']}x{contract['image_size']} "
                              f"frames, but the env gives {pixels.shape[-2]}x{pixels.shape[-1]}; render at "
                              f"image_size={contract['image_size']} or retrain the reward model on these frames")
         flat = pixels.reshape(-1, *pixels.shape[-3:])
+        device = _device_of(self.reward_model)
+        if device is not None:
+            flat = flat.to(device)
         predict = getattr(self.reward_model, "predict", None)
         if callable(predict):  # the tensor fast path: no TensorDict built per step
             out = predict(flat)
         else:
             out = self.reward_model(TensorDict({self._model_in: flat}, batch_size=[flat.shape[0]])).get(self._model_out)
-        return out.reshape(*pixels.shape[:-3], 1).to(torch.float32)
+        return out.reshape(*pixels.shape[:-3], 1).to(pixels.device, torch.float32)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         reward_key = self.out_keys[0]
@@ -131,13 +154,16 @@ class RewardModelTransform(Transform):
             if action is None:
                 raise KeyError("RewardModelTransform: a state_action reward model needs the step's 'action'")
             steps.set("action", action)
-        return self.reward_model.predict(self.reward_model.input_of(steps)).to(torch.float32)
+        device = _device_of(self.reward_model)
+        x = self.reward_model.input_of(steps)
+        out = self.reward_model.predict(x if device is None else x.to(device))
+        return out.to(obs.device, torch.float32)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         # A key this transform adds to the observation spec must be emitted at reset too.
-        keep, parent = self.original_reward_key, self.parent
+        keep, parent, out = self.original_reward_key, self.parent, self.out_keys[0]
         if (keep is not None and parent is not None and keep not in parent.full_observation_spec.keys(True)
-                and keep not in tensordict_reset.keys(True)):
+                and keep not in tensordict_reset.keys(True) and out in parent.full_reward_spec.keys(True)):
             tensordict_reset.set(keep, parent.full_reward_spec[self.out_keys[0]].zero())
         return tensordict_reset
 
@@ -162,6 +188,11 @@ class RewardModelTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         keep = self.original_reward_key
         parent = self.parent
+        contract = getattr(self.reward_model, "frames", None)
+        if contract and parent is not None:  # a saved frame reward: the env's camera must be the one it learnt on
+            from rlaif.reward.model import check_frames
+
+            check_frames(contract, camera=getattr(getattr(parent, "base_env", parent), "camera", None))
         if keep is not None and keep not in observation_spec.keys(True) and parent is not None:
             reward_spec = parent.output_spec["full_reward_spec"]
             key = self.out_keys[0]
