@@ -58,6 +58,9 @@ flags() {
     # the oracle's soft labels, sigmoid((R1 - R0) / 10), and the agent's reward x10: the dense reward's shape and scale
     # E46's design with the queries drawn from the latest 5,000 frames (10 episodes) of the replay
     s_ret_scale1_l2048_w5000) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --feedback-window 5000" ;;
+    # E60's design with a reward MLP of 2 x 64 instead of 2 x 128: a refit's cost is its matmuls (E47: the same
+    # agreement offline at 0.42x the fitting time)
+    s_ret_scale1_l2048_w5000_h64) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --feedback-window 5000 --reward-hidden 64" ;;
     s_soft10_scale10_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --oracle-temperature 10 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 10" ;;
     pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
     *) echo "unknown design $1" >&2; return 1 ;;

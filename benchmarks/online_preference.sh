@@ -18,7 +18,8 @@
 #
 # ALPHA_LR is SAC's temperature learning rate in every row (default 0.0001, PEBBLE's; 0.001 lets the temperature
 # follow a reward of any scale within the run's 7K updates, E52, but lowers the dense row on these tasks, E53).
-# ONLINE_SCALE / ONLINE_PASSES change the online rows' design (default 1 / 50, E45's), ONLINE_ALPHA_END schedules
+# ONLINE_SCALE / ONLINE_PASSES / ONLINE_HIDDEN change the online rows' design (default 1 / 50 / 128, E45's; the
+# reward MLP's width), ONLINE_ALPHA_END schedules
 # their SAC temperature linearly from 0.1 to it over the run instead of learning it, ORACLE_TEMPERATURE gives the
 # oracle's soft labels (train-policy's --oracle-temperature; with ONLINE_SCALE equal to it the agent gets the learnt
 # reward at the dense reward's scale), ONLINE_WINDOW draws the online rows' queries from the replay's latest frames
@@ -39,6 +40,7 @@ CRITIC=${CRITIC:-}
 FRAMES=${FRAMES:-30000}
 SCALE=${ONLINE_SCALE:-1}    # the online reward: SCALE x the ensemble's tanh-bounded mean
 PASSES=${ONLINE_PASSES:-50}  # the most passes over the labels per refit
+HIDDEN=${ONLINE_HIDDEN:-128}  # the width of the online reward MLP's 2 layers
 ALPHA_LR=${ALPHA_LR:-0.0001}  # SAC's temperature learning rate, every row
 ALPHA_END=()  # the online rows' temperature schedule, when set
 [ -n "${ONLINE_ALPHA_END:-}" ] && ALPHA_END=(--online-alpha-end "$ONLINE_ALPHA_END")
@@ -84,7 +86,7 @@ fi
 rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$FRAMES" --seed-frames 2000 \
   --eval-every 3000 --eval-episodes 5 --final-eval-episodes 50 --rewards "$REWARDS" --online-teachers "$TEACHERS" \
   --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
-  --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden 128 \
+  --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden "$HIDDEN" \
   --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
   --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" "${SOFT[@]}" "${WINDOW[@]}" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
