@@ -315,7 +315,8 @@ def save_reward_model(path: str | Path, model: RewardModel, extra: dict | None =
 
     ``frames``: a pixel model's input contract, the frames it was trained on (``image_size``, ``camera``,
     ``frame_stride``); :class:`~rlaif.reward.RewardModelTransform` and ``rlaif train-policy`` refuse frames of
-    another size or camera (the stride is recorded for the segments a teacher is shown, not checked per frame). The input kind (``config.input``) is saved with the config and checked by :func:`check_reward_input`.
+    another size or camera (the stride is recorded for the segments a teacher is shown, not checked per frame).
+    The input kind (``config.input``) is saved with the config and checked by :func:`check_reward_input`.
     """
     from rlaif.utils.io import atomic_save_tensors, atomic_write_text
 
