@@ -374,7 +374,9 @@ def run(config: CompareRewardsConfig) -> dict:
                                           f"episodes each, with a bootstrap 95% interval over seeds; the last 5 "
                                           f"evaluations ({config.eval_episodes} episodes each) beside it; each row "
                                           "against the dense reward (ratio), sparse and LIV (differences), paired "
-                                          "by seed.")
+                                          "by seed. Seconds per run are each run's own; their ratio is a cost "
+                                          "figure only for runs that ran beside each other (a run copied from a "
+                                          "record was timed where it ran).")
     print(text)
     return payload
 
