@@ -27,9 +27,9 @@ def bootstrap_ci(values, *, n: int = 10_000, seed: int = 0) -> list[float]:
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
-def reward_correlation(run: Path) -> dict | None:
-    """The final reward model of an online ``run`` against the dense reward over its checkpointed replay rows:
-    Spearman and Pearson correlations over all rows and over the first and last thirds (by write order)."""
+def learnt_on_replay(run: Path):
+    """An online ``run``'s final reward model over its checkpointed replay rows (the episodes' first rows left
+    out): ``(rows, learnt)``, the rows as a TensorDict and the model's reward on each; None without them."""
     import torch
     from safetensors.torch import load_file
     from tensordict import TensorDict
@@ -45,7 +45,20 @@ def reward_correlation(run: Path) -> dict | None:
         rows.set(tuple(k.split("/")), v)
     rows = rows[~rows["first"].squeeze(-1)]
     model = load_reward_model(run / "reward_model")
-    learnt = model.predict(model.input_of(rows)).squeeze(-1).double()
+    with torch.no_grad():
+        learnt = model.predict(model.input_of(rows)).squeeze(-1).double()
+    return rows, learnt
+
+
+def reward_correlation(run: Path) -> dict | None:
+    """The final reward model of an online ``run`` against the dense reward over its checkpointed replay rows:
+    Spearman and Pearson correlations over all rows and over the first and last thirds (by write order)."""
+    import torch
+
+    loaded = learnt_on_replay(run)
+    if loaded is None:
+        return None
+    rows, learnt = loaded
     dense = rows["env_reward"].squeeze(-1).double()
 
     def corr(a, b):

@@ -72,3 +72,23 @@ def test_online_design_summary_reads_the_policy_entropy_by_third(tmp_path):
     got = module.entropy_by_third(tmp_path / "run")
     assert got == {"entropy_thirds": [3.0, 1.0, -3.0], "alpha_last": 0.01}
     assert module.entropy_by_third(tmp_path / "missing") is None
+
+
+def test_reward_by_distance_bins_the_learnt_reward_by_hand_goal_distance():
+    """benchmarks/bench_reward_by_distance.py's by_distance: rows binned by the hand (obs[0:3]) to goal (obs[36:39])
+    distance, each bin's learnt mean and spread and dense mean; empty bins left out."""
+    import pytest
+    import torch
+    from tensordict import TensorDict
+
+    spec = importlib.util.spec_from_file_location("bench_reward_by_distance",
+                                                  ROOT / "benchmarks" / "bench_reward_by_distance.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    obs = torch.zeros(4, 39)
+    obs[:, 0] = torch.tensor([0.01, 0.03, 0.04, 0.5])  # hand x; the goal at the origin
+    rows = TensorDict({"observation": obs, "env_reward": torch.tensor([[10.0], [8.0], [6.0], [1.0]])}, [4])
+    bins = module.by_distance(rows, torch.tensor([1.0, 0.5, 0.3, -1.0], dtype=torch.float64), bins=(0, 0.02, 0.05, 0.1, 1))
+    assert [(b["from_m"], b["rows"]) for b in bins] == [(0, 1), (0.02, 2), (0.1, 1)]
+    assert bins[1]["learnt_mean"] == pytest.approx(0.4) and bins[1]["learnt_std"] == pytest.approx(0.1)
+    assert bins[1]["dense_mean"] == pytest.approx(7.0) and bins[2]["share"] == pytest.approx(0.25)
