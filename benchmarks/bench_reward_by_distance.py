@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import print_table, write_json  # noqa: E402
-from online_design_summary import learnt_on_replay  # noqa: E402
+from online_design_summary import REPLAY_STREAM, learnt_on_replay  # noqa: E402
 
 BINS = (0.0, 0.02, 0.05, 0.08, 0.12, 0.2, 0.3, np.inf)
 """Bin edges of the hand-goal distance in metres (reach's success radius is 0.05)."""
@@ -48,18 +48,14 @@ def main(argv=None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="finished online train-policy runs")
     parser.add_argument("--out-name", default="reward_by_distance", help="benchmarks/results/<out-name>.json")
     args = parser.parse_args(argv)
-    for run in args.runs:
-        if not (run / "reward_model" / "model.json").exists():
-            print(f"error: {run} has no reward_model/model.json: give a finished online run (oracle-online or "
-                  "critic-online)", file=sys.stderr)
+    for run in args.runs:  # every run checked before any is read
+        if not (run / "reward_model" / "model.json").exists() or not (run / REPLAY_STREAM).exists():
+            print(f"error: {run} lacks reward_model/model.json or its checkpointed replay ({REPLAY_STREAM}): give a "
+                  "finished online run (oracle-online or critic-online) whose checkpoint was kept", file=sys.stderr)
             return 2
     results = {}
     for run in args.runs:
         loaded = learnt_on_replay(run)
-        if loaded is None:
-            print(f"error: {run} has no checkpointed replay (checkpoint/latest/replay): it was not kept",
-                  file=sys.stderr)
-            return 2
         name = "/".join(run.resolve().parts[-3:])  # TASK/REWARD/seedN: no machine path in the results
         results[name] = bins = by_distance(*loaded)
         print(name)

@@ -27,6 +27,10 @@ def bootstrap_ci(values, *, n: int = 10_000, seed: int = 0) -> list[float]:
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
+REPLAY_STREAM = Path("checkpoint") / "latest" / "replay" / "stream_0.safetensors"
+"""Where a run keeps its replay rows, relative to the run."""
+
+
 def learnt_on_replay(run: Path):
     """An online ``run``'s final reward model over its checkpointed replay rows (the episodes' first rows left
     out): ``(rows, learnt)``, the rows as a TensorDict and the model's reward on each; None without them."""
@@ -36,7 +40,7 @@ def learnt_on_replay(run: Path):
 
     from rlaif.reward import load_reward_model
 
-    stream = run / "checkpoint" / "latest" / "replay" / "stream_0.safetensors"
+    stream = run / REPLAY_STREAM
     if not (run / "reward_model" / "model.json").exists() or not stream.exists():
         return None
     flat = load_file(str(stream))

@@ -18,12 +18,11 @@
 #
 # ALPHA_LR is SAC's temperature learning rate in every row (default 0.0001, PEBBLE's; 0.001 lets the temperature
 # follow a reward of any scale within the run's 7K updates, E52, but lowers the dense row on these tasks, E53).
-# ONLINE_SCALE / ONLINE_PASSES / ONLINE_HIDDEN change the online rows' design (default 1 / 50 / 128, E45's; the
-# reward MLP's width), ONLINE_ALPHA_END schedules
-# their SAC temperature linearly from 0.1 to it over the run instead of learning it, ORACLE_TEMPERATURE gives the
-# oracle's soft labels (train-policy's --oracle-temperature; with ONLINE_SCALE equal to it the agent gets the learnt
-# reward at the dense reward's scale), ONLINE_WINDOW draws the online rows' queries from the replay's latest frames
-# (train-policy's --feedback-window); a changed design needs its
+# ONLINE_SCALE / ONLINE_PASSES / ONLINE_HIDDEN (the reward MLP's width) change the online rows' design (defaults 1 / 50
+# / 128, E45's), ONLINE_ALPHA_END schedules their SAC temperature linearly from 0.1 to it over the run instead of
+# learning it, ORACLE_TEMPERATURE gives the oracle's soft labels (train-policy's --oracle-temperature; with
+# ONLINE_SCALE equal to it the agent gets the learnt reward at the dense reward's scale), ONLINE_WINDOW draws the
+# online rows' queries from the replay's latest frames (train-policy's --feedback-window); a changed design needs its
 # own OUT, RECORD (the record of finished runs, default benchmarks/results/online_preference/finished) and RESULTS
 # (where the tables and figures are copied, default benchmarks/results/online_preference).
 #

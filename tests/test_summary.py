@@ -74,7 +74,7 @@ def test_online_design_summary_reads_the_policy_entropy_by_third(tmp_path):
     assert module.entropy_by_third(tmp_path / "missing") is None
 
 
-def test_reward_by_distance_bins_the_learnt_reward_by_hand_goal_distance():
+def test_reward_by_distance_bins_the_learnt_reward_by_hand_goal_distance(tmp_path):
     """benchmarks/bench_reward_by_distance.py's by_distance: rows binned by the hand (obs[0:3]) to goal (obs[36:39])
     distance, each bin's learnt mean and spread and dense mean; empty bins left out."""
     import pytest
@@ -92,3 +92,6 @@ def test_reward_by_distance_bins_the_learnt_reward_by_hand_goal_distance():
     assert [(b["from_m"], b["rows"]) for b in bins] == [(0, 1), (0.02, 2), (0.1, 1)]
     assert bins[1]["learnt_mean"] == pytest.approx(0.4) and bins[1]["learnt_std"] == pytest.approx(0.1)
     assert bins[1]["dense_mean"] == pytest.approx(7.0) and bins[2]["share"] == pytest.approx(0.25)
+    (tmp_path / "reward_model").mkdir()
+    (tmp_path / "reward_model" / "model.json").write_text("{}")  # a model but no kept replay: refused first
+    assert module.main([str(tmp_path)]) == 2
