@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import rlaif  # noqa: F401  (selects the headless GL backend before torchrl imports mujoco)
 from rlaif_recipes._config import cfg, start_run
-from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
+from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, load_policy_factory, plan_episodes
 from rlaif.envs import ALL_TASKS, TEST_TASKS, TRAIN_TASKS, get_task
 from rlaif.utils import contact_sheet, write_video, write_png
 
@@ -32,7 +32,11 @@ class CollectConfig:
     episodes_per_task: int = cfg(3, "episodes recorded per task")
     qualities: tuple[float, ...] = cfg((0.0, 0.5, 1.0), "policy quality levels in [0, 1], cycled over episodes")
     seed: int = cfg(0, "base seed; each episode's seed derives from (seed, task, index)")
-    policy: str = cfg("graded", "'graded' (expert mixed with held random actions) or 'package.module:factory'")
+    policy: str = cfg("graded", "'graded' (expert mixed with held random actions), 'snapshots:DIR' (the SAC "
+                                "policies `rlaif train-policy --policy-snapshots` runs under DIR saved; the quality "
+                                "is the stage of training) or 'package.module:factory'")
+    first_index: int = cfg(0, "index of each task's first episode: past an earlier collection's, a second policy "
+                              "writes its episodes beside that one's in the same store")
     camera: str = cfg("corner2", "Meta-World camera")
     image_size: int = cfg(84, "frame side in pixels")
     frame_stride: int = cfg(5, "keep every k-th frame (state is kept at every step)")
@@ -47,6 +51,11 @@ class CollectConfig:
             self.tasks = tuple(TASK_SETS[self.tasks[0]])
         for task in self.tasks:
             get_task(task)  # an unknown name is refused here, with the closest valid ones
+        factory = load_policy_factory(self.policy)  # a bad spec, or snapshots missing a task, before any episode
+        missing = sorted(set(get_task(t).name for t in self.tasks) - set(getattr(factory, "tasks", self.tasks)))
+        if missing:
+            raise ValueError(f"--policy {self.policy} holds no snapshots of {', '.join(missing)}: train them with "
+                             "`rlaif train-policy --agent sac --policy-snapshots --task TASK`, or drop them from --tasks")
 
 
 def run(config: CollectConfig) -> dict:
@@ -54,7 +63,8 @@ def run(config: CollectConfig) -> dict:
 
     out = start_run(config)
     settings = RecordingSettings(config.camera, config.image_size, config.frame_stride, config.action_repeat)
-    specs = plan_episodes(config.tasks, config.episodes_per_task, config.qualities, config.seed)
+    specs = plan_episodes(config.tasks, config.episodes_per_task, config.qualities, config.seed,
+                          first_index=config.first_index)
     logger = CSVLogger(exp_name="collect", log_dir=str(out / "logs"))
     counter = {"n": 0}
 

@@ -115,6 +115,9 @@ class TrainPolicyConfig:
     sim_state: bool = cfg(False, "keep each step's simulator state in the replay (about 300 float64 numbers), so "
                                  "its segments can be rendered later without rendering every step (e.g. "
                                  "benchmarks/bench_segment_labels.py on a state-only run)")
+    policy_snapshots: bool = cfg(False, "sac: save the policy at every evaluation into OUT/policies (frame 0 "
+                                        "included), for `rlaif collect --policy snapshots:DIR`: trajectories "
+                                        "from every stage of training, as the seed paper collects its own")
     eval_video: bool = cfg(True, "write a video of the first episode of each evaluation")
     logger: str = cfg("csv", "csv | tensorboard | wandb")
     device: str = cfg("auto", "auto | cpu | cuda")
@@ -232,6 +235,9 @@ class TrainPolicyConfig:
             raise ValueError(f"--alpha-end schedules SAC's temperature down from --init-alpha "
                              f"({self.init_alpha}): it needs --agent sac and 0 <= alpha_end <= init_alpha, got "
                              f"{self.alpha_end} with --agent {self.agent}")
+        if self.policy_snapshots and self.agent != "sac":
+            raise ValueError("--policy-snapshots saves a state policy (--agent sac): a DrQ-v2 policy reads frame "
+                             "stacks, which `rlaif collect` does not render at every step")
         for k in ("frames", "image_size", "action_repeat", "batch_size", "update_every", "eval_every",
                   "eval_episodes", "frames_per_batch", "frame_stack", "n_step"):
             if getattr(self, k) < 1:
@@ -425,6 +431,8 @@ def run(config: TrainPolicyConfig) -> dict:
                       final_eval_episodes=config.final_eval_episodes,
                       eval_video=config.eval_video, action_repeat=config.action_repeat, seed=config.seed,
                       unsup_steps=config.unsup_frames // config.action_repeat,
+                      snapshot_meta={"task": get_task(config.task).name, "total_frames": config.frames,
+                                     "action_repeat": config.action_repeat} if config.policy_snapshots else None,
                       progress=config.progress, label=f"{config.agent}/{config.reward}")
     counters = train_policy_loop(envs, agent, replay, out, loop, logger=logger, feedback=feedback, device=device,
                                  eval_pixels=config.agent == "drqv2")

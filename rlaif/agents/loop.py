@@ -61,6 +61,10 @@ class LoopConfig:
     """PEBBLE's unsupervised pre-training: env steps after the seed phase in which the agent learns from the
     state-entropy reward (:class:`~rlaif.agents.exploration.StateEntropyReward`) instead of the run's reward;
     the critic is reset when they end. State-based agents only (the entropy is of the stored states)."""
+    snapshot_meta: dict | None = None
+    """Save the policy at every evaluation into ``OUT/policies`` with this metadata
+    (:func:`~rlaif.agents.snapshots.save_policy_snapshot`: the run's task, total frames and what rebuilds the actor);
+    None: no snapshots."""
     seed: int = 0
     progress: bool = True
     label: str = ""
@@ -175,6 +179,11 @@ def train_policy_loop(env_config: PolicyEnvConfig, agent, replay, out: str | Pat
             video = record_episode(agent.policy, render_env)
             render_env.close()
         metrics["frame"] = frame_now()
+        if loop.snapshot_meta is not None:
+            from rlaif.agents.snapshots import SNAPSHOT_DIR, save_policy_snapshot
+
+            save_policy_snapshot(out / SNAPSHOT_DIR, agent.policy, frame=frame_now(),
+                                 success_rate=metrics["success_rate"], meta=loop.snapshot_meta)
         counters["evals"].append(metrics)
         for k in ("success_rate", "return", "env_return"):
             if metrics[k] is not None:

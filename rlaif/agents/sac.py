@@ -20,7 +20,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from rlaif.agents.drqv2 import LinearSchedule
 
-__all__ = ["SACAgent", "make_sac_agent"]
+__all__ = ["SACAgent", "make_sac_actor", "make_sac_agent"]
 
 _MIN_ALPHA = 1e-8
 """The floor of a scheduled temperature (its log is stored; a schedule may end at 0)."""
@@ -81,6 +81,19 @@ class SACAgent:
                 self.loss.log_alpha.fill_(math.log(max(self.alpha_schedule(step), _MIN_ALPHA)))
 
 
+def make_sac_actor(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, depth: int = 3,
+                   obs_key: str = "observation") -> ProbabilisticActor:
+    """SAC's policy: an MLP writing ``loc`` and ``scale`` of a ``TanhNormal`` over ``action_spec``'s box (what
+    :func:`make_sac_agent` trains and :func:`~rlaif.agents.snapshots.load_policy_snapshot` rebuilds)."""
+    net = nn.Sequential(MLP(in_features=obs_dim, out_features=2 * action_spec.shape[-1], num_cells=[hidden] * depth,
+                            activation_class=nn.ReLU), NormalParamExtractor())
+    actor_module = TensorDictModule(net, in_keys=[obs_key], out_keys=["loc", "scale"])
+    return ProbabilisticActor(actor_module, in_keys=["loc", "scale"], spec=action_spec,
+                              distribution_class=TanhNormal,
+                              distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+                              return_log_prob=False)
+
+
 def make_sac_agent(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, depth: int = 3, gamma: float = 0.99,
                    lr: float = 3e-4, alpha_lr: float = 1e-4, init_alpha: float = 0.1, tau: float = 0.005,
                    alpha_end: float | None = None, alpha_steps: int | None = None,
@@ -98,13 +111,7 @@ def make_sac_agent(obs_dim: int, action_spec: Bounded, *, hidden: int = 256, dep
         torch.Size([2, 4])
     """
     action_dim = action_spec.shape[-1]
-    net = nn.Sequential(MLP(in_features=obs_dim, out_features=2 * action_dim, num_cells=[hidden] * depth,
-                            activation_class=nn.ReLU), NormalParamExtractor())
-    actor_module = TensorDictModule(net, in_keys=[obs_key], out_keys=["loc", "scale"])
-    policy = ProbabilisticActor(actor_module, in_keys=["loc", "scale"], spec=action_spec,
-                                distribution_class=TanhNormal,
-                                distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-                                return_log_prob=False)
+    policy = make_sac_actor(obs_dim, action_spec, hidden=hidden, depth=depth, obs_key=obs_key)
     qnet = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=[hidden] * depth, activation_class=nn.ReLU)
     qvalue = ValueOperator(qnet, in_keys=[obs_key, "action"])
     loss = SACLoss(policy, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=init_alpha,

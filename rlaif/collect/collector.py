@@ -59,15 +59,19 @@ class RecordingSettings:
                 "frame_stride": self.frame_stride, "action_repeat": self.action_repeat}
 
 
-def plan_episodes(tasks: Sequence[str], episodes_per_task: int, qualities: Sequence[float], seed: int) -> list[EpisodeSpec]:
+def plan_episodes(tasks: Sequence[str], episodes_per_task: int, qualities: Sequence[float], seed: int, *,
+                  first_index: int = 0) -> list[EpisodeSpec]:
     """The deterministic list of episodes for a collection run.
 
-    Episode ``i`` of a task gets quality ``qualities[i % len(qualities)]`` and a
-    seed derived from ``(seed, task, i)``, so adding tasks or episodes never
-    changes the episodes already planned.
+    Episode ``i`` of a task (``first_index`` <= ``i`` < ``first_index + episodes_per_task``) gets quality
+    ``qualities[i % len(qualities)]`` and a seed derived from ``(seed, task, i)``, so adding tasks or episodes
+    never changes the episodes already planned, and a second source (another policy) written into the same
+    store from a ``first_index`` past the first one's episodes adds episodes beside them.
     """
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
+    if first_index < 0:
+        raise ValueError(f"first_index must be >= 0, got {first_index}")
     if not qualities:
         raise ValueError("qualities must not be empty")
     for q in qualities:
@@ -77,22 +81,29 @@ def plan_episodes(tasks: Sequence[str], episodes_per_task: int, qualities: Seque
     for task in tasks:
         name = get_task(task).name
         task_index = ALL_TASKS.index(name)
-        for i in range(episodes_per_task):
+        for i in range(first_index, first_index + episodes_per_task):
             episode_seed = int(np.random.SeedSequence([int(seed), task_index, i]).generate_state(1)[0])
             specs.append(EpisodeSpec(name, i, float(qualities[i % len(qualities)]), episode_seed))
     return specs
 
 
 def load_policy_factory(spec: str) -> Callable[[str, float, int], Any]:
-    """``"graded"`` (the default expert/random mixture) or ``"package.module:function"``.
+    """``"graded"`` (the default expert/random mixture), ``"snapshots:DIR"`` or ``"package.module:function"``.
 
     The factory is called as ``factory(task, quality, seed)`` and returns a
     TensorDict module writing ``"action"`` from ``"observation"`` (any TorchRL
     policy, e.g. one loaded from a checkpoint). If it has ``reset(seed)``, that
-    is called before each episode.
+    is called before each episode. ``snapshots:DIR`` plays the SAC policies that
+    ``rlaif train-policy --policy-snapshots`` runs under ``DIR`` saved, the
+    quality read as the stage of training
+    (:class:`~rlaif.agents.snapshots.SnapshotFactory`; ``snapshots`` is reserved).
     """
     if spec == "graded":
         return _graded_factory
+    if spec.startswith("snapshots:"):
+        from rlaif.agents.snapshots import SnapshotFactory
+
+        return SnapshotFactory(spec.partition(":")[2])
     module_name, sep, attr = spec.partition(":")
     if not sep:
         raise ValueError(f"policy must be 'graded' or 'package.module:function', got {spec!r}")
