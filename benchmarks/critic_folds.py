@@ -128,6 +128,10 @@ def main() -> None:
                         help="frames shown per segment in the fold datasets (the 'more frames' lever)")
     parser.add_argument("--frame-stride", type=int, default=FOLD_DATASET["frame_stride"],
                         help="env steps between candidate frames (a multiple of the store's frame stride)")
+    parser.add_argument("--train-sources", default="",
+                        help="only these episode sources in the folds' training splits (e.g. 'graded': the scripted "
+                             "experts; default every source); the held-out folds keep every source, and with "
+                             "several the table reads each kind of pair (expert, agent, mixed)")
     parser.add_argument("--ceilings-only", action="store_true",
                         help="build the folds and report their ceilings (frame and instant oracles), train nothing")
     args = parser.parse_args()
@@ -145,7 +149,8 @@ def main() -> None:
         task_folds(TRAIN_TASKS, args.folds)
     except ValueError as exc:
         parser.error(str(exc))
-    dataset = {**FOLD_DATASET, "num_frames": args.num_frames, "frame_stride": args.frame_stride}
+    dataset = {**FOLD_DATASET, "num_frames": args.num_frames, "frame_stride": args.frame_stride,
+               "train_sources": tuple(args.train_sources.split(",")) if args.train_sources else None}
     candidates = FOLD_DATASET["segment_length"] // args.frame_stride + 1
     if not 1 <= args.num_frames <= candidates:
         parser.error(f"--num-frames {args.num_frames}: a segment of {FOLD_DATASET['segment_length']} steps at "
@@ -169,6 +174,7 @@ def main() -> None:
         return
     variants = args.variants.split(",")
     scores: dict[str, dict[int, list[float]]] = {v: {} for v in variants}
+    kinds: dict[str, dict[str, dict[int, list[float]]]] = {}  # variant -> pair kind -> seed -> per-fold accuracy
     runs = []
     for seed in seeds:
         for fold in folds:
@@ -177,7 +183,11 @@ def main() -> None:
                 scores[r["variant"]].setdefault(seed, []).append(acc)
                 runs.append({"variant": r["variant"], "seed": seed, "fold": fold["fold"], "heldout": acc,
                              "train": r["probe"]["train"]["accuracy"], "heldout_pairs": r["probe"]["test"]["pairs"],
+                             "heldout_per_kind": r["probe"]["test"].get("per_kind"),
                              "pretrain_seconds": r["pretrain_seconds"]})
+                for kind, rec in (r["probe"]["test"].get("per_kind") or {}).items():
+                    kinds.setdefault(r["variant"], {}).setdefault(kind, {}).setdefault(seed, []).append(
+                        rec["accuracy"])
     summary, rows = {}, []
     base = {s: statistics.mean(a) for s, a in scores["preset"].items()}
     for v in variants:
@@ -189,10 +199,17 @@ def main() -> None:
         tie = None if len(seeds) < 3 else v == "preset" or abs(statistics.mean(diffs)) <= max(spread, base_spread)
         summary[v] = {"per_seed": per_seed, "mean": statistics.mean(per_seed.values()), "spread": spread,
                       "vs_preset_per_seed": diffs, "vs_preset": statistics.mean(diffs), "tie": tie}
+        if v in kinds:  # the held-out folds' accuracy on each kind of pair, mean over folds then seeds
+            summary[v]["per_kind"] = {k: statistics.mean(statistics.mean(a) for a in by_seed.values())
+                                      for k, by_seed in sorted(kinds[v].items())}
         rows.append([v, summary[v]["mean"], spread, statistics.mean(diffs),
                      "n/a (< 3 seeds)" if tie is None else "tie" if tie else "differs",
                      " / ".join(f"{per_seed[s]:.3f}" for s in seeds)])
     print_table(["variant", "held-out folds (mean of seeds)", "seed spread", "- preset", "", "per seed"], rows)
+    for v in variants:
+        if "per_kind" in summary[v]:
+            print(f"{v}, held-out folds by pair kind: " + ", ".join(f"{k} {a:.3f}"
+                                                                    for k, a in summary[v]["per_kind"].items()))
     write_json(args.name, {**record, "seeds": seeds, "probe_tasks": args.probe_tasks or None,
                            "probe_pairs": args.probe_pairs or None, "baseline": "preset", "summary": summary,
                            "runs": runs})

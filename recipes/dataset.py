@@ -54,6 +54,9 @@ class DatasetRecipeConfig:
     test_tasks: tuple[str, ...] = cfg(TEST_TASKS, "held-out tasks (default: the registry's 5)")
     per_task_sets: tuple[str, ...] = cfg(("plate-slide-side", "button-press-topdown-wall", "button-press-hard"),
                                          "Table 1's per-task sets; a '-hard' suffix makes a hard-pairs set")
+    train_sources: tuple[str, ...] = cfg((), "only episodes of these sources in the train split (graded: the "
+                                             "scripted experts; snapshots: `rlaif collect --policy snapshots:DIR`); "
+                                             "empty: every episode. The other splits keep every source")
     # collection (used only when the store has to be collected)
     episodes_per_task: Optional[int] = cfg(None, "episodes collected per task")
     qualities: tuple[float, ...] = cfg((0.0, 0.25, 0.5, 0.75, 1.0), "policy quality levels, cycled over episodes")
@@ -134,6 +137,7 @@ def run(config: DatasetRecipeConfig) -> dict:
         train_tasks=tuple(config.train_tasks),
         test_tasks=tuple(config.test_tasks),
         per_task_sets=tuple(config.per_task_sets),
+        train_sources=tuple(config.train_sources) or None,
     )
     card = build_dataset(store, out, dataset_config, progress=config.progress, overwrite=config.overwrite)
     print(f"dataset at {out}: {card['samples_per_split']}; card {out / 'card.md'}")

@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 import shutil
@@ -106,6 +107,55 @@ def test_loader_roundtrip_matches_the_store(built, store):
     batch = collate([ds[i] for i in range(3)])
     assert batch["frames"].shape[0] == 3 and len(batch["prompt"]) == 3
     ds.verify()  # every mp4 decodes to K frames
+
+
+def test_agent_episodes_pair_beside_the_experts_and_can_be_kept_out_of_training(store, tmp_path):
+    """Snapshot episodes written from --first-index into a copy of the store: entries name each trajectory's
+    source; train_sources keeps them out of the train split and leaves the other splits' pairs as they were."""
+    import dataclasses
+
+    from rlaif.agents.sac import make_sac_actor
+    from rlaif.agents.snapshots import save_policy_snapshot
+    from rlaif.critic.diagnostics import verdict_record
+    from torchrl.data import Bounded
+
+    mixed = tmp_path / "store"
+    shutil.copytree(store, mixed)
+    for task in TRAIN:
+        torch.manual_seed(0)
+        actor = make_sac_actor(39, Bounded(-1.0, 1.0, (4,)), hidden=8, depth=1)
+        for frame in (0, 100):
+            save_policy_snapshot(tmp_path / "runs" / task / "policies", actor, frame=frame, success_rate=0.0,
+                                 meta={"task": task, "total_frames": 100, "action_repeat": 2})
+    collect_episodes(str(mixed), plan_episodes(TRAIN, 4, (0.0, 1.0), seed=0, first_index=8),
+                     settings=RecordingSettings(image_size=32, frame_stride=5), progress=False,
+                     policy=f"snapshots:{tmp_path / 'runs'}")
+    config = DatasetConfig(**{**CONFIG.__dict__, "per_task_sets": ()})
+    every, _, _ = plan_dataset(TrajectoryStore(mixed), config)
+    experts, _, _ = plan_dataset(TrajectoryStore(mixed), dataclasses.replace(config, train_sources=("graded",)))
+    kinds = {tuple(sorted(x.sources)) for x in every if x.split == "train"}
+    assert ("snapshots", "snapshots") in kinds and ("graded", "snapshots") in kinds
+    assert {x.sources for x in experts if x.split == "train"} == {("graded", "graded")}
+    def held_out(plan):  # the pairs, not their places in the frame bank
+        return [{k: v for k, v in x.record(None).items() if k != "segments"} for x in plan if x.split != "train"]
+
+    assert held_out(every) == held_out(experts)
+    assert all(x.record(None)["sources"] == list(x.sources) for x in every)
+    # the verdict's record reads each kind of pair when a split mixes them
+    entries = [x.record(None) for x in every if x.split == "train"]
+    truth = torch.tensor([e["verdict"] for e in entries])
+    ids = [i for i, e in enumerate(entries) if e["verdict"] != 0]
+    record = verdict_record(truth[ids], entries, ids)
+    assert record["accuracy"] == 1.0 and set(record["per_kind"]) >= {"graded", "graded+snapshots"}
+    assert sum(r["pairs"] for r in record["per_kind"].values()) == record["pairs"]
+    with pytest.raises(ValueError, match="two episodes of the sources snapshots"):
+        plan_dataset(TrajectoryStore(store), dataclasses.replace(config, train_sources=("snapshots",)))
+    # a build made before train_sources existed keeps its fingerprint
+    fields = dataclasses.asdict(CONFIG)
+    del fields["train_sources"]
+    from rlaif.data.builder import _jsonable
+
+    assert CONFIG.fingerprint() == hashlib.sha256(json.dumps(_jsonable(fields), sort_keys=True).encode()).hexdigest()[:16]
 
 
 def test_rebuild_with_other_config_is_refused(built, store):

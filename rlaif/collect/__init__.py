@@ -9,7 +9,7 @@ from rlaif.collect.collector import (
     record_episode,
 )
 from rlaif.collect.policies import GradedExpertPolicy, expert_policy
-from rlaif.collect.store import STORE_SCHEMA_VERSION, EpisodeMeta, StoreMismatchError, TrajectoryStore
+from rlaif.collect.store import STORE_SCHEMA_VERSION, EpisodeMeta, StoreMismatchError, TrajectoryStore, episode_source
 
 __all__ = [
     "EpisodeMeta",
@@ -20,6 +20,7 @@ __all__ = [
     "StoreMismatchError",
     "TrajectoryStore",
     "collect_episodes",
+    "episode_source",
     "expert_policy",
     "load_policy_factory",
     "plan_episodes",

@@ -33,7 +33,7 @@ from typing import Any, Iterator
 
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["STORE_SCHEMA_VERSION", "EpisodeMeta", "TrajectoryStore", "StoreMismatchError"]
+__all__ = ["STORE_SCHEMA_VERSION", "EpisodeMeta", "TrajectoryStore", "StoreMismatchError", "episode_source"]
 
 STORE_SCHEMA_VERSION = 1
 
@@ -66,6 +66,13 @@ class EpisodeMeta:
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> "EpisodeMeta":
         return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+
+
+def episode_source(policy: str) -> str:
+    """What kind of policy played an episode, from its ``EpisodeMeta.policy``: ``snapshots`` for
+    ``snapshots:DIR`` (SAC policies saved during training), otherwise the policy's name (``graded``, or a factory's
+    ``package.module:function``)."""
+    return "snapshots" if policy.startswith("snapshots:") else policy
 
 
 class TrajectoryStore:

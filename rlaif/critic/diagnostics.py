@@ -74,15 +74,24 @@ def _non_tie(entries: Sequence[dict]) -> list[int]:
     return [i for i, e in enumerate(entries) if e["verdict"] != 0]
 
 
+def pair_kind(entry: dict) -> str:
+    """The sources of a pair's two trajectories, sorted and joined (``graded``, ``graded+snapshots``,
+    ``snapshots``, ...; ``graded`` for entries written before datasets recorded their sources)."""
+    kinds = sorted(set(entry.get("sources", ("graded", "graded"))))
+    return "+".join(kinds)
+
+
 def verdict_record(said: torch.Tensor, entries: Sequence[dict], ids: Sequence[int]) -> dict:
-    """:func:`accuracy_record` of verdicts ``said`` for ``entries[ids]``, with ``per_task`` when they span tasks."""
+    """:func:`accuracy_record` of verdicts ``said`` for ``entries[ids]``, with ``per_task`` when they span tasks
+    and ``per_kind`` (:func:`pair_kind`) when they mix trajectory sources."""
     truth = torch.tensor([entries[i]["verdict"] for i in ids])
     right = (said == truth).tolist()
     out = accuracy_record(sum(right), len(ids))
-    tasks = [entries[i].get("task") for i in ids]
-    if len(set(tasks)) > 1:  # which task a split's ceiling is lost on
-        out["per_task"] = {t: accuracy_record(sum(r for r, u in zip(right, tasks) if u == t), tasks.count(t))
-                           for t in sorted(set(tasks))}
+    for key, labels in (("per_task", [entries[i].get("task") for i in ids]),  # which task the ceiling is lost on
+                        ("per_kind", [pair_kind(entries[i]) for i in ids])):  # expert pairs, agent pairs, mixed
+        if len(set(labels)) > 1:
+            out[key] = {t: accuracy_record(sum(r for r, u in zip(right, labels) if u == t), labels.count(t))
+                        for t in sorted(set(labels))}
     return out
 
 

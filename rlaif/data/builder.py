@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from rlaif.collect.store import TrajectoryStore
+from rlaif.collect.store import TrajectoryStore, episode_source
 from rlaif.data.outcome import (
     PreferenceRule, SegmentOutcome, ShownFrames, compare_outcomes, frame_oracle, preference_to_verdict,
     segment_outcome, shown_frames,
@@ -79,6 +79,10 @@ class DatasetConfig:
     analysis_style: str = "grounded"
     """``grounded`` (what the shown frames can show) or ``simulator`` (god's-eye figures), see
     :data:`~rlaif.data.templates.ANALYSIS_STYLES`."""
+    train_sources: tuple[str, ...] | None = None
+    """Only episodes of these sources (:func:`~rlaif.collect.episode_source`: ``graded``, ``snapshots``, ...) in
+    the ``train`` split; ``None``: every episode. The other splits keep every source, so designs that differ in
+    their training trajectories are scored on the same pairs."""
     seed: int = 0
     write_videos: bool = True
     """Write one mp4 per sample (the LLaVA media); the frame bank is always written."""
@@ -89,9 +93,16 @@ class DatasetConfig:
     def __post_init__(self) -> None:
         if self.analysis_style not in ANALYSIS_STYLES:
             raise ValueError(f"analysis_style must be one of {ANALYSIS_STYLES}, got {self.analysis_style!r}")
+        if self.train_sources is not None:
+            self.train_sources = tuple(self.train_sources)
+            if not self.train_sources:
+                raise ValueError("train_sources must name at least one source (None: every episode)")
 
     def fingerprint(self) -> str:
-        data = json.dumps(_jsonable(asdict(self)), sort_keys=True)
+        fields = asdict(self)
+        if fields["train_sources"] is None:  # the default: a build made before the field existed still resumes
+            del fields["train_sources"]
+        data = json.dumps(_jsonable(fields), sort_keys=True)
         return hashlib.sha256(data.encode()).hexdigest()[:16]
 
 
@@ -110,6 +121,7 @@ class PlannedSample:
     task: str
     segments: tuple[int, int]
     episodes: tuple[str, str]
+    sources: tuple[str, str]
     starts: tuple[int, int]
     length: tuple[int, int]
     outcomes: tuple[SegmentOutcome, SegmentOutcome]
@@ -134,6 +146,7 @@ class PlannedSample:
             "video": video,
             "segments": list(self.segments),
             "episodes": list(self.episodes),
+            "sources": list(self.sources),
             "starts": list(self.starts),
             "length": list(self.length),
             "preference": self.preference,
@@ -159,10 +172,12 @@ def _rng(seed: int, *keys: object) -> random.Random:
     return random.Random(int.from_bytes(digest[:8], "little"))
 
 
-def _groups(store: TrajectoryStore, config: DatasetConfig) -> list[SplitGroup]:
+def _groups(store: TrajectoryStore, config: DatasetConfig, metas: list) -> list[SplitGroup]:
     by_task: dict[str, list[str]] = defaultdict(list)
-    for meta in store.metas():
+    sources = {}
+    for meta in metas:
         by_task[meta.task].append(meta.episode_id)
+        sources[meta.episode_id] = episode_source(meta.policy)
     per_task = {s[: -len("-hard")] if s.endswith("-hard") else s: s for s in config.per_task_sets}
     for name in per_task:
         get_task(name)
@@ -182,13 +197,18 @@ def _groups(store: TrajectoryStore, config: DatasetConfig) -> list[SplitGroup]:
             n = max(2, int(round(frac * len(ids))))
             groups.append(SplitGroup(name, task, tuple(ids[start:start + n]), hard))
             start += n
-        groups.append(SplitGroup(base, task, tuple(ids[start:]), False))
+        rest = ids[start:]
+        if base == "train" and config.train_sources is not None:
+            rest = [i for i in rest if sources[i] in config.train_sources]
+        groups.append(SplitGroup(base, task, tuple(rest), False))
     for g in groups:
         if len(g.episode_ids) < 2:
             have = len(by_task.get(g.task, []))
+            only = (f" of the sources {', '.join(config.train_sources)}" if g.name == "train" and
+                    config.train_sources is not None else "")
             raise ValueError(
                 f"task {g.task!r} has {have} episodes in the store at {store.root}, too few to give split "
-                f"{g.name!r} two episodes of its own; collect more episodes (rlaif collect --episodes-per-task N)"
+                f"{g.name!r} two episodes{only} of its own; collect more episodes (rlaif collect --episodes-per-task N)"
             )
     return groups
 
@@ -212,7 +232,9 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
     store_stride = int(store.settings["frame_stride"])
     if config.frame_stride % store_stride:
         raise ValueError(f"frame_stride={config.frame_stride} must be a multiple of the store's {store_stride}")
-    groups = _groups(store, config)
+    metas = store.metas()
+    sources = {m.episode_id: episode_source(m.policy) for m in metas}
+    groups = _groups(store, config, metas)
     episodes: dict[str, Any] = {}
 
     def episode(eid: str):
@@ -281,6 +303,7 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
             samples.append(PlannedSample(
                 id=f"{g.name}-{g.task}-{found - 1:05d}", split=g.name, task=g.task,
                 segments=(seg_ids[0], seg_ids[1]), episodes=(picks[0][0], picks[1][0]),
+                sources=(sources[picks[0][0]], sources[picks[1][0]]),
                 starts=(picks[0][1], picks[1][1]), length=(picks[0][2], picks[1][2]), outcomes=outcomes,
                 shown=shown, descriptions=(d1, d2),
                 preference=cmp.preference, reason=cmp.reason, hard=cmp.hard, video_first=video_first,
