@@ -91,6 +91,7 @@ VARIANTS = {
     "preset-crop48": {"steps": 500, "weighting": "positions", "centre": True, "crop": 48},
     "preset-grid2": {"steps": 500, "weighting": "positions", "centre": True, "grid": 2},
     "preset-agnostic": {"steps": 500, "weighting": "positions", "centre": True, "agnostic": True},
+    "preset-diff": {"steps": 500, "weighting": "positions", "centre": True, "diff": "first"},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
@@ -113,7 +114,9 @@ reads both views' pooled features side by side (a store of 64 px makes the windo
 gives it twice the detail); ``grid``: the probe reads each view's features average-pooled on a ``grid x grid``
 layout of the frame instead of one token (spatial tokens); ``agnostic``: task-agnostic targets in place of two
 task-bound ones: the object's displacement from its episode's first frame (xyz) instead of its position, and the
-hand-object distance instead of the unscaled reward (progress, contact and success stay)."""
+hand-object distance instead of the unscaled reward (progress, contact and success stay); ``diff: first``: a
+second view of every frame, its difference from the first frame (of its episode in pretraining, of its segment's
+shown frames for the probe; :func:`difference_frames`): on the static background, what moved."""
 
 DEFAULT_SIZE = 64
 
@@ -184,9 +187,25 @@ def hand_of_pairs(ds: InstructionDataset, store) -> torch.Tensor:
     return torch.stack(out)
 
 
-def views(frames: torch.Tensor, hand: torch.Tensor | None, v: dict, size: int, matrix) -> list[torch.Tensor]:
-    """The frames as the variant's encoder sees them: the whole frame resized to ``size``, and with ``crop`` the
-    window around the projected hand (``hand``: xyz per frame) resized to ``size`` too."""
+def difference_frames(frames: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """uint8 ``frames - reference`` halved and centred on 128 (unchanged pixels grey): on Meta-World's static
+    background only what moved since the reference remains."""
+    return ((frames.short() - reference.short()) // 2 + 128).clamp(0, 255).to(torch.uint8)
+
+
+def first_frames(owner: torch.Tensor) -> torch.Tensor:
+    """For frames in episode order with ``owner`` (each frame's episode number): the index of each frame's
+    episode's first frame."""
+    first = torch.zeros(int(owner.max()) + 1, dtype=torch.long)
+    first.scatter_reduce_(0, owner.long(), torch.arange(len(owner)), reduce="amin", include_self=False)
+    return first[owner.long()]
+
+
+def views(frames: torch.Tensor, hand: torch.Tensor | None, v: dict, size: int, matrix,
+          reference: torch.Tensor | None = None) -> list[torch.Tensor]:
+    """The frames as the variant's encoder sees them: the whole frame resized to ``size``, with ``crop`` the
+    window around the projected hand (``hand``: xyz per frame) resized to ``size`` too, and with ``diff`` the
+    :func:`difference_frames` from ``reference`` (one per frame, or broadcast to them) resized likewise."""
     out = [resize(frames, size)]
     if v.get("crop"):
         from rlaif.envs import project_points
@@ -194,6 +213,8 @@ def views(frames: torch.Tensor, hand: torch.Tensor | None, v: dict, size: int, m
 
         centres = torch.from_numpy(project_points(matrix, hand.numpy() + TCP_OFFSET))
         out.append(resize(crop_around(frames, centres, v["crop"]), size, upscale=True))
+    if v.get("diff"):
+        out.append(resize(difference_frames(frames, reference), size))
     return out
 
 
@@ -206,10 +227,7 @@ def agnostic_targets(targets: torch.Tensor, owner: torch.Tensor) -> torch.Tensor
     (``owner``: each frame's episode number, frames in episode order) and the unscaled reward by the hand-object
     distance: what means the same in every task."""
     out = targets.clone()
-    first = torch.zeros(int(owner.max()) + 1, dtype=torch.long)
-    order = torch.arange(len(owner))
-    first.scatter_reduce_(0, owner.long(), order, reduce="amin", include_self=False)
-    out[:, OBJ] = targets[:, OBJ] - targets[first[owner.long()], OBJ]
+    out[:, OBJ] = targets[:, OBJ] - targets[first_frames(owner), OBJ]
     out[:, UNSCALED] = (targets[:, HAND] - targets[:, OBJ]).norm(dim=1)
     return out
 
@@ -258,6 +276,8 @@ def main() -> None:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown or names[0] != "preset":
         parser.error(f"variants must start with the baseline 'preset' and be among {sorted(VARIANTS)}; got {names}")
+    if any(VARIANTS[n].get("diff") and VARIANTS[n].get("extra") for n in names):
+        parser.error("a diff variant's reference frames are the dataset's own episodes': it takes no extra stores")
     meta, splits, data, store = load_validation(args.dataset, parser)
     torch.manual_seed(args.seed)
     train_ids = episodes_of(data["train"])
@@ -330,18 +350,19 @@ def main() -> None:
             records.append(done[name])
             continue
         size = v.get("size", DEFAULT_SIZE)
-        sized = {s: views(f, hands[s], v, size, matrix) for s, f in pairs.items()}
+        sized = {s: views(f, hands[s], v, size, matrix, reference=f[:, :, :1]) for s, f in pairs.items()}
         weights = weights_for(v.get("weighting", "rule"), targets.shape[1])
         start = time.perf_counter()
         members, checks = [], []
         if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
             x, y, grp = frames[fit], (agnostic_targets(targets, owner) if v.get("agnostic") else targets)[fit], groups[fit]
+            ref = frames[first_frames(owner)][fit] if v.get("diff") else None  # each episode's first stored frame
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
                 more = agnostic_targets(extra_targets, extra_owner) if v.get("agnostic") else extra_targets
                 x, y = torch.cat([x, extra_frames]), torch.cat([y, more])
                 grp = torch.cat([grp, extra_groups])
-            seen = views(x, y[:, HAND].double(), v, size, matrix)
+            seen = views(x, y[:, HAND].double(), v, size, matrix, reference=ref)
             x, y, grp = torch.cat(seen), y.repeat(len(seen), 1), grp.repeat(len(seen))
         bt = None
         if v.get("pairs"):  # training pairs of fitted episodes only: no held-out episode enters the pretraining

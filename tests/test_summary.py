@@ -95,3 +95,26 @@ def test_reward_by_distance_bins_the_learnt_reward_by_hand_goal_distance(tmp_pat
     (tmp_path / "reward_model").mkdir()
     (tmp_path / "reward_model" / "model.json").write_text("{}")  # a model but no kept replay: refused first
     assert module.main([str(tmp_path)]) == 2
+
+
+def test_vision_transfer_difference_views_show_what_moved():
+    """benchmarks/bench_vision_transfer.py's diff variant: each frame's difference from its episode's first frame
+    (pretraining) or its segment's first shown frame (the probe), grey where nothing moved, beside the frame."""
+    import torch
+
+    spec = importlib.util.spec_from_file_location("bench_vision_transfer",
+                                                  ROOT / "benchmarks" / "bench_vision_transfer.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    owner = torch.tensor([0, 0, 0, 1, 1, 2])
+    assert module.first_frames(owner).tolist() == [0, 0, 0, 3, 3, 5]
+    a = torch.full((1, 3, 4, 4), 100, dtype=torch.uint8)
+    b = a.clone()
+    b[..., 0, 0] = 200
+    d = module.difference_frames(torch.cat([a, b]), a)
+    assert d[0].unique().tolist() == [128] and d[1, :, 0, 0].tolist() == [178] * 3 and d[1, :, 1, 1].tolist() == [128] * 3
+    assert module.difference_frames(a, torch.full_like(a, 255)).min() == 50  # signed, halved: no wrap-around
+    pairs = torch.randint(0, 256, (2, 2, 3, 3, 64, 64), dtype=torch.uint8)
+    seen = module.views(pairs, None, module.VARIANTS["preset-diff"], 64, None, reference=pairs[:, :, :1])
+    assert len(seen) == 2 and seen[1].shape == pairs.shape and seen[1][:, :, 0].unique().tolist() == [128]
+    assert len(module.views(pairs, None, module.VARIANTS["preset"], 64, None)) == 1
