@@ -63,8 +63,8 @@ class LoopConfig:
     the critic is reset when they end. State-based agents only (the entropy is of the stored states)."""
     snapshot_meta: dict | None = None
     """Save the policy at every evaluation into ``OUT/policies`` with this metadata
-    (:func:`~rlaif.agents.snapshots.save_policy_snapshot`: the run's task, total frames and what rebuilds the actor);
-    None: no snapshots."""
+    (:func:`~rlaif.agents.snapshots.save_policy_snapshot`: the run's task, total frames and action repeat; the
+    actor's shape is read off its layers); None: no snapshots."""
     seed: int = 0
     progress: bool = True
     label: str = ""
