@@ -91,10 +91,14 @@ def reward_rows(results_dir: Path) -> list[str]:
             *_table(["on held-out episodes", *quality], rows)]
 
 
+POLICY_RESULTS = "online_preference_60k"
+"""The adopted design's policy comparison (E62: 60K frames, 8 seeds), ``benchmarks/results/<this>/results.json``."""
+
+
 def policy_rows(results_dir: Path) -> list[str]:
-    """Final success per reward and task, from ``online_preference/results.json``: its ``runs`` rows (``task``,
+    """Final success per reward and task, from :data:`POLICY_RESULTS`' ``results.json``: its ``runs`` rows (``task``,
     ``reward``, ``seed``, ``frames``, ``final_success``; a dict holding ``runs`` or the list itself)."""
-    path = results_dir / "online_preference" / "results.json"
+    path = results_dir / POLICY_RESULTS / "results.json"
     data = _load(path)
     runs = data["runs"] if isinstance(data, dict) else data
     tasks = list(dict.fromkeys(r["task"] for r in runs))

@@ -27,7 +27,8 @@ def test_readme_block_is_what_the_script_writes():
 
 def test_every_table_names_its_file():
     block = _summary().render()
-    for name in ("pipeline_cpu/", "reward_reach_metrics.json", "online_preference/results.json", "manifest.json"):
+    for name in ("pipeline_cpu/", "reward_reach_metrics.json", f"{_summary().POLICY_RESULTS}/results.json",
+                 "manifest.json"):
         assert name in block
 
 
@@ -49,9 +50,10 @@ def test_policy_rows_reads_the_runs_list_schema(tmp_path):
     runs = [{"task": t, "reward": w, "seed": s, "frames": 30000, "final_success": v, "eval_episodes": 5,
              "last5_success": v, "curve": [[0, 0.0], [30000, v]]}
             for t in ("reach", "reach-wall") for w, v in (("env", 0.8), ("oracle-online", 0.4)) for s in (0, 1)]
-    (tmp_path / "online_preference").mkdir()
+    where = tmp_path / _summary().POLICY_RESULTS
+    where.mkdir()
     for payload in ({"runs": runs}, runs):
-        (tmp_path / "online_preference" / "results.json").write_text(json.dumps(payload))
+        (where / "results.json").write_text(json.dumps(payload))
         lines = _summary().policy_rows(tmp_path)
         assert any(line.startswith("| env | 0.80 (2) | 0.80 (2) | 0.80 | 1.000x |") for line in lines), lines
         assert any(line.startswith("| oracle-online | 0.40 (2) | 0.40 (2) | 0.40 | 0.500x |") for line in lines), lines
