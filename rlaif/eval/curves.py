@@ -139,7 +139,7 @@ def _save(fig, path: str | Path, title: str | None, *, dpi: int) -> Path:
     import matplotlib.pyplot as plt
 
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, wrap=True)  # wrapped to the figure's width, not cut at its edges
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
