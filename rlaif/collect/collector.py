@@ -106,7 +106,7 @@ def load_policy_factory(spec: str) -> Callable[[str, float, int], Any]:
         return SnapshotFactory(spec.partition(":")[2])
     module_name, sep, attr = spec.partition(":")
     if not sep:
-        raise ValueError(f"policy must be 'graded' or 'package.module:function', got {spec!r}")
+        raise ValueError(f"policy must be 'graded', 'snapshots:DIR' or 'package.module:function', got {spec!r}")
     try:
         return getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
