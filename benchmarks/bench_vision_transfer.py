@@ -356,7 +356,7 @@ def main() -> None:
         members, checks = [], []
         if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
             x, y, grp = frames[fit], (agnostic_targets(targets, owner) if v.get("agnostic") else targets)[fit], groups[fit]
-            ref = frames[first_frames(owner)][fit] if v.get("diff") else None  # each episode's first stored frame
+            ref = frames[first_frames(owner)[fit]] if v.get("diff") else None  # each episode's first stored frame
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
                 more = agnostic_targets(extra_targets, extra_owner) if v.get("agnostic") else extra_targets
