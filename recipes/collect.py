@@ -41,6 +41,10 @@ class CollectConfig:
     image_size: int = cfg(84, "frame side in pixels")
     frame_stride: int = cfg(5, "keep every k-th frame (state is kept at every step)")
     action_repeat: int = cfg(1, "Meta-World steps per recorded step")
+    appearance: float = cfg(0.0, "render-time domain randomisation: each episode's colours and lights redrawn "
+                                 "at this strength in [0, 1] (seeded by the episode; physics unchanged); 0: off")
+    camera_jitter: float = cfg(0.0, "with --appearance: each episode's camera shifted by up to this many metres "
+                                    "per axis (at most 0.1)")
     workers: int = cfg(1, "parallel recording processes")
     max_videos: int = cfg(9, "at most this many episodes are written as mp4")
     sheet_columns: int = cfg(8, "frames per contact-sheet row")
@@ -51,6 +55,9 @@ class CollectConfig:
             self.tasks = tuple(TASK_SETS[self.tasks[0]])
         for task in self.tasks:
             get_task(task)  # an unknown name is refused here, with the closest valid ones
+        if not 0.0 <= self.appearance <= 1.0 or not 0.0 <= self.camera_jitter <= 0.1:
+            raise ValueError(f"--appearance must be in [0, 1] and --camera-jitter in [0, 0.1] metres, got "
+                             f"{self.appearance} and {self.camera_jitter}")
         factory = load_policy_factory(self.policy)  # a bad spec, or snapshots missing a task, before any episode
         missing = sorted(set(get_task(t).name for t in self.tasks) - set(getattr(factory, "tasks", self.tasks)))
         if missing:
@@ -62,7 +69,8 @@ def run(config: CollectConfig) -> dict:
     from torchrl.record.loggers import CSVLogger
 
     out = start_run(config)
-    settings = RecordingSettings(config.camera, config.image_size, config.frame_stride, config.action_repeat)
+    settings = RecordingSettings(config.camera, config.image_size, config.frame_stride, config.action_repeat,
+                                 appearance=config.appearance, camera_jitter=config.camera_jitter)
     specs = plan_episodes(config.tasks, config.episodes_per_task, config.qualities, config.seed,
                           first_index=config.first_index)
     logger = CSVLogger(exp_name="collect", log_dir=str(out / "logs"))

@@ -134,3 +134,39 @@ def test_sigkill_then_resume_gives_exactly_the_planned_episodes(tmp_path):
     n_frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     cap.release()
     assert n_frames == got.load(videos[0].stem)["frames"].shape[0]
+
+
+def test_appearance_randomisation_changes_frames_not_states(tmp_path):
+    """Render-time domain randomisation: the same episodes, other colours; seeded by the episode, so a rerun
+    redraws the same frames; the store records the strength and refuses a store of the model's own colours."""
+    specs = plan_episodes(["push"], 2, [1.0], seed=0)
+    jittered = RecordingSettings(image_size=32, frame_stride=50, appearance=0.5, camera_jitter=0.02)
+    collect_episodes(str(tmp_path / "plain"), specs, settings=SMALL, progress=False)
+    collect_episodes(str(tmp_path / "dr"), specs, settings=jittered, progress=False)
+    collect_episodes(str(tmp_path / "dr2"), specs[:1], settings=jittered, progress=False)
+    plain, dr, dr2 = (TrajectoryStore(tmp_path / n) for n in ("plain", "dr", "dr2"))
+    assert dr.settings["appearance"] == 0.5 and "appearance" not in plain.settings
+    firsts = []
+    for spec in specs:
+        a, b = plain.load(spec.episode_id), dr.load(spec.episode_id)
+        assert torch.equal(a["steps", "observation"], b["steps", "observation"])  # physics untouched
+        diff = (a["frames", "pixels"].float() - b["frames", "pixels"].float()).abs().mean()
+        assert diff > 5, diff  # the colours moved
+        firsts.append(b["frames", "pixels"][0])
+    assert not torch.equal(firsts[0], firsts[1])  # each episode draws its own appearance
+    assert torch.equal(dr2.load(specs[0].episode_id)["frames", "pixels"], dr.load(specs[0].episode_id)["frames", "pixels"])
+    with pytest.raises(StoreMismatchError, match="appearance"):
+        collect_episodes(str(tmp_path / "plain"), specs, settings=jittered, progress=False)
+
+
+def test_randomise_appearance_restores_and_refuses_bad_strengths():
+    env = make_metaworld_env("reach", from_pixels=False, image_size=32, seed=0)
+    env.reset()
+    own = env.render_frame()
+    env.randomise_appearance(3, 0.4)
+    assert (own.astype(float) - env.render_frame()).__abs__().mean() > 3
+    env.randomise_appearance(None)
+    assert (env.render_frame() == own).all()
+    with pytest.raises(ValueError, match="strength"):
+        env.randomise_appearance(0, 1.5)
+    env.close()

@@ -53,10 +53,18 @@ class RecordingSettings:
     image_size: int = 84
     frame_stride: int = 5
     action_repeat: int = 1
+    appearance: float = 0.0
+    """Render-time domain randomisation: each episode's colours and lights redrawn at this strength
+    (:meth:`~rlaif.envs.MetaWorldEnv.randomise_appearance`, seeded by the episode); 0: the model's own."""
+    camera_jitter: float = 0.0
+    """With ``appearance``: each episode's camera shifted by up to this many metres per axis."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"camera": self.camera, "image_size": [self.image_size, self.image_size],
-                "frame_stride": self.frame_stride, "action_repeat": self.action_repeat}
+        out = {"camera": self.camera, "image_size": [self.image_size, self.image_size],
+               "frame_stride": self.frame_stride, "action_repeat": self.action_repeat}
+        if self.appearance or self.camera_jitter:  # only when set: the stores recorded before keep their settings
+            out.update(appearance=self.appearance, camera_jitter=self.camera_jitter)
+        return out
 
 
 def plan_episodes(tasks: Sequence[str], episodes_per_task: int, qualities: Sequence[float], seed: int, *,
@@ -195,6 +203,8 @@ class _Recorder:
                 spec.task, camera=self.settings.camera, image_size=self.settings.image_size,
                 action_repeat=self.settings.action_repeat, from_pixels=False, seed=spec.seed,
             )
+        if self.settings.appearance or self.settings.camera_jitter:
+            self.env.randomise_appearance(spec.seed, self.settings.appearance, self.settings.camera_jitter)
         policy = self.factory(spec.task, spec.quality, spec.seed)
         episode, meta = record_episode(
             self.env, policy, spec, frame_stride=self.settings.frame_stride, policy_name=self.policy_name

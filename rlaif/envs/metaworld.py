@@ -216,6 +216,41 @@ class MetaWorldEnv(EnvBase):
         mujoco.mj_forward(m, scratch)
         return camera_matrix(m, scratch, m.camera(name).id, h, w)
 
+    def randomise_appearance(self, seed: int | None, strength: float = 0.3, camera_jitter: float = 0.0) -> None:
+        """Render-time domain randomisation: redraw the scene's colours, lights and (``camera_jitter`` > 0) this
+        env's camera position from ``seed``, around the model's own values; ``seed=None`` restores them. Physics
+        is untouched (only ``geom_rgba``, ``mat_rgba``, ``site_rgba``, the lights' colours and ``cam_pos`` change),
+        so an episode's states do not depend on it.
+
+        Each geom, material and site colour gets per-channel gains in ``[1 - strength, 1 + strength]`` and an
+        offset in ``[-strength / 4, strength / 4]`` (clipped to ``[0, 1]``); each light's diffuse and ambient
+        colour one gain in ``[1 - strength, 1 + strength]``; the camera a shift of up to ``camera_jitter`` metres
+        per axis (the view of a shifted camera differs from :meth:`camera_matrix`'s by that shift). Call it before
+        :meth:`reset` (the camera's pose is computed there)."""
+        if not 0.0 <= strength <= 1.0 or not 0.0 <= camera_jitter <= 0.1:
+            raise ValueError(f"appearance strength must be in [0, 1] and camera_jitter in [0, 0.1] metres, got "
+                             f"{strength} and {camera_jitter}")
+        m = self._mw.model
+        if not hasattr(self, "_appearance"):  # the model's own values, restored and jittered around
+            self._appearance = {k: getattr(m, k).copy() for k in
+                                ("geom_rgba", "mat_rgba", "site_rgba", "light_diffuse", "light_ambient", "cam_pos")}
+        base = self._appearance
+        for k, v in base.items():
+            getattr(m, k)[:] = v
+        if seed is None:
+            return
+        rng = np.random.default_rng(seed)
+        for k in ("geom_rgba", "mat_rgba", "site_rgba"):
+            rgb = base[k][:, :3]
+            gain = rng.uniform(1 - strength, 1 + strength, rgb.shape)
+            shift = rng.uniform(-strength / 4, strength / 4, (len(rgb), 1))
+            getattr(m, k)[:, :3] = np.clip(rgb * gain + shift, 0.0, 1.0)
+        for k in ("light_diffuse", "light_ambient"):
+            getattr(m, k)[:] = np.clip(base[k] * rng.uniform(1 - strength, 1 + strength, (len(base[k]), 1)), 0, 1)
+        if camera_jitter:
+            cam = m.camera(self.camera).id
+            m.cam_pos[cam] = base["cam_pos"][cam] + rng.uniform(-camera_jitter, camera_jitter, 3)
+
     def set_sim_state(self, state) -> None:
         """Put the simulator in the state :meth:`sim_state` returned (this task's), positions computed (no step
         taken). Changes this env's episode: use a separate env to render stored states (:class:`StateRenderer`)."""
