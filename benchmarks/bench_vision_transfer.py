@@ -92,6 +92,7 @@ VARIANTS = {
     "preset-grid2": {"steps": 500, "weighting": "positions", "centre": True, "grid": 2},
     "preset-agnostic": {"steps": 500, "weighting": "positions", "centre": True, "agnostic": True},
     "preset-diff": {"steps": 500, "weighting": "positions", "centre": True, "diff": "first"},
+    "preset-dr": {"steps": 500, "weighting": "positions", "centre": True, "appearance": True},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
@@ -116,7 +117,9 @@ layout of the frame instead of one token (spatial tokens); ``agnostic``: task-ag
 task-bound ones: the object's displacement from its episode's first frame (xyz) instead of its position, and the
 hand-object distance instead of the unscaled reward (progress, contact and success stay); ``diff: first``: a
 second view of every frame, its difference from the first frame (of its episode in pretraining, of its segment's
-shown frames for the probe; :func:`difference_frames`): on the static background, what moved."""
+shown frames for the probe; :func:`difference_frames`): on the static background, what moved; ``appearance``:
+render-time domain randomisation, the encoder pretrained and the probe fitted on ``--appearance-store``'s frames of
+the same training episodes (recorded with ``rlaif collect --appearance``), the held-out tasks read as rendered."""
 
 DEFAULT_SIZE = 64
 
@@ -185,6 +188,43 @@ def hand_of_pairs(ds: InstructionDataset, store) -> torch.Tensor:
             both.append(cache[eid][[start + t for t in shown["steps"]]])
         out.append(torch.stack(both))
     return torch.stack(out)
+
+
+def pairs_from_store(ds: InstructionDataset, store) -> torch.Tensor:
+    """The frames ``(N, 2, K, 3, H, W)`` of the dataset's pairs gathered from ``store`` at the pairs' shown steps:
+    the same episodes recorded another way (e.g. ``rlaif collect --appearance``)."""
+    cache, out = {}, []
+    for e in ds.entries:
+        both = []
+        for eid, start, shown in zip(e["episodes"], e["starts"], e["shown"]):
+            if eid not in cache:
+                if len(cache) > 64:
+                    cache.clear()
+                frames = store.load(eid)["frames"]
+                cache[eid] = (frames["pixels"], {s: i for i, s in enumerate(frames["step"].tolist())})
+            pixels, index = cache[eid]
+            both.append(pixels[[index[start + t] for t in shown["steps"]]])
+        out.append(torch.stack(both))
+    return torch.stack(out)
+
+
+def appearance_store(path: str, store, train_ids: list[str], parser: argparse.ArgumentParser):
+    """``--appearance-store``: a store of the dataset store's training episodes, recorded with the same camera,
+    size and stride under domain randomisation; refused unless every training episode is there with the same
+    length and return (the same states)."""
+    other = TrajectoryStore(path)
+    own = {k: v for k, v in other.settings.items() if k not in ("appearance", "camera_jitter")}
+    if not other.settings.get("appearance") or own != store.settings:
+        parser.error(f"--appearance-store {path}: recorded with {other.settings}; it needs the dataset store's "
+                     f"settings {store.settings} and an appearance strength (`rlaif collect --appearance S` with "
+                     "the same tasks, episodes, qualities and seed)")
+    have = set(other.episode_ids())
+    for eid in train_ids:
+        a, b = store.meta(eid), other.meta(eid) if eid in have else None
+        if b is None or (a.num_steps, a.episode_return) != (b.num_steps, b.episode_return):
+            parser.error(f"--appearance-store {path}: episode {eid} is {'missing' if b is None else 'another'} "
+                         "there; collect it with the dataset store's tasks, episodes, qualities and seed")
+    return other
 
 
 def difference_frames(frames: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -257,6 +297,9 @@ def main() -> None:
     parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out")
     parser.add_argument("--extra-stores", default="", help="comma-separated trajectory stores of other tasks, "
                         "for the variants with extra=True (the finetune flag --vision-extra-stores)")
+    parser.add_argument("--appearance-store", default="", help="the training episodes recorded with render-time "
+                        "domain randomisation (`rlaif collect --appearance S`, the dataset store's tasks, episodes, "
+                        "qualities and seed), for the variants with appearance=True")
     parser.add_argument("--encoder-tasks", default="", help="comma-separated training tasks whose episodes the "
                         "encoder is pretrained on (default: all of the dataset's): with --probe-tasks, which of "
                         "the two needs more training tasks")
@@ -313,6 +356,13 @@ def main() -> None:
         for t in extra_tasks:
             task_index.setdefault(t, len(task_index))
         print(json.dumps({"extra_frames": len(extra_frames)}), flush=True)
+    dr_frames = dr_pairs = None
+    if any(VARIANTS[n].get("appearance") for n in names):
+        if not args.appearance_store:
+            parser.error("the variants with appearance=True need --appearance-store")
+        dr_store = appearance_store(args.appearance_store, store, train_ids, parser)
+        dr_frames = vision_targets((dr_store.load(e) for e in train_ids), with_episode=True)[0]
+        dr_pairs = pairs_from_store(data["train"], dr_store)
     test_frames, test_targets, test_owner = vision_targets((store.load(e) for e in episodes_of(data["test"])),
                                                            with_episode=True)
     pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
@@ -334,7 +384,8 @@ def main() -> None:
     os.makedirs(args.work, exist_ok=True)
     key = {"dataset": os.path.abspath(args.dataset), "extra_stores": [os.path.abspath(r) for r in extra],
            "encoder_tasks": sorted(subsets["--encoder-tasks"]), "probe_tasks": sorted(subsets["--probe-tasks"]),
-           "seed": args.seed, "holdout": args.holdout, **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {})}
+           "seed": args.seed, "holdout": args.holdout, **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {}),
+           **({"appearance_store": os.path.abspath(args.appearance_store)} if dr_frames is not None else {})}
     done = {}
     if os.path.exists(work):
         for line in open(work):
@@ -350,13 +401,14 @@ def main() -> None:
             records.append(done[name])
             continue
         size = v.get("size", DEFAULT_SIZE)
-        sized = {s: views(f, hands[s], v, size, matrix, reference=f[:, :, :1]) for s, f in pairs.items()}
+        own_frames, own_pairs = (dr_frames, {**pairs, "train": dr_pairs}) if v.get("appearance") else (frames, pairs)
+        sized = {s: views(f, hands[s], v, size, matrix, reference=f[:, :, :1]) for s, f in own_pairs.items()}
         weights = weights_for(v.get("weighting", "rule"), targets.shape[1])
         start = time.perf_counter()
         members, checks = [], []
         if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
-            x, y, grp = frames[fit], (agnostic_targets(targets, owner) if v.get("agnostic") else targets)[fit], groups[fit]
-            ref = frames[first_frames(owner)[fit]] if v.get("diff") else None  # each episode's first stored frame
+            x, y, grp = own_frames[fit], (agnostic_targets(targets, owner) if v.get("agnostic") else targets)[fit], groups[fit]
+            ref = own_frames[first_frames(owner)[fit]] if v.get("diff") else None  # each episode's first stored frame
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])
                 more = agnostic_targets(extra_targets, extra_owner) if v.get("agnostic") else extra_targets

@@ -321,3 +321,21 @@ def test_bad_arguments_are_refused_before_any_collection(tmp_path, capsys):
         assert code == 2, (extra, err[-500:])
         assert message in err and "Traceback" not in err, (extra, err[-500:])
         assert not out.exists()  # refused before anything was written or collected
+
+
+def test_pairs_gathered_from_a_store_are_the_datasets_own(built, store):
+    """benchmarks/bench_vision_transfer.py reads the training pairs of a domain-randomised store by the pairs'
+    shown steps: gathered from the dataset's own store they are its frames; a store without randomisation is
+    refused as an --appearance-store."""
+    import argparse
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_vision_transfer", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_vision_transfer.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    ds = InstructionDataset(built[0], "train", check_videos=False)
+    own = torch.stack([ds[i]["frames"] for i in range(len(ds))])
+    assert torch.equal(module.pairs_from_store(ds, TrajectoryStore(store)), own)
+    with pytest.raises(SystemExit):
+        module.appearance_store(str(store), TrajectoryStore(store), module.episodes_of(ds), argparse.ArgumentParser())
