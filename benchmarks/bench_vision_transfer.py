@@ -93,6 +93,7 @@ VARIANTS = {
     "preset-agnostic": {"steps": 500, "weighting": "positions", "centre": True, "agnostic": True},
     "preset-diff": {"steps": 500, "weighting": "positions", "centre": True, "diff": "first"},
     "preset-dr": {"steps": 500, "weighting": "positions", "centre": True, "appearance": True},
+    "preset-seg": {"steps": 500, "weighting": "positions", "centre": True, "segments": 1.0},
 }
 """Vision pretraining variants: steps, loss weighting ('rule' or 'uniform'), first-stage channels, colour
 augmentation strength, ``extra``: the frames of ``--extra-stores`` join the pretraining (other tasks, or
@@ -119,7 +120,15 @@ hand-object distance instead of the unscaled reward (progress, contact and succe
 second view of every frame, its difference from the first frame (of its episode in pretraining, of its segment's
 shown frames for the probe; :func:`difference_frames`): on the static background, what moved; ``appearance``:
 render-time domain randomisation, the encoder pretrained and the probe fitted on ``--appearance-store``'s frames of
-the same training episodes (recorded with ``rlaif collect --appearance``), the held-out tasks read as rendered."""
+the same training episodes (recorded with ``rlaif collect --appearance``), the held-out tasks read as rendered;
+``segments``: MuJoCo segmentation as auxiliary targets on the training tasks only: each pretraining frame's layout
+(the shares of a ``G x G`` grid's cells showing the arm, the task's bodies and its goal markers, from a store
+recorded with ``rlaif collect --segmentation G``) joins its targets, those columns weighing that many times
+:data:`SEGMENT_WEIGHT` in all; the probe is unchanged."""
+
+SEGMENT_WEIGHT = 8.0
+"""The loss weight of a ``segments`` variant's layout columns together at weight 1 (two of the positions
+weighting's position targets)."""
 
 DEFAULT_SIZE = 64
 
@@ -208,23 +217,39 @@ def pairs_from_store(ds: InstructionDataset, store) -> torch.Tensor:
     return torch.stack(out)
 
 
-def appearance_store(path: str, store, train_ids: list[str], parser: argparse.ArgumentParser):
-    """``--appearance-store``: a store of the dataset store's training episodes, recorded with the same camera,
-    size and stride under domain randomisation; refused unless every training episode is there with the same
-    length and return (the same states)."""
+_RECORDING_EXTRAS = ("appearance", "camera_jitter", "segmentation")
+"""Store settings that change what is recorded beside the episodes, not the episodes."""
+
+
+def same_episodes_store(flag: str, path: str, store, train_ids: list[str], parser: argparse.ArgumentParser,
+                        need: str):
+    """A store of the dataset store's training episodes recorded with the same camera, size and stride and with
+    the setting ``need`` (``appearance``: domain randomisation, ``segmentation``: the frames' layout); refused
+    unless every training episode is there with the same length and return (the same states)."""
     other = TrajectoryStore(path)
-    own = {k: v for k, v in other.settings.items() if k not in ("appearance", "camera_jitter")}
-    if not other.settings.get("appearance") or own != store.settings:
-        parser.error(f"--appearance-store {path}: recorded with {other.settings}; it needs the dataset store's "
-                     f"settings {store.settings} and an appearance strength (`rlaif collect --appearance S` with "
-                     "the same tasks, episodes, qualities and seed)")
+    base = lambda st: {k: v for k, v in st.items() if k not in _RECORDING_EXTRAS}  # noqa: E731
+    if not other.settings.get(need) or base(other.settings) != base(store.settings):
+        parser.error(f"{flag} {path}: recorded with {other.settings}; it needs the dataset store's settings "
+                     f"{base(store.settings)} and --{need} (`rlaif collect --{need} ...` with the same tasks, "
+                     "episodes, qualities and seed)")
     have = set(other.episode_ids())
     for eid in train_ids:
         a, b = store.meta(eid), other.meta(eid) if eid in have else None
         if b is None or (a.num_steps, a.episode_return) != (b.num_steps, b.episode_return):
-            parser.error(f"--appearance-store {path}: episode {eid} is {'missing' if b is None else 'another'} "
-                         "there; collect it with the dataset store's tasks, episodes, qualities and seed")
+            parser.error(f"{flag} {path}: episode {eid} is {'missing' if b is None else 'another'} there; "
+                         "collect it with the dataset store's tasks, episodes, qualities and seed")
     return other
+
+
+def segment_targets(store, ids: list[str]) -> torch.Tensor:
+    """The layout columns of every frame :func:`~rlaif.critic.compact.vision_targets` gives for ``ids`` (the
+    reset frame dropped): ``(N, 3 G^2)`` shares in ``[0, 1]``."""
+    out = []
+    for eid in ids:
+        frames = store.load(eid)["frames"]
+        keep = frames["step"] > 0
+        out.append(frames["segments"][keep].flatten(1).float() / 255.0)
+    return torch.cat(out)
 
 
 def difference_frames(frames: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -300,6 +325,9 @@ def main() -> None:
     parser.add_argument("--appearance-store", default="", help="the training episodes recorded with render-time "
                         "domain randomisation (`rlaif collect --appearance S`, the dataset store's tasks, episodes, "
                         "qualities and seed), for the variants with appearance=True")
+    parser.add_argument("--segment-store", default="", help="the training episodes recorded with their layout "
+                        "(`rlaif collect --segmentation G`, the dataset store's tasks, episodes, qualities and seed; "
+                        "default: the dataset's own store when it has them), for the variants with segments")
     parser.add_argument("--encoder-tasks", default="", help="comma-separated training tasks whose episodes the "
                         "encoder is pretrained on (default: all of the dataset's): with --probe-tasks, which of "
                         "the two needs more training tasks")
@@ -360,9 +388,18 @@ def main() -> None:
     if any(VARIANTS[n].get("appearance") for n in names):
         if not args.appearance_store:
             parser.error("the variants with appearance=True need --appearance-store")
-        dr_store = appearance_store(args.appearance_store, store, train_ids, parser)
+        dr_store = same_episodes_store("--appearance-store", args.appearance_store, store, train_ids, parser,
+                                       "appearance")
         dr_frames = vision_targets((dr_store.load(e) for e in train_ids), with_episode=True)[0]
         dr_pairs = pairs_from_store(data["train"], dr_store)
+    seg_targets = None
+    if any(VARIANTS[n].get("segments") for n in names):
+        seg_path = args.segment_store or (store.root if store.settings.get("segmentation") else "")
+        if not seg_path:
+            parser.error("the variants with segments need --segment-store (a store recorded with `rlaif collect "
+                         "--segmentation G`), or a dataset built on one")
+        seg_store = same_episodes_store("--segment-store", str(seg_path), store, train_ids, parser, "segmentation")
+        seg_targets = segment_targets(seg_store, train_ids)
     test_frames, test_targets, test_owner = vision_targets((store.load(e) for e in episodes_of(data["test"])),
                                                            with_episode=True)
     pairs = {s: torch.stack([d[i]["frames"] for i in tqdm(range(len(d)), desc=f"frames {s}", disable=True)])
@@ -385,7 +422,8 @@ def main() -> None:
     key = {"dataset": os.path.abspath(args.dataset), "extra_stores": [os.path.abspath(r) for r in extra],
            "encoder_tasks": sorted(subsets["--encoder-tasks"]), "probe_tasks": sorted(subsets["--probe-tasks"]),
            "seed": args.seed, "holdout": args.holdout, **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {}),
-           **({"appearance_store": os.path.abspath(args.appearance_store)} if dr_frames is not None else {})}
+           **({"appearance_store": os.path.abspath(args.appearance_store)} if dr_frames is not None else {}),
+           **({"segment_store": os.path.abspath(args.segment_store)} if args.segment_store else {})}
     done = {}
     if os.path.exists(work):
         for line in open(work):
@@ -404,10 +442,16 @@ def main() -> None:
         own_frames, own_pairs = (dr_frames, {**pairs, "train": dr_pairs}) if v.get("appearance") else (frames, pairs)
         sized = {s: views(f, hands[s], v, size, matrix, reference=f[:, :, :1]) for s, f in own_pairs.items()}
         weights = weights_for(v.get("weighting", "rule"), targets.shape[1])
+        if v.get("segments"):  # the layout columns after the frame's own targets
+            n_seg = seg_targets.shape[1]
+            weights = torch.cat([weights, torch.full((n_seg,), v["segments"] * SEGMENT_WEIGHT / n_seg)])
         start = time.perf_counter()
         members, checks = [], []
         if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
-            x, y, grp = own_frames[fit], (agnostic_targets(targets, owner) if v.get("agnostic") else targets)[fit], groups[fit]
+            y = agnostic_targets(targets, owner) if v.get("agnostic") else targets
+            if v.get("segments"):
+                y = torch.cat([y, seg_targets], 1)
+            x, y, grp = own_frames[fit], y[fit], groups[fit]
             ref = own_frames[first_frames(owner)[fit]] if v.get("diff") else None  # each episode's first stored frame
             if v.get("extra"):
                 extra_groups = torch.tensor([task_index[extra_tasks[o]] for o in extra_owner.tolist()])

@@ -45,6 +45,9 @@ class CollectConfig:
                                  "at this strength in [0, 1] (seeded by the episode; physics unchanged); 0: off")
     camera_jitter: float = cfg(0.0, "with --appearance: each episode's camera shifted by up to this many metres "
                                     "per axis (at most 0.1)")
+    segmentation: int = cfg(0, "keep each stored frame's layout on a G x G grid (the shares of the arm, the task's "
+                               "bodies and its goal markers, from MuJoCo's segmentation; G divides --image-size); "
+                               "0: none")
     workers: int = cfg(1, "parallel recording processes")
     max_videos: int = cfg(9, "at most this many episodes are written as mp4")
     sheet_columns: int = cfg(8, "frames per contact-sheet row")
@@ -55,6 +58,8 @@ class CollectConfig:
             self.tasks = tuple(TASK_SETS[self.tasks[0]])
         for task in self.tasks:
             get_task(task)  # an unknown name is refused here, with the closest valid ones
+        if self.segmentation < 0 or (self.segmentation and self.image_size % self.segmentation):
+            raise ValueError(f"--segmentation {self.segmentation} must be 0 or divide --image-size {self.image_size}")
         if not 0.0 <= self.appearance <= 1.0 or not 0.0 <= self.camera_jitter <= 0.1:
             raise ValueError(f"--appearance must be in [0, 1] and --camera-jitter in [0, 0.1] metres, got "
                              f"{self.appearance} and {self.camera_jitter}")
@@ -70,7 +75,8 @@ def run(config: CollectConfig) -> dict:
 
     out = start_run(config)
     settings = RecordingSettings(config.camera, config.image_size, config.frame_stride, config.action_repeat,
-                                 appearance=config.appearance, camera_jitter=config.camera_jitter)
+                                 appearance=config.appearance, camera_jitter=config.camera_jitter,
+                                 segmentation=config.segmentation)
     specs = plan_episodes(config.tasks, config.episodes_per_task, config.qualities, config.seed,
                           first_index=config.first_index)
     logger = CSVLogger(exp_name="collect", log_dir=str(out / "logs"))

@@ -170,3 +170,33 @@ def test_randomise_appearance_restores_and_refuses_bad_strengths():
     with pytest.raises(ValueError, match="strength"):
         env.randomise_appearance(0, 1.5)
     env.close()
+
+
+def test_segmentation_keeps_each_frames_layout(tmp_path):
+    """--segmentation G: every stored frame keeps the shares of its G x G cells showing the arm, the task's bodies
+    and its goal (MuJoCo's segmentation pass); the frames and states are those of a store without it, and
+    bench_vision_transfer's layout targets line up with the vision targets' frames."""
+    import importlib.util
+    from pathlib import Path
+
+    from rlaif.critic.compact import vision_targets
+
+    specs = plan_episodes(["push"], 1, [1.0], seed=0)
+    collect_episodes(str(tmp_path / "plain"), specs, settings=SMALL, progress=False)
+    collect_episodes(str(tmp_path / "seg"), specs, settings=RecordingSettings(image_size=32, frame_stride=50,
+                                                                                segmentation=4), progress=False)
+    plain, seg = TrajectoryStore(tmp_path / "plain"), TrajectoryStore(tmp_path / "seg")
+    a, b = plain.load(specs[0].episode_id), seg.load(specs[0].episode_id)
+    assert torch.equal(a["frames", "pixels"], b["frames", "pixels"])
+    assert torch.equal(a["steps", "observation"], b["steps", "observation"])
+    layout = b["frames", "segments"]
+    assert layout.shape == (len(b["frames", "step"]), 3, 4, 4) and layout.dtype == torch.uint8
+    arm, task = layout[:, 0].float().sum((1, 2)), layout[:, 1].float().sum((1, 2))
+    assert (arm > 0).all() and task[0] > 0  # the arm in every frame, push's puck at the reset (then under the hand)
+    assert (layout.float().sum(1) <= 255 + 3).all()  # a pixel has one class (shares rounded to bytes)
+    spec = importlib.util.spec_from_file_location(
+        "bench_vision_transfer", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_vision_transfer.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    targets = module.segment_targets(seg, [specs[0].episode_id])
+    assert targets.shape == (len(vision_targets([b])[0]), 48) and float(targets.max()) <= 1.0

@@ -338,4 +338,5 @@ def test_pairs_gathered_from_a_store_are_the_datasets_own(built, store):
     own = torch.stack([ds[i]["frames"] for i in range(len(ds))])
     assert torch.equal(module.pairs_from_store(ds, TrajectoryStore(store)), own)
     with pytest.raises(SystemExit):
-        module.appearance_store(str(store), TrajectoryStore(store), module.episodes_of(ds), argparse.ArgumentParser())
+        module.same_episodes_store("--appearance-store", str(store), TrajectoryStore(store), module.episodes_of(ds),
+                                   argparse.ArgumentParser(), "appearance")

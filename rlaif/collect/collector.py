@@ -58,12 +58,18 @@ class RecordingSettings:
     (:meth:`~rlaif.envs.MetaWorldEnv.randomise_appearance`, seeded by the episode); 0: the model's own."""
     camera_jitter: float = 0.0
     """With ``appearance``: each episode's camera shifted by up to this many metres per axis."""
+    segmentation: int = 0
+    """With ``G`` > 0 every stored frame also keeps its layout (``frames["segments"]``, ``uint8 [3, G, G]``: the
+    share x 255 of each cell showing the arm, the task's bodies and its goal markers,
+    :meth:`~rlaif.envs.MetaWorldEnv.segment_shares`); 0: none."""
 
     def to_dict(self) -> dict[str, Any]:
         out = {"camera": self.camera, "image_size": [self.image_size, self.image_size],
                "frame_stride": self.frame_stride, "action_repeat": self.action_repeat}
         if self.appearance or self.camera_jitter:  # only when set: the stores recorded before keep their settings
             out.update(appearance=self.appearance, camera_jitter=self.camera_jitter)
+        if self.segmentation:
+            out["segmentation"] = self.segmentation
         return out
 
 
@@ -125,22 +131,31 @@ def _graded_factory(task: str, quality: float, seed: int) -> GradedExpertPolicy:
     return GradedExpertPolicy(task, quality=quality, seed=seed)
 
 
-def record_episode(env: MetaWorldEnv, policy, spec: EpisodeSpec, *, frame_stride: int, policy_name: str) -> tuple[TensorDict, EpisodeMeta]:
-    """Roll out one episode; return its TensorDict (``steps`` + ``frames``) and metadata."""
+def record_episode(env: MetaWorldEnv, policy, spec: EpisodeSpec, *, frame_stride: int, policy_name: str,
+                   segment_grid: int = 0) -> tuple[TensorDict, EpisodeMeta]:
+    """Roll out one episode; return its TensorDict (``steps`` + ``frames``) and metadata. With ``segment_grid``
+    every kept frame's layout too (``frames["segments"]``, :attr:`RecordingSettings.segmentation`)."""
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
     env.set_seed(spec.seed)
     if hasattr(policy, "reset"):
         policy.reset(spec.seed)
     td0 = env.reset()
-    frames = [env.render_frame()]
+    frames, segments = [], []
+
+    def keep(env_):
+        frames.append(env_.render_frame())
+        if segment_grid:
+            segments.append(np.round(env_.segment_shares(segment_grid) * 255).astype(np.uint8))
+
+    keep(env)
     frame_steps = [0]
     counter = {"t": 0}
 
     def render_every_k(env_, _td):  # called after steps 1..T-1 (not after the final one)
         counter["t"] += 1
         if counter["t"] % frame_stride == 0:
-            frames.append(env_.render_frame())
+            keep(env_)
             frame_steps.append(counter["t"])
 
     with torch.no_grad():
@@ -150,7 +165,7 @@ def record_episode(env: MetaWorldEnv, policy, spec: EpisodeSpec, *, frame_stride
         )
     num_steps = steps.shape[0]
     if frame_steps[-1] != num_steps:  # the final state is always kept
-        frames.append(env.render_frame())
+        keep(env)
         frame_steps.append(num_steps)
     success = steps["next", "success"].reshape(-1)
     first = int(success.float().argmax()) + 1 if bool(success.any()) else -1
@@ -159,7 +174,9 @@ def record_episode(env: MetaWorldEnv, policy, spec: EpisodeSpec, *, frame_stride
         {
             "steps": steps,
             "frames": TensorDict(
-                {"pixels": pixels, "step": torch.tensor(frame_steps, dtype=torch.int64)}, batch_size=[len(frames)]
+                {"pixels": pixels, "step": torch.tensor(frame_steps, dtype=torch.int64),
+                 **({"segments": torch.from_numpy(np.stack(segments))} if segment_grid else {})},
+                batch_size=[len(frames)]
             ),
         },
         batch_size=[],
@@ -207,7 +224,8 @@ class _Recorder:
             self.env.randomise_appearance(spec.seed, self.settings.appearance, self.settings.camera_jitter)
         policy = self.factory(spec.task, spec.quality, spec.seed)
         episode, meta = record_episode(
-            self.env, policy, spec, frame_stride=self.settings.frame_stride, policy_name=self.policy_name
+            self.env, policy, spec, frame_stride=self.settings.frame_stride, policy_name=self.policy_name,
+            segment_grid=self.settings.segmentation,
         )
         self.store.write(episode, meta)
         return meta

@@ -1,7 +1,7 @@
 """Meta-World tasks as TorchRL environments (pixels, state, success, god's-eye info)."""
 
 from rlaif.envs.gl import GLBackendError, select_gl_backend
-from rlaif.envs.metaworld import CAMERAS, INFO_KEYS, MetaWorldEnv, StateRenderer, make_metaworld_env
+from rlaif.envs.metaworld import CAMERAS, INFO_KEYS, SEGMENT_CLASSES, MetaWorldEnv, StateRenderer, make_metaworld_env
 from rlaif.envs.render import FrameRenderer, RenderConfig, camera_matrix, project_points
 from rlaif.envs.tasks import ALL_TASKS, TASKS, TEST_TASKS, TRAIN_TASKS, TaskInfo, get_task, task_split
 
@@ -11,6 +11,7 @@ __all__ = [
     "FrameRenderer",
     "GLBackendError",
     "INFO_KEYS",
+    "SEGMENT_CLASSES",
     "MetaWorldEnv",
     "RenderConfig",
     "StateRenderer",

@@ -15,7 +15,7 @@ from rlaif.envs.gl import select_gl_backend
 from rlaif.envs.render import FrameRenderer, RenderConfig, camera_matrix
 from rlaif.envs.tasks import get_task
 
-__all__ = ["INFO_KEYS", "CAMERAS", "MetaWorldEnv", "StateRenderer", "check_camera", "make_metaworld_env"]
+__all__ = ["INFO_KEYS", "CAMERAS", "SEGMENT_CLASSES", "MetaWorldEnv", "StateRenderer", "check_camera", "make_metaworld_env"]
 
 INFO_KEYS: tuple[str, ...] = (
     "near_object",
@@ -26,6 +26,11 @@ INFO_KEYS: tuple[str, ...] = (
     "unscaled_reward",
 )
 """God's-eye entries written under ``("info", k)``, float32 ``[1]`` each."""
+
+SEGMENT_CLASSES: tuple[str, ...] = ("arm", "task", "goal")
+"""What :meth:`MetaWorldEnv.segment_shares` tells apart: the robot's arm and gripper (the subtree of its base link,
+the same in every task), the task's own bodies (what a task adds to the scene after the robot: its object, button,
+door, drawer or wall) and its goal markers (the sites named ``*goal*``)."""
 
 CAMERAS: tuple[str, ...] = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
 """Cameras of every Meta-World v3 model."""
@@ -215,6 +220,41 @@ class MetaWorldEnv(EnvBase):
         scratch.qpos[:] = self._mw.data.qpos
         mujoco.mj_forward(m, scratch)
         return camera_matrix(m, scratch, m.camera(name).id, h, w)
+
+    def segment_shares(self, grid: int) -> np.ndarray:
+        """The current frame's layout by :data:`SEGMENT_CLASSES`: ``float32 [3, grid, grid]``, the share of each
+        cell of a ``grid x grid`` layout of the frame that shows the arm, the task's bodies and its goal markers
+        (MuJoCo's segmentation pass, one extra render). The frame's sides must be multiples of ``grid``."""
+        import mujoco
+
+        h, w = self.image_hw
+        if grid < 1 or h % grid or w % grid:
+            raise ValueError(f"grid {grid} must divide the frame's {h}x{w} pixels")
+        if self._renderer is None:
+            self._make_renderer()
+        if not hasattr(self, "_segment_lut"):
+            m = self._mw.model
+            parent = m.body_parentid
+            arm_root, mocap = m.body("right_arm_base_link").id, m.body("mocap").id
+
+            def under(b: int, root: int) -> bool:
+                while b not in (root, 0):
+                    b = int(parent[b])
+                return b == root
+
+            body = np.array([1 if under(b, arm_root) else 2 if b > mocap else 0 for b in range(m.nbody)])
+            geoms = body[m.geom_bodyid] if m.ngeom else np.zeros(0, int)
+            sites = np.array([3 if "goal" in m.site(i).name else 0 for i in range(m.nsite)], dtype=int)
+            self._segment_lut = (geoms, sites)
+        geoms, sites = self._segment_lut
+        seg = self._renderer.segment()
+        ids, types = seg[..., 0], seg[..., 1]
+        label = np.zeros((h, w), dtype=np.int64)
+        is_geom, is_site = types == int(mujoco.mjtObj.mjOBJ_GEOM), types == int(mujoco.mjtObj.mjOBJ_SITE)
+        label[is_geom] = geoms[ids[is_geom]]
+        label[is_site] = sites[ids[is_site]]
+        onehot = np.stack([label == c for c in (1, 2, 3)]).astype(np.float32)
+        return onehot.reshape(3, grid, h // grid, grid, w // grid).mean((2, 4))
 
     def randomise_appearance(self, seed: int | None, strength: float = 0.3, camera_jitter: float = 0.0) -> None:
         """Render-time domain randomisation: redraw the scene's colours, lights and (``camera_jitter`` > 0) this

@@ -154,6 +154,21 @@ class FrameRenderer:
             frame = frame[::-1, ::-1]
         return np.ascontiguousarray(frame)
 
+    def segment(self) -> np.ndarray:
+        """The current state's segmentation, upright like :meth:`render`: ``int32 [H, W, 2]``, each pixel's
+        object id and ``mjtObj`` type (``-1`` where nothing is drawn), from MuJoCo's segmentation pass."""
+        if self._renderer is None:
+            raise RuntimeError("segment() called after close()")
+        self._renderer.enable_segmentation_rendering()
+        try:
+            self._renderer.update_scene(self._data, camera=self.camera_id)
+            seg = self._renderer.render()
+        finally:
+            self._renderer.disable_segmentation_rendering()
+        if self.rotate180:
+            seg = seg[::-1, ::-1]
+        return np.ascontiguousarray(seg)
+
     def project(self, points) -> np.ndarray:
         """Where world points ``[..., 3]`` (metres) fall in this renderer's upright frames: ``[..., 2]`` float
         ``(row, col)`` pixel coordinates in the current state (:func:`camera_matrix`, :func:`project_points`);
