@@ -87,7 +87,7 @@ def build_folds(store: str, work: str, k: int, seed: int, dataset: dict | None =
 
 
 def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
-             threads: int, appearance_store: str = "") -> list[dict]:
+             threads: int, appearance_store: str = "", segment_store: str = "") -> list[dict]:
     """``bench_vision_transfer.py`` on one fold and seed (resumable: it keeps its per-variant records)."""
     name = f"fold{fold['fold']}_s{seed}" + (f"_t{probe_tasks}" if probe_tasks else "") + \
         (f"_p{probe_pairs}" if probe_pairs else "")
@@ -102,6 +102,8 @@ def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, 
         cmd += ["--probe-pairs", str(probe_pairs)]
     if appearance_store:
         cmd += ["--appearance-store", appearance_store]
+    if segment_store:
+        cmd += ["--segment-store", segment_store]
     subprocess.run(cmd, check=True, env={**os.environ, "RLAIF_BENCH_RESULTS": os.path.join(work, "results")})
     records = {}
     for line in open(os.path.join(work, "records", f"{name}.jsonl")):
@@ -137,6 +139,9 @@ def main() -> None:
     parser.add_argument("--appearance-store", default="",
                         help="the training episodes recorded with domain randomisation (`rlaif collect --appearance "
                              "S` with --store's tasks, episodes, qualities and seed), for the variant preset-dr")
+    parser.add_argument("--segment-store", default="",
+                        help="the training episodes recorded with their layout (`rlaif collect --segmentation G`, "
+                             "--store's tasks, episodes, qualities and seed), for the variant preset-seg")
     parser.add_argument("--ceilings-only", action="store_true",
                         help="build the folds and report their ceilings (frame and instant oracles), train nothing")
     args = parser.parse_args()
@@ -184,7 +189,7 @@ def main() -> None:
     for seed in seeds:
         for fold in folds:
             for r in run_fold(fold, args.variants, seed, args.work, args.probe_tasks, args.probe_pairs, args.threads,
-                              args.appearance_store):
+                              args.appearance_store, args.segment_store):
                 acc = r["probe"]["test"]["accuracy"]
                 scores[r["variant"]].setdefault(seed, []).append(acc)
                 runs.append({"variant": r["variant"], "seed": seed, "fold": fold["fold"], "heldout": acc,
