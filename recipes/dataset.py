@@ -75,6 +75,9 @@ class DatasetRecipeConfig:
     analysis_style: Optional[str] = cfg(None, "'grounded' (what the shown frames show: completed or not, from "
                                               "which frame, a coarse progress level) or 'simulator' (god's-eye "
                                               "steps, centimetres, mean reward)")
+    verdict_first: bool = cfg(False, "the critique states its verdict first, then its analysis (the free "
+                                     "reading cannot follow claims the frames do not ground); default: the "
+                                     "paper's chain of thought, analysis then verdict")
     time_margin: float = cfg(0.1, "both succeed: first-success gaps up to this fraction of the segment tie")
     progress_margin: float = cfg(0.1, "both fail: progress gaps up to this tie")
     write_videos: bool = cfg(True, "write one side-by-side mp4 per sample")
@@ -127,6 +130,7 @@ def run(config: DatasetRecipeConfig) -> dict:
         hard_pairs_per_task=config.hard_pairs_per_task,
         test_pairs_per_task=config.test_pairs_per_task,
         analysis_style=config.analysis_style,
+        verdict_first=config.verdict_first,
         segment_length=config.segment_length or None,
         frame_stride=config.frame_stride,
         num_frames=config.num_frames,

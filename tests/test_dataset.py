@@ -152,7 +152,7 @@ def test_agent_episodes_pair_beside_the_experts_and_can_be_kept_out_of_training(
         plan_dataset(TrajectoryStore(store), dataclasses.replace(config, train_sources=("snapshots",)))
     # a build made before train_sources existed keeps its fingerprint
     fields = dataclasses.asdict(CONFIG)
-    del fields["train_sources"]
+    del fields["train_sources"], fields["verdict_first"]
     from rlaif.data.builder import _jsonable
 
     assert CONFIG.fingerprint() == hashlib.sha256(json.dumps(_jsonable(fields), sort_keys=True).encode()).hexdigest()[:16]
@@ -340,3 +340,22 @@ def test_pairs_gathered_from_a_store_are_the_datasets_own(built, store):
     with pytest.raises(SystemExit):
         module.same_episodes_store("--appearance-store", str(store), TrajectoryStore(store), module.episodes_of(ds),
                                    argparse.ArgumentParser(), "appearance")
+
+
+def test_a_verdict_first_critique_states_the_verdict_then_the_same_analysis(store):
+    """--verdict-first: the same pairs, analyses and verdicts, the reply ``[X_e, X_a]`` under instructions that
+    ask for the verdict first; the verdict parsed from it is the pair's; a rebuild of the other order is refused."""
+    import dataclasses
+
+    from rlaif.data.templates import VERDICT_FIRST_INSTRUCTIONS, parse_verdict
+
+    config = DatasetConfig(**{**CONFIG.__dict__, "per_task_sets": ()})
+    cot, _, _ = plan_dataset(TrajectoryStore(store), config)
+    first, _, _ = plan_dataset(TrajectoryStore(store), dataclasses.replace(config, verdict_first=True))
+    assert [(x.id, x.preference, x.analysis) for x in cot] == [(x.id, x.preference, x.analysis) for x in first]
+    for a, b in zip(cot, first):
+        reply = b.conversations[1]["value"]
+        assert reply == f"{a.evaluation}\n{a.analysis}" and a.conversations[1]["value"] == f"{a.analysis}\n{a.evaluation}"
+        assert b.instruction in VERDICT_FIRST_INSTRUCTIONS and b.instruction in b.conversations[0]["value"]
+        assert parse_verdict(reply) == parse_verdict(a.conversations[1]["value"])
+    assert dataclasses.replace(config, verdict_first=True).fingerprint() != config.fingerprint()

@@ -79,6 +79,9 @@ class DatasetConfig:
     analysis_style: str = "grounded"
     """``grounded`` (what the shown frames can show) or ``simulator`` (god's-eye figures), see
     :data:`~rlaif.data.templates.ANALYSIS_STYLES`."""
+    verdict_first: bool = False
+    """The critique states its verdict first, then its analysis (``[X_e, X_a]``, with instructions that ask for
+    it); ``False``: the paper's chain of thought, the analysis then the verdict."""
     train_sources: tuple[str, ...] | None = None
     """Only episodes of these sources (:func:`~rlaif.collect.episode_source`: ``graded``, ``snapshots``, ...) in
     the ``train`` split; ``None``: every episode. The other splits keep every source, so designs that differ in
@@ -100,8 +103,11 @@ class DatasetConfig:
 
     def fingerprint(self) -> str:
         fields = asdict(self)
-        if fields["train_sources"] is None:  # the default: a build made before the field existed still resumes
+        # the defaults of fields added later: a build made before they existed still resumes
+        if fields["train_sources"] is None:
             del fields["train_sources"]
+        if not fields["verdict_first"]:
+            del fields["verdict_first"]
         data = json.dumps(_jsonable(fields), sort_keys=True)
         return hashlib.sha256(data.encode()).hexdigest()[:16]
 
@@ -293,7 +299,7 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
             ids: dict[str, int] = {}
             goal = get_task(g.task).goal
             question = render_question(goal, sample_rng, ids)
-            instruction = render_instruction(sample_rng, ids)
+            instruction = render_instruction(sample_rng, ids, config.verdict_first)
             d1, d2, comparison = analysis_parts(config.analysis_style, outcomes, cmp, sample_rng, ids,
                                                 task=get_task(g.task), shown=shown)
             analysis = " ".join([d1, d2, comparison])
@@ -307,7 +313,8 @@ def plan_dataset(store: TrajectoryStore, config: DatasetConfig) -> tuple[list[Pl
                 starts=(picks[0][1], picks[1][1]), length=(picks[0][2], picks[1][2]), outcomes=outcomes,
                 shown=shown, descriptions=(d1, d2),
                 preference=cmp.preference, reason=cmp.reason, hard=cmp.hard, video_first=video_first,
-                template_ids=ids, conversations=build_turns(question, instruction, analysis, evaluation, video_first),
+                template_ids=ids, conversations=build_turns(question, instruction, analysis, evaluation, video_first,
+                                                           config.verdict_first),
                 question=question, instruction=instruction, analysis=analysis, evaluation=evaluation,
             ))
         if found < need:

@@ -31,6 +31,7 @@ __all__ = [
     "INSTRUCTIONS",
     "render_question",
     "render_instruction",
+    "VERDICT_FIRST_INSTRUCTIONS",
     "render_analysis",
     "ANALYSIS_STYLES",
     "PROGRESS_LEVELS",
@@ -78,6 +79,20 @@ INSTRUCTIONS = (
     "the one that ends nearer the goal wins. Give a short analysis and put your verdict on the last line as '"
     + ANSWER_PREFIX + " N' (N = 1, 2, or 0 for comparable quality).",
 )
+
+VERDICT_FIRST_INSTRUCTIONS = (
+    "Judge first whether each trajectory completes the task; if both do, the one that completes it sooner is "
+    "better; if neither does, the one that gets closer to completing it is better. Start with a line '"
+    + ANSWER_PREFIX + " N', where N is 1 if trajectory 1 is better, 2 if trajectory 2 is better, and 0 if they are "
+    "of comparable quality, then explain your analysis.",
+    "Use these criteria in order: task completion, then speed of completion, then progress toward the goal. Open "
+    "with '" + ANSWER_PREFIX + " 1', '" + ANSWER_PREFIX + " 2' or '" + ANSWER_PREFIX + " 0' (0 means the two are "
+    "about equally good), then describe each trajectory and compare them.",
+    "A trajectory that succeeds beats one that fails; between two successes the faster wins; between two failures "
+    "the one that ends nearer the goal wins. Put your verdict on the first line as '" + ANSWER_PREFIX
+    + " N' (N = 1, 2, or 0 for comparable quality), then give a short analysis.",
+)
+"""The output instructions of a critique that states its verdict first (``DatasetConfig.verdict_first``)."""
 
 _SUCCESS = (
     "Trajectory {k} completes the task at step {t} of {n}.",
@@ -144,8 +159,8 @@ def render_question(goal: str, rng: random.Random, ids: dict[str, int]) -> str:
     return _pick(rng, QUESTIONS, "question", ids).format(goal=goal)
 
 
-def render_instruction(rng: random.Random, ids: dict[str, int]) -> str:
-    return _pick(rng, INSTRUCTIONS, "instruction", ids)
+def render_instruction(rng: random.Random, ids: dict[str, int], verdict_first: bool = False) -> str:
+    return _pick(rng, VERDICT_FIRST_INSTRUCTIONS if verdict_first else INSTRUCTIONS, "instruction", ids)
 
 
 def _change_phrase(o: SegmentOutcome) -> str:
@@ -279,13 +294,17 @@ def render_evaluation(cmp: Comparison, rng: random.Random, ids: dict[str, int]) 
     return _pick(rng, _EVALUATION, "evaluation", ids).format(answer_prefix=ANSWER_PREFIX, n=cmp.verdict)
 
 
-def build_turns(question: str, instruction: str, analysis: str, evaluation: str, video_first: bool) -> list[dict[str, str]]:
-    """The LLaVA conversation: human ``[X_v, X_q, X_i]`` or ``[X_q, X_i, X_v]``, gpt ``[X_a, X_e]``."""
+def build_turns(question: str, instruction: str, analysis: str, evaluation: str, video_first: bool,
+                verdict_first: bool = False) -> list[dict[str, str]]:
+    """The LLaVA conversation: human ``[X_v, X_q, X_i]`` or ``[X_q, X_i, X_v]``, gpt ``[X_a, X_e]`` (the
+    paper's chain of thought), or ``[X_e, X_a]`` with ``verdict_first`` (the verdict, then the analysis behind
+    it: a free reading that cannot follow claims the frames do not ground, docs/experiments/critic.md E63)."""
     if video_first:
         human = f"{VIDEO_TOKEN}\n{question}\n{instruction}"
     else:
         human = f"{question}\n{instruction}\n{VIDEO_TOKEN}"
-    return [{"from": "human", "value": human}, {"from": "gpt", "value": f"{analysis}\n{evaluation}"}]
+    reply = f"{evaluation}\n{analysis}" if verdict_first else f"{analysis}\n{evaluation}"
+    return [{"from": "human", "value": human}, {"from": "gpt", "value": reply}]
 
 
 BINARY_INSTRUCTION = (
