@@ -56,7 +56,8 @@ from typing import Any, Optional
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 from rlaif_recipes._config import cfg, config_to_dict
 from rlaif.pipeline import (
-    Manifest, Stage, join_overrides, launch_torchrun, run_stages, settings_without, stage_state, tree_digest,
+    Manifest, Stage, join_overrides, launch_torchrun, run_stages, settings_defaults, settings_without, stage_state,
+    tree_digest,
 )
 from rlaif.pipeline import parse_overrides as _parse_overrides
 
@@ -333,8 +334,9 @@ def stage_states(config: PipelineConfig) -> list[tuple[str, str, str]]:
     manifest = Manifest(run_dir)
     rows = []
     for stage in STAGES:
-        configs = _settings(stage_configs(config, run_dir, stage))
-        rows.append((stage.name, *stage_state(manifest, run_dir, stage, configs, stage.name in config.force)))
+        configs = stage_configs(config, run_dir, stage)
+        rows.append((stage.name, *stage_state(manifest, run_dir, stage, _settings(configs), stage.name in config.force,
+                                              settings_defaults(configs))))
     return rows
 
 

@@ -269,3 +269,31 @@ def test_finetune_stage_under_torchrun(run_dir):
     assert "torch.distributed.run" in proc.stdout and _ran(proc.stdout) == ["finetune"]
     rec = json.loads((run_dir / "manifest.json").read_text())["stages"]["finetune"]
     assert rec["status"] == "done" and (run_dir / "critic" / "checkpoints" / "frac_1").is_dir()
+
+
+def test_a_field_added_after_a_stage_ran_leaves_it_fresh_at_its_default(tmp_path):
+    """A stage recorded before a recipe field existed ran as that field's default: the same settings while the
+    field holds it (no restart after an upgrade), a change once it does not."""
+    import dataclasses
+
+    from rlaif.pipeline import Manifest, Stage, settings_defaults, settings_without, stage_state
+
+    @dataclasses.dataclass
+    class Config:
+        a: int = 1
+        added: bool = False
+        threads: int = 1
+
+    manifest = Manifest(tmp_path)
+    manifest.data["stages"]["s"] = {"configs": [{"a": 1}], "inputs": {"up": "old"}, "status": "done"}
+    manifest.data["stages"]["up"] = {"outputs": {"sha256": "new"}}
+    stage = Stage("s", "rlaif_recipes.report", "s", ("up",), (), "a stage")
+
+    def state(config):
+        configs = [config]
+        return stage_state(manifest, tmp_path, stage, settings_without(configs, {"threads"}), False,
+                           settings_defaults(configs))
+
+    assert state(Config()) == ("restart", "inputs changed (up)")  # past the settings check: the same settings
+    assert state(Config(added=True)) == ("restart", "settings changed (0.added: '<unset>' -> True)")
+    assert state(Config(a=2))[1] == "settings changed (0.a: 1 -> 2)"

@@ -2,8 +2,8 @@
 
 from rlaif.pipeline.engine import (
     UNHASHED_DIRS, Manifest, Stage, environment_record, first_difference, join_overrides, launch_torchrun,
-    parse_overrides, run_stages, settings_without, stage_state, tree_digest,
+    parse_overrides, run_stages, settings_defaults, settings_without, stage_state, tree_digest,
 )
 
 __all__ = ["UNHASHED_DIRS", "Manifest", "Stage", "environment_record", "first_difference", "join_overrides",
-           "launch_torchrun", "parse_overrides", "run_stages", "settings_without", "stage_state", "tree_digest"]
+           "launch_torchrun", "parse_overrides", "run_stages", "settings_defaults", "settings_without", "stage_state", "tree_digest"]

@@ -36,7 +36,7 @@ from rlaif.utils.config import field_caster
 from rlaif.utils.io import atomic_write_text
 
 __all__ = ["Stage", "UNHASHED_DIRS", "tree_digest", "Manifest", "first_difference", "environment_record",
-           "settings_without",
+           "settings_without", "settings_defaults",
            "stage_state", "join_overrides", "parse_overrides", "run_stages", "launch_torchrun"]
 
 UNHASHED_DIRS = frozenset({"logs", "state", "checkpoint", "replay_scratch"})
@@ -162,13 +162,43 @@ def environment_record(packages: Sequence[str] = ("rlaif", "torch", "torchrl", "
 
 
 # ------------------------------------------------------------------ staleness
+def settings_defaults(configs: list[Any]) -> list[dict]:
+    """Each recipe config's field defaults, as JSON like :func:`settings_without`'s settings."""
+    out = []
+    for c in configs:
+        row = {}
+        for f in dataclasses.fields(c):
+            if f.default is not dataclasses.MISSING:
+                value = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                value = f.default_factory()
+            else:
+                continue
+            value = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+            row[f.name] = json.loads(json.dumps(value))
+        out.append(row)
+    return out
+
+
+def _as_recorded(recorded: Any, settings: list[dict], defaults: list[dict] | None) -> list[dict]:
+    """``settings`` without the fields a record of the same configs lacks while they hold their defaults: a
+    stage recorded before a field existed ran as its default (a new field's default keeps what came before)."""
+    if not defaults or not isinstance(recorded, list) or len(recorded) != len(settings):
+        return settings
+    return [{k: v for k, v in now.items() if k in rec or k not in dflt or dflt[k] != v} if isinstance(rec, dict)
+            else now for rec, now, dflt in zip(recorded, settings, defaults)]
+
+
 def stage_state(manifest: Manifest, run_dir: Path, stage: Stage, settings: list[dict],
-                forced: bool) -> tuple[str, str]:
-    """``(state, reason)``; state is ``fresh``, ``resume`` (interrupted, same settings) or ``restart``."""
+                forced: bool, defaults: list[dict] | None = None) -> tuple[str, str]:
+    """``(state, reason)``; state is ``fresh``, ``resume`` (interrupted, same settings) or ``restart``.
+    ``defaults`` (:func:`settings_defaults`): a field the stage's record lacks counts as unchanged while it holds
+    its default."""
     rec = manifest.stage(stage.name)
     inputs = {dep: (manifest.stage(dep) or {}).get("outputs", {}).get("sha256") for dep in stage.inputs}
     if rec is None:
         return "restart", "never run"
+    settings = _as_recorded(rec.get("configs"), settings, defaults)
     if rec.get("configs") != settings:
         return "restart", "settings changed (" + first_difference(rec.get("configs"), settings) + ")"
     if rec.get("inputs") != inputs:
@@ -266,7 +296,8 @@ def run_stages(run_dir: Path, stages: Sequence[Stage], chosen: Sequence[Stage], 
     for i, stage in enumerate(chosen, 1):
         configs = configs_of(stage)
         settings = settings_of(configs)
-        state, reason = stage_state(manifest, run_dir, stage, settings, stage.name in forced)
+        state, reason = stage_state(manifest, run_dir, stage, settings, stage.name in forced,
+                                    settings_defaults(configs))
         head = f"[pipeline {i}/{len(chosen)}] {stage.name}: {stage.description}"
         if state == "fresh":
             print(f"{head} -- fresh, skipped", flush=True)
