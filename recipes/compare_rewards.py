@@ -285,7 +285,9 @@ def _die_with_parent() -> None:
 
 
 def _train_pending(config: CompareRewardsConfig, pending: list[TrainPolicyConfig]) -> None:
-    """Run every pending policy run, ``config.workers`` at a time (in order: seed, task, reward)."""
+    """Run every pending policy run, ``config.workers`` at a time: seed by seed, and within a seed the online
+    (preference) rows first, since they take longest (the others then fill the second worker)."""
+    pending = sorted(pending, key=lambda c: (config.seeds.index(c.seed), c.reward != "preference"))  # stable
     if config.workers == 1 or len(pending) <= 1:
         for policy_config in pending:
             _train_one(policy_config)

@@ -12,8 +12,8 @@ stage               what it does                                           write
 ``evaluate-critic`` Table 1 (``rlaif evaluate-critic``)                    ``RUN/table1``
 ``train-reward``    label segment pairs with the critic, train the reward  ``RUN/reward/TASK``
                     model, Figure 5 (``rlaif train-reward``)
-``compare-rewards`` policies with sparse / LIV / critic reward (offline    ``RUN/policy``
-                    and online), Figures 3-4 (``rlaif compare-rewards``)
+``compare-rewards`` policies with the dense (baseline), sparse and         ``RUN/policy``
+                    critic-taught rewards, Figures 3-4 (``rlaif compare-rewards``)
 ``report``          one HTML + markdown report (``rlaif report``)          ``RUN/report``
 ==================  =====================================================  ===============
 
@@ -31,10 +31,10 @@ Presets (``--overrides STAGE.FIELD=VALUE`` changes any stage field; every stage 
 ``--preset``, ``rlaif finetune --preset smoke``, and then defaults to that preset's settings for its stage,
 :func:`command_defaults`; ``rlaif train-policy`` to those of the compare-rewards stage's policy runs):
 
-* ``cpu``: 2 CPU cores, about 51 minutes of stage time on idle cores and 102 on
-  shared ones (``benchmarks/results/pipeline_cpu/manifest.json``): the dataset's cpu preset, the compact critic with lighter pretraining than
-  the Table 1 run, the reward model on ``reach`` (a task the critic never
-  saw), SAC on state with the pixel reward, 2 seeds x 10K frames.
+* ``cpu``: 2 CPU cores, under 60 minutes of stage time on idle cores
+  (``benchmarks/results/pipeline_cpu/manifest.json``): the dataset's cpu preset, the compact critic, the reward
+  model on ``reach`` (a task the critic never saw), and SAC on state for 2 seeds x 16K frames with the dense
+  reward, sparse success and the reward learnt online from the critic's labels.
 * ``paper``: the seed paper's scale on a GPU: LLaVA-1.5-7B from
   ``--llava-dir`` (LoRA r128), 16 + 5 tasks with 1.5K pairs per task, DrQ-v2
   for 300K frames x 3 seeds on four test tasks. Refuses to start without the
@@ -77,7 +77,7 @@ STAGES: tuple[Stage, ...] = (
           ("{task}/reward_model/model.json", "{task}/liv/liv.json", "{task}/reward_quality.json"),
           "label segment pairs with the critic, train the reward model (PEBBLE loss), Figure 5"),
     Stage("compare-rewards", "rlaif_recipes.compare_rewards", "policy", ("finetune", "train-reward"),
-          ("results.json", "success_curves.png"), "train policies with sparse / LIV / critic reward, Figures 3-4"),
+          ("results.json", "success_curves.png"), "train policies with the dense, sparse and critic-taught rewards, Figures 3-4"),
     Stage("report", "rlaif_recipes.report", "report", ("dataset", "evaluate-critic", "train-reward", "compare-rewards"),
           ("report.html", "report.md"), "write the HTML + markdown report"),
 )
@@ -116,20 +116,24 @@ PRESETS: dict[str, dict[str, Any]] = {
                          # the compact critic prefers the second trajectory shown: judge both orders (measured:
                          # held-out pair agreement of the reward model 0.11 without, 0.77 with)
                          "critic_swap": True},
-        # the dense reward as the baseline; the reward learnt online from the critic's labels on the agent's own
-        # segments (125 env steps, the critic's 250 Meta-World steps, seen every 5 steps) as PEBBLE learns it: a
-        # state reward MLP (the critic still watches the video), 512 labels in rounds of 64 spread to the end of
-        # the run, every label refit whole (no crop: a crop misses the frames that decide the label) until 97%
-        # training accuracy or 50 passes, the online reward the ensemble's tanh-bounded mean (PEBBLE's scale: a
-        # standardised one collapses the policy's entropy from the first round), the offline learnt rewards
-        # standardised to 5 per step (docs/experiments/online-preference.md E41-E45); two runs at a time
-        "compare-rewards": {"preset": "cpu", "frames": 10_000, "eval_every": 5000, "eval_episodes": 5,
-                            "final_eval_episodes": 50,
-                            "rewards": ("env", "sparse", "liv", "reward_model", "preference"),
+        # the dense reward as the baseline, sparse success, and the reward learnt online from the critic's labels on
+        # the agent's own segments with the design the policy comparison adopted on training tasks
+        # (docs/experiments/online-preference.md E62, benchmarks/online_preference.sh): a 2 x 64 state reward MLP
+        # (the critic still watches the video), segments of 25 env steps, 128 pairs a round spread to the end of
+        # the run (the first round uniform) from the latest 5,000 frames, PEBBLE's tanh-bounded scale, each
+        # refit over every label until 97% training accuracy or 50 passes; E62's label density (2,048 labels per
+        # 60K frames) at the 16K frames that fit the preset's 60 minutes; two runs at a time. The compact LIV and
+        # the critic's offline reward model (both pixel rewards, which render every step) are measured in the
+        # policy comparison, beside the oracle's row (E62, E64), and their quality here in train-reward.
+        "compare-rewards": {"preset": "cpu", "frames": 16_000, "seed_frames": 2000, "eval_every": 2000,
+                            "eval_episodes": 5, "final_eval_episodes": 50,
+                            "rewards": ("env", "sparse", "preference"),
                             "online_teachers": ("criticgpt",), "reward_input": "state",
-                            "segment": 125, "segment_stride": 5, "feedback_every": 0, "feedback_pairs": 64,
-                            "feedback_budget": 512, "critic_verdict": "direct", "online_epochs": 50,
-                            "online_fit_frames": None, "reward_hidden": 128, "reward_depth": 2, "reward_lr": 3e-3,
+                            "oracle_rule": "return", "oracle_margin": 0.0,  # the oracle's, when a row adds it
+                            "segment": 25, "segment_stride": 1, "feedback_every": 0, "feedback_pairs": 128,
+                            "feedback_budget": 512, "online_feedback_window": 5000,
+                            "critic_verdict": "direct", "online_epochs": 50,
+                            "online_fit_frames": None, "reward_hidden": 64, "reward_depth": 2, "reward_lr": 3e-3,
                             "reward_batch": 64, "reward_normalise": True, "reward_std": 5.0, "online_reward_scale": 1.0,
                             "workers": 2},
         "report": {},
@@ -176,7 +180,7 @@ class PipelineConfig:
     """Run the seed paper's pipeline end to end into one run directory (resumable stage by stage)."""
 
     out: str = cfg("runs/pipeline", "run directory; every stage writes below it, manifest.json describes it")
-    preset: str = cfg(DEFAULT_PRESET, "cpu (2 CPU cores, ~51 min of stage time on idle cores) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
+    preset: str = cfg(DEFAULT_PRESET, "cpu (2 CPU cores, ~59 min of stage time on idle cores) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
                              "smoke (minutes; checks the chain, numbers mean nothing)")
     stages: tuple[str, ...] = cfg((), "run only these stages (the stages they read must be done); default: all, "
                                       "each skipped while fresh")
@@ -272,7 +276,7 @@ _POLICY_FIELDS = {
     "reward_hidden": "reward_hidden", "reward_depth": "reward_depth", "reward_lr": "reward_lr",
     "reward_batch": "reward_batch",
     "critic_verdict": "critic_verdict", "critic_swap": "critic_swap", "oracle_margin": "oracle_margin",
-    "oracle_rule": "oracle_rule",
+    "oracle_rule": "oracle_rule", "online_feedback_window": "feedback_window",
 }
 
 

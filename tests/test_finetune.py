@@ -304,6 +304,19 @@ def test_criticgpt_backend_labels_pairs_through_the_labeller(reference, dataset,
     got = CriticLabeller(both)(pairs.clone())
     assert not got["abstained"].any() and "swap" in got["critic"]
     assert all("[trajectory 1 = segment 1]" in t for t in got["critic_text"].tolist())
+    # both orders from one encoding of the frames: the same distribution as encoding each order's frames
+    from rlaif.critic.backend import _combine
+
+    direct_both = CriticGPTBackend.from_run(reference, task="reach", batch_size=2, verdict="direct", swap=True)
+    _, dist = direct_both.distribution(pairs)
+    shown = torch.stack([direct_both._frames(seg(k)["pixels"]) for k in (0, 1)], 1)
+    expected = []
+    for f in (shown, shown.flip(1)):
+        d = torch.zeros(3, 3)
+        d[:, [0, 2]] = direct_both.critic.choice_logits([prompt] * 3, [ANSWER_PREFIX] * 3, [" 1", " 2"],
+                                                        frames=f).softmax(-1)
+        expected.append(d)
+    assert torch.allclose(dist, _combine(expected[0], expected[1].flip(-1), hard=False), atol=1e-6)
 
 
 class _PositionBiasedCritic:
@@ -314,11 +327,14 @@ class _PositionBiasedCritic:
     def eval(self):
         return self
 
-    def generate(self, prompts, frames, max_new_tokens):
-        # says "2" unless trajectory 1's first pixel is 7 (an unparsable reply then)
-        return ["garbled" if int(f[0, 0, 0, 0, 0]) == 7 else "Answer: 2" for f in frames]
+    def encode_frames(self, frames):  # the frames themselves stand for their features
+        return frames
 
-    def choice_logits(self, prompts, prefixes, choices, frames):
+    def generate(self, prompts, features, max_new_tokens):
+        # says "2" unless trajectory 1's first pixel is 7 (an unparsable reply then)
+        return ["garbled" if int(f[0, 0, 0, 0, 0]) == 7 else "Answer: 2" for f in features]
+
+    def choice_logits(self, prompts, prefixes, choices, features):
         base = {" 0": -3.0, " 1": -2.0, " 2": -0.2}
         return torch.tensor([[base[c] for c in choices]] * len(prompts))
 

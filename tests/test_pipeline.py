@@ -189,6 +189,7 @@ def test_cpu_preset_wires_the_online_critic_row(tmp_path):
     config = PipelineConfig(preset="cpu", out=str(tmp_path / "run"))
     [cmp] = stage_configs(config, tmp_path / "run", _BY_NAME["compare-rewards"])
     assert "preference" in cmp.rewards and cmp.online_teachers == ("criticgpt",)
+    assert {"env", "sparse"} <= set(cmp.rewards)  # the dense baseline and sparse success beside it
     assert cmp.critic_run == str(tmp_path / "run" / "critic") and cmp.segment % cmp.segment_stride == 0
     assert "finetune" in _BY_NAME["compare-rewards"].inputs  # a new critic makes the policy stage stale
 
@@ -258,6 +259,7 @@ def test_report_loads_in_headless_chromium_with_its_figures_and_video(run_dir):
     links = [part.split(")")[0] for part in md.split("](")[1:]]
     assert links and all((run_dir / "report" / link).exists() for link in links)
     assert "| CriticGPT |" in md and "0.999" in md  # ours and the paper's Table 1
+    assert "final success [95% CI]" in md and "- sparse [95% CI]" in md  # the policy table, with its intervals
     assert "Frame oracle" in md and "Verdict source" in md  # the diagnostics' lines
     assert "read in both orders" in md and (run_dir / "table1" / "table1_both_orders.json").exists()
 

@@ -149,9 +149,12 @@ class CriticGPTBackend:
         for s in range(0, n, self.batch_size):
             sl = slice(s, s + self.batch_size)
             prompts = [critic_prompt(t, binary=self.verdict == "direct") for t in tasks[sl]]
-            replies, dist = self._judge(prompts, frames[sl])
+            # the frozen encoder reads each frame once: the features of the pair shown the other way round are
+            # these with the trajectories swapped (the encoder sees one frame at a time)
+            features = self.critic.encode_frames(frames[sl])
+            replies, dist = self._judge(prompts, features)
             if self.swap:  # the same pair shown the other way round; its distribution mirrored back
-                replies_swapped, dist_swapped = self._judge(prompts, frames[sl].flip(1))
+                replies_swapped, dist_swapped = self._judge(prompts, features.flip(1))
                 dist = _combine(dist, dist_swapped.flip(-1), hard=self.verdict == "generate")
                 replies = [f"[trajectory 1 = segment 0]\n{a}\n[trajectory 1 = segment 1]\n{b}"
                            for a, b in zip(replies, replies_swapped)]
@@ -159,16 +162,17 @@ class CriticGPTBackend:
             dists.append(dist)
         return all_replies, torch.cat(dists) if dists else torch.zeros(0, 3)
 
-    def _judge(self, prompts: list[str], frames: torch.Tensor) -> tuple[list[str], torch.Tensor]:
-        """Replies and, per pair, a distribution over (segment 0 better, tie, segment 1 better); a NaN row is
-        an abstention (an unparsable reply in ``generate`` mode)."""
+    def _judge(self, prompts: list[str], features: torch.Tensor) -> tuple[list[str], torch.Tensor]:
+        """Replies and, per pair, a distribution over (segment 0 better, tie, segment 1 better) from the pairs'
+        encoded frames (:meth:`CriticGPT.encode_frames`); a NaN row is an abstention (an unparsable reply in
+        ``generate`` mode)."""
         if self.verdict == "direct":
             logp = self.critic.choice_logits(prompts, [ANSWER_PREFIX] * len(prompts), [" 1", " 2"],
-                                             frames=frames).float().cpu()
+                                             features=features).float().cpu()
             dist = torch.zeros(len(prompts), 3)
             dist[:, [0, 2]] = logp.softmax(-1)
             return [f"{ANSWER_PREFIX} {1 if float(lp[0]) >= float(lp[1]) else 2}" for lp in logp], dist
-        replies = self.critic.generate(prompts, frames=frames, max_new_tokens=self.max_new_tokens)
+        replies = self.critic.generate(prompts, features=features, max_new_tokens=self.max_new_tokens)
         dist = torch.zeros(len(replies), 3)
         if self.verdict == "generate":
             for i, reply in enumerate(replies):
@@ -180,7 +184,7 @@ class CriticGPTBackend:
         else:
             choices = VERDICT_MODES[self.verdict]
             logp = self.critic.choice_logits(prompts, [binary_prefix(r) for r in replies],
-                                             [f" {c}" for c in choices], frames=frames).float().cpu()
+                                             [f" {c}" for c in choices], features=features).float().cpu()
             cols = [_OUTCOMES.index(verdict_to_preference(c)) for c in choices]
             dist[:, cols] = logp.softmax(-1)
         return replies, dist

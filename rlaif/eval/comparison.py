@@ -14,8 +14,8 @@ import numpy as np
 from rlaif.eval.curves import mean_and_stderr
 from rlaif.utils.io import atomic_write_text
 
-__all__ = ["comparison_table", "feedback_summary", "late_success", "last_evals_success", "paired_bootstrap",
-           "write_comparison"]
+__all__ = ["comparison_rows", "comparison_table", "feedback_summary", "late_success", "last_evals_success",
+           "paired_bootstrap", "write_comparison"]
 
 BASELINES = {"env": "ratio", "sparse": "diff", "liv": "diff"}
 """The rows every other row is compared with, paired by seed: the dense reward as a ratio (the success it
@@ -137,6 +137,29 @@ def feedback_summary(per_seed_rounds: Sequence[Sequence[dict]]) -> dict:
             "reward_heldout_pairs": sum(int(r.get("heldout_decided") or 0) for r in last)}
 
 
+def comparison_rows(table: Sequence[dict]) -> tuple[list[str], list[list[str]]]:
+    """The header and formatted cells of :func:`comparison_table`'s rows, as ``results.md`` and the report show
+    them: the final success with its bootstrap 95% interval, the mean of the last 5 evaluations, the paired
+    comparisons with the dense, sparse and LIV rows, the env return and the cost of a run."""
+    def interval(c, fmt="{:.2f}"):
+        return "–" if not c else f"{fmt.format(c['value'])} [{fmt.format(c['lo'])}, {fmt.format(c['hi'])}]"
+
+    header = ["task", "reward", "seeds", "final success [95% CI]", "last 5 evaluations", "x dense [95% CI]",
+              "- sparse [95% CI]", "- LIV [95% CI]", "final env return", "s per run (x dense)"]
+    rows = []
+    for row in table:
+        ci = row.get("final_success_ci95")
+        final = (f"{row['final_success_mean']:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else
+                 f"{row['final_success_mean']:.2f} ± {row['final_success_stderr']:.2f}")
+        last5 = f"{row['last5_success_mean']:.2f}" if "last5_success_mean" in row else "–"
+        cost = "–" if "seconds_mean" not in row else (
+            f"{row['seconds_mean']:.0f}" + (f" ({row['cost_vs_env']:.2f})" if "cost_vs_env" in row else ""))
+        rows.append([row["task"], row["reward"], str(row["seeds"]), final, last5, interval(row.get("vs_env")),
+                     interval(row.get("vs_sparse")), interval(row.get("vs_liv")),
+                     f"{row['final_env_return_mean']:.1f} ± {row['final_env_return_stderr']:.1f}", cost])
+    return header, rows
+
+
 def write_comparison(out: str | Path, payload: dict, caption: str) -> str:
     """Write ``results.json`` (``payload``), ``results.csv`` and ``results.md`` (``caption`` then the table) of
     ``payload["results"]``; returns the markdown."""
@@ -149,23 +172,9 @@ def write_comparison(out: str | Path, payload: dict, caption: str) -> str:
         writer.writeheader()
         for row in table:
             writer.writerow({k: row.get(k, "") for k in fields})
-    def interval(c, fmt="{:.2f}"):
-        return "–" if not c else f"{fmt.format(c['value'])} [{fmt.format(c['lo'])}, {fmt.format(c['hi'])}]"
-
-    lines = [caption, "", "| task | reward | seeds | final success [95% CI] | last 5 evaluations | "
-             "x dense [95% CI] | - sparse [95% CI] | - LIV [95% CI] | final env return | s per run (x dense) |",
-             "|---|---|---:|---|---|---|---|---|---|---|"]
-    for row in table:
-        ci = row.get("final_success_ci95")
-        final = (f"{row['final_success_mean']:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else
-                 f"{row['final_success_mean']:.2f} ± {row['final_success_stderr']:.2f}")
-        last5 = f"{row['last5_success_mean']:.2f}" if "last5_success_mean" in row else "–"
-        cost = "–" if "seconds_mean" not in row else (
-            f"{row['seconds_mean']:.0f}" + (f" ({row['cost_vs_env']:.2f})" if "cost_vs_env" in row else ""))
-        lines.append(f"| {row['task']} | {row['reward']} | {row['seeds']} | {final} | {last5} | "
-                     f"{interval(row.get('vs_env'))} | {interval(row.get('vs_sparse'))} | "
-                     f"{interval(row.get('vs_liv'))} | {row['final_env_return_mean']:.1f} ± "
-                     f"{row['final_env_return_stderr']:.1f} | {cost} |")
+    header, rows = comparison_rows(table)
+    lines = [caption, "", "| " + " | ".join(header) + " |", "|---|---|---:|" + "---|" * (len(header) - 3)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
     online = [row for row in table if "teacher_decided" in row]
     if online:
         def num(v, fmt=".2f"):

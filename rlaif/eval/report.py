@@ -18,6 +18,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from rlaif.eval.comparison import comparison_rows
 from rlaif.eval.document import ReportDocument
 
 __all__ = ["PAPER_TABLE1", "PAPER_COLUMNS", "write_report"]
@@ -192,14 +193,13 @@ def _policy(doc: ReportDocument, run_dir: Path) -> None:
     if not results:
         return
     c = results["config"]
-    doc.para(f"Agent {c['agent']}, {c['frames']} frames per run, {len(c['seeds'])} seed(s), "
-             f"{c['eval_episodes']} deterministic evaluation episodes; mean ± standard error over seeds.")
-    rows = [[r["task"], r["reward"], str(r.get("seeds", "")),
-             f"{r['final_success_mean']:.2f} ± {r['final_success_stderr']:.2f}",
-             f"{r['late_success_mean']:.2f} ± {r['late_success_stderr']:.2f}" if "late_success_mean" in r else "–",
-             f"{r['final_env_return_mean']:.1f} ± {r['final_env_return_stderr']:.1f}"] for r in results["results"]]
-    doc.table(["task", "reward", "seeds", "final success", "success, last third of the run", "final env return"],
-              rows, "Final evaluation")
+    episodes = c.get("final_eval_episodes") or c["eval_episodes"]
+    doc.para(f"Agent {c['agent']}, {c['frames']} frames per run, {len(c['seeds'])} seed(s); the final success over "
+             f"{episodes} deterministic evaluation episodes, mean over seeds with a bootstrap 95% interval over "
+             f"seeds, the mean of the last 5 evaluations ({c['eval_episodes']} episodes each), and each row paired "
+             "seed by seed with the dense (env), sparse and LIV rows where the run has them.")
+    header, rows = comparison_rows(results["results"])
+    doc.table(header, rows, "Final evaluation")
     if (run_dir / "policy" / "success_curves.png").exists():
         doc.image(run_dir / "policy" / "success_curves.png", "Success rate during training, per reward")
     online = [r for r in results.get("runs", []) if r.get("feedback")]
