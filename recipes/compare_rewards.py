@@ -98,6 +98,8 @@ class CompareRewardsConfig:
                                                       "frames of the replay (train-policy's --feedback-window)")
     reward_input: str = cfg("pixels", "online: what the learnt reward reads: pixels | state | state_action "
                                       "(train-policy's --reward-input)")
+    teacher_render: str = cfg("steps", "online, criticgpt rows with a state reward: steps | queries (render only "
+                                       "the frames the critic is shown; train-policy's --teacher-render)")
     reward_hidden: int = cfg(256, "online, state inputs: reward MLP width")
     reward_depth: int = cfg(3, "online, state inputs: reward MLP hidden layers")
     reward_lr: float = cfg(3e-4, "online: reward model learning rate")
@@ -235,6 +237,8 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
                          "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
+                if teacher == "criticgpt" and config.teacher_render != "steps":  # only when set: earlier runs resume
+                    extra["teacher_render"] = config.teacher_render
                 if teacher == "oracle":
                     extra.update(oracle_margin=config.oracle_margin, oracle_rule=config.oracle_rule)
                     if config.oracle_temperature is not None:

@@ -122,13 +122,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         # (the critic still watches the video), segments of 25 env steps, 128 pairs a round spread to the end of
         # the run (the first round uniform) from the latest 5,000 frames, PEBBLE's tanh-bounded scale, each
         # refit over every label until 97% training accuracy or 50 passes; E62's label density (2,048 labels per
-        # 60K frames) at the 16K frames that fit the preset's 60 minutes; two runs at a time. The compact LIV and
+        # 60K frames) at the 16K frames that fit the preset's 60 minutes; the run renders no step, only the frames
+        # the critic is shown of the pairs it is asked about (from the replay's simulator states, E66); two runs at
+        # a time. The compact LIV and
         # the critic's offline reward model (both pixel rewards, which render every step) are measured in the
         # policy comparison, beside the oracle's row (E62, E64), and their quality here in train-reward.
         "compare-rewards": {"preset": "cpu", "frames": 16_000, "seed_frames": 2000, "eval_every": 2000,
                             "eval_episodes": 5, "final_eval_episodes": 50,
                             "rewards": ("env", "sparse", "preference"),
-                            "online_teachers": ("criticgpt",), "reward_input": "state",
+                            "online_teachers": ("criticgpt",), "reward_input": "state", "teacher_render": "queries",
                             "oracle_rule": "return", "oracle_margin": 0.0,  # the oracle's, when a row adds it
                             "segment": 25, "segment_stride": 1, "feedback_every": 0, "feedback_pairs": 128,
                             "feedback_budget": 512, "online_feedback_window": 5000,
@@ -276,7 +278,7 @@ _POLICY_FIELDS = {
     "reward_hidden": "reward_hidden", "reward_depth": "reward_depth", "reward_lr": "reward_lr",
     "reward_batch": "reward_batch",
     "critic_verdict": "critic_verdict", "critic_swap": "critic_swap", "oracle_margin": "oracle_margin",
-    "oracle_rule": "oracle_rule", "online_feedback_window": "feedback_window",
+    "oracle_rule": "oracle_rule", "online_feedback_window": "feedback_window", "teacher_render": "teacher_render",
 }
 
 

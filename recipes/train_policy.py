@@ -115,6 +115,11 @@ class TrainPolicyConfig:
     sim_state: bool = cfg(False, "keep each step's simulator state in the replay (about 300 float64 numbers), so "
                                  "its segments can be rendered later without rendering every step (e.g. "
                                  "benchmarks/bench_segment_labels.py on a state-only run)")
+    teacher_render: str = cfg("steps", "online, a teacher that watches the video (criticgpt, remote) of a SAC "
+                                       "run with a state reward: steps (render every env step into the replay) | "
+                                       "queries (keep each step's simulator state; render only the frames the "
+                                       "teacher is shown of the pairs it is asked about, each once: the run "
+                                       "renders no step). Other runs render what they need either way")
     policy_snapshots: bool = cfg(False, "sac: save the policy at every evaluation into OUT/policies (frame 0 "
                                         "included), for `rlaif collect --policy snapshots:DIR`: trajectories "
                                         "from every stage of training, as the seed paper collects its own")
@@ -290,6 +295,8 @@ class TrainPolicyConfig:
 
             check_reward_input(json.loads((Path(self.reward_model) / "model.json").read_text()), self.reward_input,
                                source=f"--reward-model {self.reward_model}")
+        if self.teacher_render not in ("steps", "queries"):
+            raise ValueError(f"teacher_render must be steps or queries, got {self.teacher_render!r}")
         if self.teacher == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--teacher remote needs --endpoint URL and --remote-model NAME")
         from rlaif.critic.backend import VERDICT_MODES
@@ -331,10 +338,18 @@ class TrainPolicyConfig:
         return self.reward == "preference" and self.teacher != "oracle"
 
     @property
+    def renders_queries(self) -> bool:
+        """Only the frames a video teacher is shown are rendered, from the replay's simulator states
+        (``--teacher-render queries`` where it applies: a SAC run whose learnt reward reads the state)."""
+        return (self.teacher_render == "queries" and self.teacher_frames and self.reward_input != "pixels"
+                and self.agent == "sac")
+
+    @property
     def pixels_needed(self) -> bool:
         """The env renders: for a pixel agent, LIV, a pixel reward model, or an online teacher or reward that
         reads frames (a state reward taught by the oracle renders nothing)."""
-        online_pixels = self.reward == "preference" and (self.reward_input == "pixels" or self.teacher_frames)
+        online_pixels = self.reward == "preference" and (
+            self.reward_input == "pixels" or (self.teacher_frames and not self.renders_queries))
         offline_pixels = self.reward == "reward_model" and json.loads(
             (Path(self.reward_model) / "model.json").read_text())["config"].get("input", "pixels") == "pixels"
         return self.agent == "drqv2" or self.reward == "liv" or offline_pixels or online_pixels
@@ -350,7 +365,7 @@ def env_config(config: TrainPolicyConfig) -> PolicyEnvConfig:
                            reward_std=config.reward_std,
                            image_size=config.image_size, action_repeat=config.action_repeat, camera=config.camera,
                            frame_stack=config.frame_stack if config.agent == "drqv2" else None,
-                           sim_state=config.sim_state)
+                           sim_state=config.sim_state or config.renders_queries)
 
 
 def _device(config: TrainPolicyConfig) -> torch.device:
@@ -375,7 +390,8 @@ def replay_for(config: TrainPolicyConfig, scratch: Path):
     return make_policy_replay(config.agent, capacity, streams=config.workers,
                               frame_stack=config.frame_stack, n_step=config.n_step, gamma=config.gamma,
                               scratch=scratch, frames=online and config.pixels_needed,
-                              states=online and config.reward_input != "pixels", sim_state=config.sim_state)
+                              states=online and config.reward_input != "pixels",
+                              sim_state=config.sim_state or config.renders_queries)
 
 
 def make_feedback(config: TrainPolicyConfig, out: Path):
@@ -401,8 +417,13 @@ def make_feedback(config: TrainPolicyConfig, out: Path):
                                               input=config.reward_input))
     frames = ({"image_size": config.image_size, "camera": config.camera, "frame_stride": config.segment_stride}
               if model.input == "pixels" else None)
+    renderer = None
+    if config.renders_queries:  # the teacher's frames, from the replay's simulator states
+        from rlaif.envs import StateRenderer
+
+        renderer = StateRenderer(config.task, camera=config.camera, image_size=config.image_size)
     feedback = OnlineFeedback(config.feedback_config(), labeller, out / "feedback", model=model, frames=frames,
-                              seed=config.seed, env_reward_scale=1.0 / config.action_repeat)
+                              seed=config.seed, env_reward_scale=1.0 / config.action_repeat, renderer=renderer)
     if feedback.load():
         print(f"online feedback resumed: {len(feedback.rounds)} rounds, {feedback.labels_used} labels")
     return feedback

@@ -391,4 +391,81 @@ def test_online_arguments_are_checked_before_any_work(tmp_path):
         TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="criticgpt", critic_run=str(critic))
     TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher="criticgpt", critic_run=str(critic),
                       camera="corner3")  # the same view is accepted
+    oracle = TrainPolicyConfig(out=str(tmp_path / "a"), agent="sac", reward="preference", teacher="oracle",
+                               reward_input="state", teacher_render="queries")
+    assert not oracle.renders_queries and not oracle.pixels_needed  # the oracle watches nothing: nothing to render
+    with pytest.raises(ValueError, match="teacher_render must be steps or queries"):
+        TrainPolicyConfig(out=str(tmp_path / "a"), reward="preference", teacher_render="later")
     assert not (tmp_path / "a").exists()
+
+
+def test_a_video_teacher_of_a_state_reward_leaves_the_run_unrendered(tmp_path, teacher):
+    """--teacher-render queries: the env renders no step, the replay keeps simulator states, and the teacher is
+    asked about frames rendered from them."""
+    from rlaif_recipes.train_policy import TrainPolicyConfig
+
+    extra = ("--reward-input", "state", "--teacher-render", "queries", "--frames", "600", "--feedback-budget", "16")
+    config = TrainPolicyConfig(out=str(tmp_path / "x"), agent="sac", reward="preference", teacher="remote",
+                               endpoint=teacher, remote_model="t", reward_input="state", teacher_render="queries")
+    assert not config.pixels_needed
+    asked = _Teacher.requests
+    done = subprocess.run(_cmd(tmp_path / "run", teacher, *extra), capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OPENAI_API_KEY": ""})
+    assert done.returncode == 0, done.stderr[-3000:]
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["feedback"]["labels"] == 16 and _Teacher.requests - asked == 16
+    assert all(r["label_mean"] == 1.0 for r in metrics["feedback"]["rounds"])
+
+
+class _FrameTeacher:
+    """Prefers the segment whose shown frames are brighter (a teacher that reads the video, for one component)."""
+
+    name = "brightness"
+    reads_frames = True
+    num_frames = 3
+
+    def label(self, pairs, hashes, segment_keys, pixels_key):
+        from rlaif.reward.labeller import Label
+
+        b0, b1 = (pairs.get((k, pixels_key)).float().mean((1, 2, 3, 4)) for k in segment_keys)
+        return [Label(1.0 if y > x else 0.0, "") for x, y in zip(b0.tolist(), b1.tolist())]
+
+
+def test_a_video_teacher_is_shown_frames_rendered_from_stored_states_equal_to_the_envs(tmp_path):
+    """--teacher-render queries: the frames a video teacher is shown of a queried pair, rendered once per distinct
+    replay row from the stored simulator states, are the frames the env rendered at those steps."""
+    from rlaif.agents.training import PolicyEnvConfig, make_policy_env, make_policy_replay
+    from rlaif.envs import StateRenderer
+    from rlaif.reward.online import draw_segment_pairs
+
+    env = make_policy_env(PolicyEnvConfig("reach", reward="env", pixels=True, image_size=32, action_repeat=2,
+                                          sim_state=True), seed=0)
+    replay = make_policy_replay("sac", 200, frames=True, states=True, sim_state=True, scratch=tmp_path / "rb")
+    torch.manual_seed(0)
+    for _ in range(2):  # two episodes of 40 steps
+        replay.extend_batch(env.rollout(40, break_when_any_done=False), extra_keys=ORACLE_KEYS)
+    config = FeedbackConfig(segment=12, frame_stride=2, pairs_per_query=6, budget=6, every=10, first_query=40,
+                            heldout_pairs=0)
+    model = RewardModel(RewardModelConfig(hidden=8, depth=1, ensemble_size=2, input="state"))
+    renderer = StateRenderer("reach", image_size=32)
+    feedback = OnlineFeedback(config, CriticLabeller(_FrameTeacher()), tmp_path / "fb", model=model,
+                              renderer=renderer)
+    assert "pixels" not in feedback.keys and feedback.shown_frames == 3  # the backend's own frame count
+    pairs = draw_segment_pairs(replay, 6, 12, stride=2, generator=torch.Generator().manual_seed(1),
+                               keys=["pixels", *model.in_keys])
+    shown = feedback.shown(replay, pairs)
+    at = torch.linspace(0, 5, 3).round().long()  # 3 of the segment's 6 frames, as CriticGPTBackend picks them
+    for seg in ("segment_0", "segment_1"):
+        assert shown[seg, "pixels"].shape == (6, 3, 3, 32, 32)
+        assert torch.equal(shown[seg, "pixels"], pairs[seg, "pixels"][:, at])
+    calls = []
+    renderer_calls = feedback.renderer
+    feedback.renderer = lambda states: calls.append(states.shape[0]) or renderer_calls(states)
+    record = feedback.query(replay, step=80)  # the round asks the teacher about rendered frames only
+    assert record["queried"] == 6 and record["teacher_calls"] == 6 and calls[0] <= 6 * 2 * 3
+    with pytest.raises(IndexError, match="outside the rows"):
+        replay.rows(torch.tensor([10_000]), ["sim_state"])
+    with pytest.raises(ValueError, match="watches the video"):
+        OnlineFeedback(config, CriticLabeller(OracleBackend(), pixels_key="observation"), tmp_path / "fb2",
+                       model=model, renderer=renderer)
+    renderer.close()

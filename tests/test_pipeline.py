@@ -190,6 +190,7 @@ def test_cpu_preset_wires_the_online_critic_row(tmp_path):
     [cmp] = stage_configs(config, tmp_path / "run", _BY_NAME["compare-rewards"])
     assert "preference" in cmp.rewards and cmp.online_teachers == ("criticgpt",)
     assert {"env", "sparse"} <= set(cmp.rewards)  # the dense baseline and sparse success beside it
+    assert cmp.teacher_render == "queries"  # the critic's frames rendered from the replay's states, not every step
     assert cmp.critic_run == str(tmp_path / "run" / "critic") and cmp.segment % cmp.segment_stride == 0
     assert "finetune" in _BY_NAME["compare-rewards"].inputs  # a new critic makes the policy stage stale
 

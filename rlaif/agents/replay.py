@@ -320,6 +320,28 @@ class FrameReplay:
         return TensorDict({"segment_0": segs[0][0], "segment_1": segs[1][0],
                            "index": torch.stack([segs[0][1], segs[1][1]], 1)}, batch_size=[num_pairs])
 
+    def rows(self, ids: torch.Tensor, keys: Sequence[NestedKey]) -> TensorDict:
+        """The stored ``keys`` of the rows with global ids ``ids`` (any shape; the ids :meth:`sample` and
+        :meth:`sample_segments` return as ``index``: ``stream << 40`` plus the stream's absolute row), shaped
+        ``[*ids.shape]``, e.g. the simulator states of the frames a teacher is shown."""
+        flat = ids.reshape(-1)
+        streams, absolute = flat >> 40, flat & ((1 << 40) - 1)
+        out = TensorDict(batch_size=[flat.numel()])
+        for s in streams.unique().tolist():
+            if not 0 <= s < self.streams:
+                raise IndexError(f"rows: stream {s} in the ids; the replay has {self.streams}")
+            pick = (streams == s).nonzero().squeeze(1)
+            lo = max(0, self.written[s] - self.stream_capacity)
+            if bool((absolute[pick] < lo).any() or (absolute[pick] >= self.written[s]).any()):
+                raise IndexError(f"rows: ids outside the rows stream {s} holds ({lo} to {self.written[s] - 1})")
+            got = self._get(s, absolute[pick], keys)
+            for k in keys:
+                v = got.get(k)
+                if k not in out.keys(True):
+                    out.set(k, torch.zeros(flat.numel(), *v.shape[1:], dtype=v.dtype))
+                out.get(k)[pick] = v
+        return out.reshape(*ids.shape)
+
     @torch.no_grad()
     def stored(self, key: NestedKey, *, max_rows: int | None = None,
                generator: torch.Generator | None = None) -> torch.Tensor:

@@ -6,7 +6,9 @@ are spent) :class:`OnlineFeedback`:
 1. draws ``candidate_factor x pairs_per_query`` segment pairs of ``segment``
    steps from the agent's own replay (:meth:`~rlaif.agents.FrameReplay.sample_segments`),
    with what the reward model reads (frames, or states and actions) and, when the
-   teacher looks at the video, the frames;
+   teacher looks at the video, the frames (or, with a ``renderer``, nothing more: the
+   frames the teacher is shown of the chosen pairs are rendered from the replay's
+   simulator states in step 3, each distinct row once);
 2. keeps ``pairs_per_query`` of them by the selection rule of B-Pref (the first
    round uniformly, while the reward model is untrained, as PEBBLE does):
    ``uniform``, ``disagreement`` (largest standard deviation of the ensemble
@@ -215,15 +217,28 @@ class OnlineFeedback:
         seed: seeds the pair draws (per round, so a resumed run draws the same pairs again).
         env_reward_scale: multiplies the stored ``env_reward`` before the oracle reads it (``1 /
             action_repeat``: the env sums the dense reward over repeated actions, the rule expects one step's).
+        renderer: frames ``[..., 3, H, W]`` of simulator states ``[..., D]`` (a :class:`~rlaif.envs.StateRenderer`)
+            for a teacher that watches the video while the replay keeps ``sim_state`` and no frames: only the
+            frames it is shown of the pairs it is asked about are rendered (the run renders no step).
+        shown_frames: with ``renderer``, the frames of each segment the teacher is shown, evenly spaced as
+            :class:`~rlaif.critic.backend.CriticGPTBackend` picks them (default: the labeller's backend's
+            ``num_frames``, else every frame of the segment).
     """
 
     def __init__(self, config: FeedbackConfig, labeller: CriticLabeller, root: str | Path, *, model: RewardModel,
-                 frames: dict | None = None, seed: int = 0, env_reward_scale: float = 1.0) -> None:
+                 frames: dict | None = None, seed: int = 0, env_reward_scale: float = 1.0, renderer=None,
+                 shown_frames: int | None = None) -> None:
         self.config, self.labeller, self.root = config, labeller, Path(root)
         self.env_reward_scale = env_reward_scale
         self.model, self.frames, self.seed = model.eval(), frames, seed
         teacher_frames = getattr(labeller.backend, "reads_frames", True)
-        self.keys = list(dict.fromkeys([*(["pixels"] if teacher_frames else []), *model.in_keys]))
+        if renderer is not None and not teacher_frames:
+            raise ValueError("OnlineFeedback: a renderer is for a teacher that watches the video; this teacher "
+                             f"({labeller.backend.name}) reads the simulator's keys")
+        self.renderer = renderer
+        self.shown_frames = shown_frames or getattr(labeller.backend, "num_frames", None)
+        stored_frames = teacher_frames and renderer is None
+        self.keys = list(dict.fromkeys([*(["pixels"] if stored_frames else []), *model.in_keys]))
         """The per-step entries each query candidate carries: the reward model's inputs, and the frames when
         the teacher watches the video (the replay must store them)."""
         self.optim = torch.optim.Adam(model.trainable_parameters(), lr=config.lr)
@@ -294,7 +309,7 @@ class OnlineFeedback:
         chosen = candidates[select_pairs(self.model, candidates, n, selection)]
         calls_before = self.labeller.backend_calls
         start = time.perf_counter()
-        answered = self.labeller(chosen.clone())
+        answered = self.labeller(self.shown(replay, chosen) if self.renderer is not None else chosen.clone())
         seconds = time.perf_counter() - start
         asked = self.labeller.backend_calls - calls_before
         truth = _truth(chosen)
@@ -343,6 +358,23 @@ class OnlineFeedback:
         with open(self.root / "rounds.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
         return record
+
+    def shown(self, replay, pairs: TensorDict) -> TensorDict:
+        """What a video teacher is shown of ``pairs`` (drawn by :meth:`_draw`, with their ``index``): each
+        segment's :attr:`shown_frames` frames as ``(segment_i, "pixels")`` ``[N, K, 3, H, W]``, rendered from
+        the replay's ``sim_state`` at those rows by :attr:`renderer`, every distinct row once (the segments of
+        a round overlap)."""
+        n_frames = self.config.segment // self.config.frame_stride
+        k = min(self.shown_frames or n_frames, n_frames)
+        at = torch.linspace(0, n_frames - 1, k).round().long()  # as CriticGPTBackend subsamples a segment
+        offsets = at * self.config.frame_stride + self.config.frame_stride - 1  # sample_segments' frame rows
+        ids = pairs.get("index").unsqueeze(-1) + offsets  # [N, 2, K]
+        distinct, inverse = ids.unique(return_inverse=True)
+        frames = self.renderer(replay.rows(distinct, ["sim_state"]).get("sim_state"))[inverse]
+        out = TensorDict(batch_size=pairs.batch_size)
+        for i, seg in enumerate(("segment_0", "segment_1")):
+            out.set(seg, TensorDict({"pixels": frames[:, i]}, batch_size=[pairs.shape[0], k]))
+        return out
 
     def _teacher_agreement(self, pairs: TensorDict) -> float | None:
         """The reward model's agreement on held-out ``pairs`` with the teacher's own rule, when asking it costs
