@@ -10,8 +10,8 @@ video). Checkpoints, replays and logs stay in the run directory.
 
 Refuses a run whose stages are not all done, or that is not the cpu preset, before copying anything; the
 destination's earlier files are replaced (they stay in git's history); absolute paths inside the checkout are
-written relative to it. ``bash scripts/run.sh`` with no arguments
-runs the cpu pipeline into ``runs/pipeline`` and then this.
+written relative to it. ``bash scripts/run.sh`` with no arguments runs the cpu pipeline into ``runs/pipeline``
+and then this.
 """
 
 from __future__ import annotations

@@ -77,7 +77,8 @@ STAGES: tuple[Stage, ...] = (
           ("{task}/reward_model/model.json", "{task}/liv/liv.json", "{task}/reward_quality.json"),
           "label segment pairs with the critic, train the reward model (PEBBLE loss), Figure 5"),
     Stage("compare-rewards", "rlaif_recipes.compare_rewards", "policy", ("finetune", "train-reward"),
-          ("results.json", "success_curves.png"), "train policies with the dense, sparse and critic-taught rewards, Figures 3-4"),
+          ("results.json", "success_curves.png"),
+          "train policies with the dense, sparse and critic-taught rewards, Figures 3-4"),
     Stage("report", "rlaif_recipes.report", "report", ("dataset", "evaluate-critic", "train-reward", "compare-rewards"),
           ("report.html", "report.md"), "write the HTML + markdown report"),
 )
@@ -124,9 +125,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # refit over every label until 97% training accuracy or 50 passes; E62's label density (2,048 labels per
         # 60K frames) at the 16K frames that fit the preset's 60 minutes; the run renders no step, only the frames
         # the critic is shown of the pairs it is asked about (from the replay's simulator states, E66); two runs at
-        # a time. The compact LIV and
-        # the critic's offline reward model (both pixel rewards, which render every step) are measured in the
-        # policy comparison, beside the oracle's row (E62, E64), and their quality here in train-reward.
+        # a time. The compact LIV and the critic's offline reward model (pixel rewards, which render every step)
+        # are measured in the policy comparison beside the oracle's row (E62, E64), their quality in train-reward.
         "compare-rewards": {"preset": "cpu", "frames": 16_000, "seed_frames": 2000, "eval_every": 2000,
                             "eval_episodes": 5, "final_eval_episodes": 50,
                             "rewards": ("env", "sparse", "preference"),
@@ -182,7 +182,7 @@ class PipelineConfig:
     """Run the seed paper's pipeline end to end into one run directory (resumable stage by stage)."""
 
     out: str = cfg("runs/pipeline", "run directory; every stage writes below it, manifest.json describes it")
-    preset: str = cfg(DEFAULT_PRESET, "cpu (2 CPU cores, ~59 min of stage time on idle cores) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
+    preset: str = cfg(DEFAULT_PRESET, "cpu (2 CPU cores, ~57 min of stage time on idle cores) | paper (GPU, LLaVA-1.5-7B, 300K-frame DrQ-v2) | "
                              "smoke (minutes; checks the chain, numbers mean nothing)")
     stages: tuple[str, ...] = cfg((), "run only these stages (the stages they read must be done); default: all, "
                                       "each skipped while fresh")
