@@ -149,13 +149,19 @@ def start_run(config: Any, *, resumes: str | None = None, free: Sequence[str] = 
     ``resumes``: the path, inside ``config.out``, of the saved progress this recipe resumes from (a checkpoint
     directory, a state file). When it exists beside an earlier ``config.json``, the run is a resumption and
     must be the same run: a field outside ``free`` that differs is refused (:class:`InputError`, naming the
-    fields), because continuing a run under other settings mixes two runs in one result.
+    fields), because continuing a run under other settings mixes two runs in one result; a field added since the
+    run was saved counts as its default there.
     """
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     saved, now = out / "config.json", config_to_dict(config)
     if resumes is not None and (out / resumes).exists() and saved.exists():
         before = json.loads(saved.read_text())
+        # a field the saved run predates ran as its default then: a value other than that is a change too (a
+        # default left unset, None, is filled from a preset and is not compared)
+        defaults = {f.name: f.default for f in dataclasses.fields(config)
+                    if f.default is not dataclasses.MISSING and f.default is not None}
+        before.update({k: json.loads(json.dumps(v)) for k, v in defaults.items() if k not in before})
         changed = sorted(k for k in now if k not in free and k in before and before[k] != now[k])
         if changed:
             diff = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in changed)

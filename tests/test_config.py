@@ -85,4 +85,11 @@ def test_a_resumed_run_must_keep_its_settings(tmp_path):
     with pytest.raises(InputError, match=r"other settings \(steps: 4 -> 5\); resume it with the same flags"):
         start_run(_Run(out=out, steps=5), resumes="ckpt")
     assert json.loads((tmp_path / "run" / "config.json").read_text())["steps"] == 4  # the record is kept
+    # a run saved before a field existed ran as its default: that is kept, another value is refused
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    del saved["threads"], saved["steps"]
+    (tmp_path / "run" / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(InputError, match=r"steps: 3 -> 4"):
+        start_run(_Run(out=out, steps=4), resumes="ckpt")
+    start_run(_Run(out=out, steps=3, threads=2), resumes="ckpt")
     start_run(_Run(out=out, steps=5))  # a recipe that does not resume is not checked
