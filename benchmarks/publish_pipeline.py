@@ -8,10 +8,10 @@ video). Checkpoints, replays and logs stay in the run directory.
 
     python benchmarks/publish_pipeline.py runs/pipeline [--to benchmarks/results/pipeline_cpu]
 
-Refuses a run whose stages are not all done, or that is not the cpu preset, before copying anything; the
-destination's earlier files are replaced (they stay in git's history); absolute paths inside the checkout are
-written relative to it. ``bash scripts/run.sh`` with no arguments runs the cpu pipeline into ``runs/pipeline``
-and then this.
+Refuses a run whose stages are not all done and fresh (as ``rlaif pipeline --dry-run`` reads them), or that is
+not the cpu preset, before copying anything; the destination's earlier files of these names are removed first
+(they stay in git's history); absolute paths inside the checkout are written relative to it. ``bash
+scripts/run.sh`` with no arguments runs the cpu pipeline into ``runs/pipeline`` and then this.
 """
 
 from __future__ import annotations
@@ -47,6 +47,15 @@ OPTIONAL = "feedback_rounds"  # a run without online rows has no feedback figure
 TABLE1 = ("table1", "table1_binary", "table1_both_orders", "table1_direct", "table1_direct_both_orders")
 
 
+def stale_stages(run: Path, manifest: dict) -> list[str]:
+    """The run's stages that ``rlaif pipeline --dry-run`` would not call fresh (with their state and reason)."""
+    from rlaif_recipes.pipeline import PipelineConfig, stage_states
+
+    fields = {**manifest["pipeline"], "out": str(run), "stages": (), "force": (), "dry_run": False}
+    config = PipelineConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
+    return [f"{name} ({state}: {why})" for name, state, why in stage_states(config) if state != "fresh"]
+
+
 def sources(run: Path) -> dict[Path, str]:
     """Every file to copy (source -> destination name); a clear exit when the run is not a finished cpu run."""
     manifest_file = run / "manifest.json"
@@ -61,6 +70,10 @@ def sources(run: Path) -> dict[Path, str]:
     if unfinished:
         raise SystemExit(f"publish_pipeline.py: stages not done in {run}: {', '.join(unfinished)}; rerun "
                          f"`rlaif pipeline --out {run}` to finish them first")
+    stale = stale_stages(run, manifest)
+    if stale:  # e.g. a report written before its stage's inputs were rerun
+        raise SystemExit(f"publish_pipeline.py: stages not fresh in {run}: {'; '.join(stale)}; rerun "
+                         f"`rlaif pipeline --out {run}` (`--dry-run` says why)")
     tasks = manifest["pipeline"]["tasks"]
     wanted = {**FILES, **{f"table1/{stem}.{ext}": f"{stem}.{ext}" for stem in TABLE1 for ext in ("json", "md")},
               "report/report.html": None}
@@ -84,6 +97,9 @@ def publish(run: Path, to: Path) -> list[str]:
     """Copy the run's committed files into ``to``; returns their names."""
     files = sources(run)
     to.mkdir(parents=True, exist_ok=True)
+    for pattern in [*FILES.values(), *(f"{stem}.{ext}" for stem in TABLE1 for ext in ("json", "md"))]:
+        for old in to.glob(pattern.replace("{task}", "*")):  # an earlier run's, e.g. a task this run lacks
+            old.unlink()
     for path, name in files.items():
         shutil.copy2(path, to / name)
     shutil.rmtree(to / "report", ignore_errors=True)

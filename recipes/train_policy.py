@@ -226,8 +226,16 @@ class TrainPolicyConfig:
                              "is estimated on the stored states, which the drqv2 replay does not keep")
         # --reward-normalise applies to the learnt rewards only (env_config, feedback_config): the preset may set it
         apply_preset(self, PRESETS)
+        if self.teacher_render not in ("steps", "queries"):
+            raise ValueError(f"teacher_render must be steps or queries, got {self.teacher_render!r}")
         if self.reward == "preference":
             self._check_feedback()
+        # the settings recorded are the effective ones: where they do nothing, as nothing (so a run resumes under
+        # a preset that sets them for the online critic rows)
+        if not self.renders_queries:
+            self.teacher_render = "steps"
+        if self.reward != "preference":
+            self.feedback_window = None
         self._check_reward_frames()
         if self.agent == "sac" and self.n_step != 1:
             self.n_step = 1  # TorchRL's SACLoss bootstraps one step
@@ -295,8 +303,6 @@ class TrainPolicyConfig:
 
             check_reward_input(json.loads((Path(self.reward_model) / "model.json").read_text()), self.reward_input,
                                source=f"--reward-model {self.reward_model}")
-        if self.teacher_render not in ("steps", "queries"):
-            raise ValueError(f"teacher_render must be steps or queries, got {self.teacher_render!r}")
         if self.teacher == "remote" and not (self.endpoint and self.remote_model):
             raise ValueError("--teacher remote needs --endpoint URL and --remote-model NAME")
         from rlaif.critic.backend import VERDICT_MODES

@@ -463,8 +463,15 @@ def test_a_video_teacher_is_shown_frames_rendered_from_stored_states_equal_to_th
     feedback.renderer = lambda states: calls.append(states.shape[0]) or renderer_calls(states)
     record = feedback.query(replay, step=80)  # the round asks the teacher about rendered frames only
     assert record["queried"] == 6 and record["teacher_calls"] == 6 and calls[0] <= 6 * 2 * 3
+    assert record["render_seconds"] > 0
     with pytest.raises(IndexError, match="outside the rows"):
         replay.rows(torch.tensor([10_000]), ["sim_state"])
+    with pytest.raises(ValueError, match="shown_frames 5 is not the teacher's 3"):
+        OnlineFeedback(config, CriticLabeller(_FrameTeacher()), tmp_path / "fb3", model=model, renderer=renderer,
+                       shown_frames=5)
+    framed = make_policy_replay("sac", 200, frames=True, states=True, scratch=tmp_path / "rb2")  # no states kept
+    with pytest.raises(ValueError, match="build it with sim_state=True"):
+        feedback.shown(framed, pairs)
     with pytest.raises(ValueError, match="watches the video"):
         OnlineFeedback(config, CriticLabeller(OracleBackend(), pixels_key="observation"), tmp_path / "fb2",
                        model=model, renderer=renderer)

@@ -94,8 +94,18 @@ def test_train_policy_defaults_are_the_pipelines_policy_runs(tmp_path, monkeypat
     parsed = _parsed("train-policy", preset, "--reward", "env", tmp_path=tmp_path)
     which = {"out", "task", "seed", "reward", "reward_model", "liv", "teacher", "critic_run", "camera", "progress",
              "threads"}
-    differ = {(kw["reward"], k): (getattr(parsed, k), v) for kw in runs for k, v in kw.items()
-              if k not in which and getattr(parsed, k) != v}
+    # fields the config records as their effective value (what a run of another reward makes of them) are
+    # compared with the command's default itself
+    from rlaif_recipes.pipeline import command_defaults
+
+    defaults = command_defaults(preset, "train-policy")
+    effective = {"teacher_render", "feedback_window"}
+
+    def default(k):
+        return defaults.get(k, getattr(parsed, k)) if k in effective else getattr(parsed, k)
+
+    differ = {(kw["reward"], k): (default(k), v) for kw in runs for k, v in kw.items()
+              if k not in which and default(k) != v}
     assert not differ, f"`rlaif train-policy --preset {preset}` (command line, pipeline run): {differ}"
     from rlaif_recipes.pipeline import _POLICY_FIELDS
 

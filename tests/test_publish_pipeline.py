@@ -15,10 +15,11 @@ SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "publish_pipeli
 STAGES = ["dataset", "finetune", "evaluate-critic", "train-reward", "compare-rewards", "report"]
 
 
-def _module():
+def _module(stale=()):
     spec = importlib.util.spec_from_file_location("rlaif_publish_pipeline", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    module.stale_stages = lambda run, manifest: list(stale)  # these fake runs have no real stages to check
     return module
 
 
@@ -47,6 +48,20 @@ def test_a_finished_run_is_copied_under_the_committed_names(tmp_path):
     assert (to / "reward_reach_metrics.json").read_text() == "reward/reach/metrics.json"
     assert (to / "reward_quality_reach.png").exists() and (to / "table1_direct_both_orders.json").exists()
     assert (to / "report" / "figures" / "00.png").exists() and "feedback_rounds.png" not in names
+    # an earlier run's files of these names go: a task or a figure this run does not have is not left behind
+    (to / "reward_push_metrics.json").write_text("{}")
+    (to / "feedback_rounds.png").write_text("old")
+    (to / "notes.txt").write_text("kept")
+    mod.publish(run, to)
+    assert not (to / "reward_push_metrics.json").exists() and not (to / "feedback_rounds.png").exists()
+    assert (to / "notes.txt").exists()
+
+
+def test_a_stale_stage_is_refused_before_copying(tmp_path):
+    run, to = _run(tmp_path), tmp_path / "out"
+    with pytest.raises(SystemExit, match=r"stages not fresh in .*report \(restart"):
+        _module(stale=["report (restart: inputs changed)"]).publish(run, to)
+    assert not to.exists()
 
 
 @pytest.mark.parametrize("kwargs, message", [({"preset": "smoke"}, "'smoke' run"),

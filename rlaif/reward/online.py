@@ -235,8 +235,12 @@ class OnlineFeedback:
         if renderer is not None and not teacher_frames:
             raise ValueError("OnlineFeedback: a renderer is for a teacher that watches the video; this teacher "
                              f"({labeller.backend.name}) reads the simulator's keys")
+        backend_frames = getattr(labeller.backend, "num_frames", None)
+        if renderer is not None and shown_frames and backend_frames and shown_frames != backend_frames:
+            raise ValueError(f"OnlineFeedback: shown_frames {shown_frames} is not the teacher's {backend_frames} "
+                             "frames a segment (it would subsample the rendered frames again, at other rows)")
         self.renderer = renderer
-        self.shown_frames = shown_frames or getattr(labeller.backend, "num_frames", None)
+        self.shown_frames = shown_frames or backend_frames
         stored_frames = teacher_frames and renderer is None
         self.keys = list(dict.fromkeys([*(["pixels"] if stored_frames else []), *model.in_keys]))
         """The per-step entries each query candidate carries: the reward model's inputs, and the frames when
@@ -309,7 +313,10 @@ class OnlineFeedback:
         chosen = candidates[select_pairs(self.model, candidates, n, selection)]
         calls_before = self.labeller.backend_calls
         start = time.perf_counter()
-        answered = self.labeller(self.shown(replay, chosen) if self.renderer is not None else chosen.clone())
+        asked_about = self.shown(replay, chosen) if self.renderer is not None else chosen.clone()
+        render_seconds = time.perf_counter() - start if self.renderer is not None else 0.0
+        start = time.perf_counter()
+        answered = self.labeller(asked_about)
         seconds = time.perf_counter() - start
         asked = self.labeller.backend_calls - calls_before
         truth = _truth(chosen)
@@ -346,7 +353,8 @@ class OnlineFeedback:
             "teacher_agreement_where_both_decide": teacher["agreement_where_both_decide"],
             "teacher_ties_on_decided": teacher["ties_on_decided"],
             "teacher_agreement_all_labels": so_far["agreement"],
-            "seconds_per_label": seconds / asked if asked else 0.0, "selection": selection,
+            "seconds_per_label": seconds / asked if asked else 0.0, "render_seconds": render_seconds,
+            "selection": selection,
             "fit_epochs": fit["epochs"], "fit_loss": fit["loss"], "fit_accuracy": fit["train_accuracy"],
             "heldout_agreement": heldout, "heldout_decided": heldout_pairs, "relabelled_rows": relabelled,
             "heldout_teacher_agreement": heldout_teacher,
@@ -364,6 +372,10 @@ class OnlineFeedback:
         segment's :attr:`shown_frames` frames as ``(segment_i, "pixels")`` ``[N, K, 3, H, W]``, rendered from
         the replay's ``sim_state`` at those rows by :attr:`renderer`, every distinct row once (the segments of
         a round overlap)."""
+        if "sim_state" not in replay.obs_keys:
+            raise ValueError("OnlineFeedback: the renderer draws the teacher's frames from the replay's simulator "
+                             f"states, but the replay keeps {list(replay.obs_keys)}; build it with sim_state=True "
+                             "(make_policy_replay(..., sim_state=True))")
         n_frames = self.config.segment // self.config.frame_stride
         k = min(self.shown_frames or n_frames, n_frames)
         at = torch.linspace(0, n_frames - 1, k).round().long()  # as CriticGPTBackend subsamples a segment
