@@ -22,6 +22,7 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
+from rlaif.pipeline.engine import settings_defaults
 from rlaif.utils.config import field_caster
 
 __all__ = ["cfg", "parse_config", "stage_presets", "config_to_dict", "start_run", "apply_preset"]
@@ -157,11 +158,10 @@ def start_run(config: Any, *, resumes: str | None = None, free: Sequence[str] = 
     saved, now = out / "config.json", config_to_dict(config)
     if resumes is not None and (out / resumes).exists() and saved.exists():
         before = json.loads(saved.read_text())
-        # a field the saved run predates ran as its default then: a value other than that is a change too (a
-        # default left unset, None, is filled from a preset and is not compared)
-        defaults = {f.name: f.default for f in dataclasses.fields(config)
-                    if f.default is not dataclasses.MISSING and f.default is not None}
-        before.update({k: json.loads(json.dumps(v)) for k, v in defaults.items() if k not in before})
+        # a field the saved run predates ran as its default then (as the pipeline reads a stage's record): a value
+        # other than that is a change too (a default left unset, None, is filled from a preset: not compared)
+        [defaults] = settings_defaults([config])
+        before = {**{k: v for k, v in defaults.items() if v is not None}, **before}
         changed = sorted(k for k in now if k not in free and k in before and before[k] != now[k])
         if changed:
             diff = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in changed)

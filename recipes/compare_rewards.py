@@ -98,8 +98,9 @@ class CompareRewardsConfig:
                                                       "frames of the replay (train-policy's --feedback-window)")
     reward_input: str = cfg("pixels", "online: what the learnt reward reads: pixels | state | state_action "
                                       "(train-policy's --reward-input)")
-    teacher_render: str = cfg("steps", "online, criticgpt rows with a state reward: steps | queries (render only "
-                                       "the frames the critic is shown; train-policy's --teacher-render)")
+    teacher_render: str = cfg("steps", "online rows taught by a video critic with a state reward: steps | queries "
+                                       "(render only the frames the critic is shown; train-policy's "
+                                       "--teacher-render)")
     reward_hidden: int = cfg(256, "online, state inputs: reward MLP width")
     reward_depth: int = cfg(3, "online, state inputs: reward MLP hidden layers")
     reward_lr: float = cfg(3e-4, "online: reward model learning rate")
@@ -226,7 +227,7 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
                         "reward_epochs": config.online_epochs, "reward_fit_frames": config.online_fit_frames,
                         "reward_input": config.reward_input, "reward_hidden": config.reward_hidden,
                         "reward_depth": config.reward_depth, "reward_lr": config.reward_lr,
-                        "reward_batch": config.reward_batch, **norm}
+                        "reward_batch": config.reward_batch, "teacher_render": config.teacher_render, **norm}
             if config.online_reward_scale is not None:
                 schedule["reward_scale"] = config.online_reward_scale
             if config.online_alpha_end is not None:
@@ -237,8 +238,6 @@ def _rows(config: CompareRewardsConfig, out: Path, task: str) -> list[tuple[str,
             for teacher in config.online_teachers:
                 extra = {"critic_run": config.critic_run, "critic_verdict": config.critic_verdict,
                          "critic_swap": config.critic_swap} if teacher == "criticgpt" else {}
-                if teacher == "criticgpt" and config.teacher_render != "steps":  # only when set: earlier runs resume
-                    extra["teacher_render"] = config.teacher_render
                 if teacher == "oracle":
                     extra.update(oracle_margin=config.oracle_margin, oracle_rule=config.oracle_rule)
                     if config.oracle_temperature is not None:
