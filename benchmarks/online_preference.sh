@@ -23,7 +23,9 @@
 # learning it, ORACLE_TEMPERATURE gives the oracle's soft labels (train-policy's --oracle-temperature; with
 # ONLINE_SCALE equal to it the agent gets the learnt reward at the dense reward's scale), ONLINE_WINDOW draws the
 # online rows' queries from the replay's latest frames (train-policy's --feedback-window; default 5000, empty: the
-# whole replay); a changed design needs its own OUT, RECORD (the record of finished runs, default
+# whole replay); TEACHER_RENDER=steps renders every env step of the critic-online rows into the replay instead of
+# only the frames the critic is shown (default queries: the labels and results are the same to the digit, E66; a
+# run started one way resumes only that way); a changed design needs its own OUT, RECORD (the record of finished runs, default
 # benchmarks/results/online_preference_60k/finished) and RESULTS (where the tables and figures are copied, default
 # benchmarks/results/online_preference_60k). The record's commands before E62 ran with the earlier defaults (30K
 # frames, 5 seeds, a 2 x 128 MLP, no window, OUT/RECORD/RESULTS online_preference): see its note on commands.
@@ -48,6 +50,7 @@ ALPHA_END=()  # the online rows' temperature schedule, when set
 WINDOW=()  # the online rows' query window, when set
 ONLINE_WINDOW=${ONLINE_WINDOW-5000}  # empty: queries from the whole replay
 [ -n "$ONLINE_WINDOW" ] && WINDOW=(--online-feedback-window "$ONLINE_WINDOW")
+RENDER=${TEACHER_RENDER:-queries}  # critic-online: render only the frames the critic is shown (E66), or every step
 SOFT=()  # the oracle's soft labels, when set
 [ -n "${ORACLE_TEMPERATURE:-}" ] && SOFT=(--oracle-temperature "$ORACLE_TEMPERATURE")
 WORKERS=${WORKERS:-2}
@@ -90,7 +93,7 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
   --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden "$HIDDEN" \
   --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
-  --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" "${SOFT[@]}" "${WINDOW[@]}" \
+  --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" "${SOFT[@]}" "${WINDOW[@]}" --teacher-render "$RENDER" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 RESULTS=${RESULTS:-benchmarks/results/online_preference_60k}
 mkdir -p "$RESULTS"

@@ -144,28 +144,50 @@ RUN_FREE_FIELDS = ("progress", "threads", "device", "save_every", "logger")
 """Fields a resumed run may change: they change how a run is executed and shown, never what it computes."""
 
 
+def check_resume(config: Any, *, resumes: str, free: Sequence[str] = RUN_FREE_FIELDS) -> None:
+    """Refuse (:class:`InputError`, naming the fields) to resume ``config.out`` under other settings.
+
+    When ``config.out`` holds saved progress (``resumes``, a path inside it) beside an earlier ``config.json``, the
+    run is a resumption and must be the same run: a field outside ``free`` that differs is refused, because
+    continuing a run under other settings mixes two runs in one result; a field added since the run was saved
+    counts as its default there. A recipe that starts several runs (``compare-rewards``) checks them all with this
+    before the first one starts."""
+    out = Path(config.out)
+    saved = out / "config.json"
+    if not ((out / resumes).exists() and saved.exists()):
+        return
+    now, before = config_to_dict(config), json.loads(saved.read_text())
+    # a field the saved run predates ran as its default then (as the pipeline reads a stage's record): a value
+    # other than that is a change too (a default left unset, None, is filled from a preset: not compared)
+    [defaults] = settings_defaults([config])
+    before = {**{k: v for k, v in defaults.items() if v is not None}, **before}
+    changed = sorted(k for k in now if k not in free and k in before and before[k] != now[k])
+    if changed:
+        diff = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in changed)
+        flags = " ".join(_flag(k, before[k]) for k in changed)
+        raise InputError(f"{out} holds a run with other settings ({diff}); resume it with the same flags "
+                         f"({flags}), or choose another --out")
+
+
+def _flag(field: str, value: Any) -> str:
+    """The command-line flag that sets ``field`` to ``value`` (as ``parse_config`` reads it)."""
+    name = field.replace("_", "-")
+    if isinstance(value, bool):
+        return f"--{name}" if value else f"--no-{name}"
+    if isinstance(value, (list, tuple)):
+        value = ",".join(str(v) for v in value)
+    return f"--{name} {'none' if value is None else value}"
+
+
 def start_run(config: Any, *, resumes: str | None = None, free: Sequence[str] = RUN_FREE_FIELDS) -> Path:
     """Create ``config.out`` and save the effective config there as ``config.json``.
 
     ``resumes``: the path, inside ``config.out``, of the saved progress this recipe resumes from (a checkpoint
-    directory, a state file). When it exists beside an earlier ``config.json``, the run is a resumption and
-    must be the same run: a field outside ``free`` that differs is refused (:class:`InputError`, naming the
-    fields), because continuing a run under other settings mixes two runs in one result; a field added since the
-    run was saved counts as its default there.
+    directory, a state file); a resumption under other settings is refused (:func:`check_resume`).
     """
+    if resumes is not None:
+        check_resume(config, resumes=resumes, free=free)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    saved, now = out / "config.json", config_to_dict(config)
-    if resumes is not None and (out / resumes).exists() and saved.exists():
-        before = json.loads(saved.read_text())
-        # a field the saved run predates ran as its default then (as the pipeline reads a stage's record): a value
-        # other than that is a change too (a default left unset, None, is filled from a preset: not compared)
-        [defaults] = settings_defaults([config])
-        before = {**{k: v for k, v in defaults.items() if v is not None}, **before}
-        changed = sorted(k for k in now if k not in free and k in before and before[k] != now[k])
-        if changed:
-            diff = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in changed)
-            raise InputError(f"{out} holds a run with other settings ({diff}); resume it with the same flags, "
-                             "or choose another --out")
-    saved.write_text(json.dumps(now, indent=2))
+    (out / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
     return out

@@ -33,7 +33,7 @@ from typing import ClassVar, Optional
 import rlaif  # noqa: F401  (headless GL backend before torchrl imports mujoco)
 import numpy as np
 
-from rlaif_recipes._config import apply_preset, cfg, require_dir, start_run
+from rlaif_recipes._config import apply_preset, cfg, check_resume, require_dir, start_run
 from rlaif_recipes.train_policy import TrainPolicyConfig
 from rlaif.agents import REWARDS
 from rlaif.envs import get_task
@@ -340,6 +340,8 @@ def run(config: CompareRewardsConfig) -> dict:
         threads=config.threads, progress=config.progress, **overrides)
         for seed in config.seeds for task in config.tasks for label, overrides in rows[task]
         if _runs_on(config, label, seed) and not (run_dir(task, label, seed) / "metrics.json").exists()]
+    for policy_config in pending:  # a run that cannot resume is refused now, not after the others have run
+        check_resume(policy_config, resumes="checkpoint")
     _train_pending(config, pending)
 
     curves: dict[str, dict[str, list]] = {}

@@ -82,7 +82,8 @@ def test_a_resumed_run_must_keep_its_settings(tmp_path):
     assert json.loads((tmp_path / "run" / "config.json").read_text())["steps"] == 4
     (tmp_path / "run" / "ckpt").mkdir()
     start_run(_Run(out=out, steps=4, threads=2), resumes="ckpt")  # a free field may change
-    with pytest.raises(InputError, match=r"other settings \(steps: 4 -> 5\); resume it with the same flags"):
+    with pytest.raises(InputError, match=r"other settings \(steps: 4 -> 5\); resume it with the same flags "
+                                         r"\(--steps 4\)"):
         start_run(_Run(out=out, steps=5), resumes="ckpt")
     assert json.loads((tmp_path / "run" / "config.json").read_text())["steps"] == 4  # the record is kept
     # a run saved before a field existed ran as its default: that is kept, another value is refused

@@ -250,6 +250,27 @@ def test_compare_rewards_workers_run_seed_by_seed_and_match_one_worker(tmp_path)
         CompareRewardsConfig(out=str(tmp_path / "bad"), first_seed_only=("reward_model",), **common)
 
 
+def test_compare_rewards_refuses_a_run_it_cannot_resume_before_any_run_starts(tmp_path):
+    """A saved run whose settings differ from the command's is refused up front, naming the flag that resumes it,
+    not in a worker after the runs before it have taken their hours."""
+    from rlaif_recipes._config import InputError, config_to_dict
+    from rlaif_recipes.compare_rewards import CompareRewardsConfig, run
+    from rlaif_recipes.train_policy import TrainPolicyConfig
+
+    common = dict(tasks=("reach",), rewards=("env",), frames=100, seed_frames=50, eval_every=100, eval_episodes=1,
+                  hidden_dim=16, batch_size=8, progress=False)
+    saved = tmp_path / "cmp" / "runs" / "reach" / "env" / "seed1"
+    (saved / "checkpoint").mkdir(parents=True)  # seed 1 was started at 200 frames and stopped
+    earlier = TrainPolicyConfig(out=str(saved), task="reach", agent="sac", reward="env", seed=1, frames=200,
+                                seed_frames=50, eval_every=100, eval_episodes=1, hidden_dim=16, batch_size=8,
+                                progress=False)
+    (saved / "config.json").write_text(json.dumps(config_to_dict(earlier)))
+    with pytest.raises(InputError, match=r"seed1 holds a run with other settings \(frames: 200 -> 100\); resume "
+                                         r"it with the same flags \(--frames 200\)"):
+        run(CompareRewardsConfig(out=str(tmp_path / "cmp"), seeds=(0, 1), **common))
+    assert not (tmp_path / "cmp" / "runs" / "reach" / "env" / "seed0").exists()  # nothing ran
+
+
 def test_compare_rewards_workers_die_with_a_killed_parent(tmp_path):
     """Killing the command alone (SIGKILL, no process group) must not leave runs writing their directories."""
     out = tmp_path / "cmp"
