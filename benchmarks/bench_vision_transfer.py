@@ -23,7 +23,10 @@ the 1500-step rule-weighted one; ``_aux``, ``_size*`` and ``_ens_*``, of 2026-12
 balanced accuracy over the baseline's, from the same run.
 
 ``--encoder-tasks`` / ``--probe-tasks`` restrict the encoder's pretraining episodes / the probe's training pairs
-to some of the training tasks (the same held-out tasks are scored): which of the two needs more tasks.
+to some of the training tasks (the same held-out tasks are scored): which of the two needs more tasks. Each
+variant's pretrained encoders are kept under ``--work``/encoders, keyed by every setting but the probe's, so the
+probe-only controls (``--probe-tasks``, ``--probe-pairs``: the task count at a fixed pair count) pretrain nothing
+after the first run of a fold and seed.
 
     python benchmarks/bench_vision_transfer.py --dataset runs/ds_val [--variants preset,steps6000]
 """
@@ -31,6 +34,7 @@ to some of the training tasks (the same held-out tasks are scored): which of the
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -41,6 +45,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import rlaif  # noqa: F401,E402
 import torch  # noqa: E402
 from _common import print_table, write_json  # noqa: E402
+from safetensors.torch import load_file, save_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from rlaif.collect import TrajectoryStore  # noqa: E402
@@ -315,6 +320,44 @@ def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: in
     return out.reshape(*frames.shape[:3], 1, -1)
 
 
+PROBE_FIELDS = ("probe_tasks", "probe_pairs")
+"""Settings of a run that only the probe reads: runs that differ in them share their pretrained encoders."""
+
+
+def encoder_cache(work: str, key: dict, name: str, variant: dict) -> str:
+    """The path stem (``.safetensors`` + ``.json``) of ``variant``'s pretrained encoders under ``key``, less the
+    probe's settings (:data:`PROBE_FIELDS`): the probe-only controls (``--probe-tasks``, ``--probe-pairs``) read
+    the encoders pretrained once."""
+    pretraining = {k: v for k, v in key.items() if k not in PROBE_FIELDS}
+    digest = hashlib.sha256(json.dumps([pretraining, variant], sort_keys=True).encode()).hexdigest()[:16]
+    return os.path.join(work, "encoders", f"{name}_{digest}")
+
+
+def load_encoders(stem: str, variant: dict) -> tuple[list[CompactVisionEncoder], list, float] | None:
+    """The cached members, their checks and pretraining seconds; ``None`` when not cached (the JSON is written
+    last, so a cache cut by a kill reads as absent)."""
+    if not os.path.exists(stem + ".json"):
+        return None
+    meta = json.load(open(stem + ".json"))
+    weights = load_file(stem + ".safetensors")
+    members = []
+    for j in range(meta["members"]):
+        encoder = CompactVisionEncoder(channels=variant.get("channels", 32), dim=128)
+        encoder.load_state_dict({k.split(".", 1)[1]: t for k, t in weights.items() if k.split(".", 1)[0] == f"m{j}"})
+        encoder.eval()
+        members.append(encoder)
+    return members, [tuple(c) for c in meta["checks"]], meta["seconds"]
+
+
+def save_encoders(stem: str, members: list[CompactVisionEncoder], checks: list, seconds: float) -> None:
+    os.makedirs(os.path.dirname(stem), exist_ok=True)
+    save_file({f"m{j}.{k}": t.contiguous() for j, m in enumerate(members) for k, t in m.state_dict().items()},
+              stem + ".safetensors")
+    with open(stem + ".json.tmp", "w") as f:
+        json.dump({"members": len(members), "checks": checks, "seconds": seconds}, f)
+    os.replace(stem + ".json.tmp", stem + ".json")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", required=True, help="a validation dataset (its test split: held-out training tasks)")
@@ -445,9 +488,11 @@ def main() -> None:
         if v.get("segments"):  # the layout columns after the frame's own targets
             n_seg = seg_targets.shape[1]
             weights = torch.cat([weights, torch.full((n_seg,), v["segments"] * SEGMENT_WEIGHT / n_seg)])
+        stem = encoder_cache(args.work, key, name, v)
+        cached = load_encoders(stem, v)
         start = time.perf_counter()
         members, checks = [], []
-        if v["steps"]:  # the pretraining frames (every view of each, with its targets), sized once for every member
+        if v["steps"] and cached is None:  # the pretraining frames (every view of each, with its targets), sized once for every member
             y = agnostic_targets(targets, owner) if v.get("agnostic") else targets
             if v.get("segments"):
                 y = torch.cat([y, seg_targets], 1)
@@ -464,7 +509,7 @@ def main() -> None:
         if v.get("pairs"):  # training pairs of fitted episodes only: no held-out episode enters the pretraining
             bt_frames, bt_verdicts = fitted_pairs(data["train"], (e for e, h in zip(train_ids, held.tolist()) if not h))
             bt = (resize(bt_frames, size), bt_verdicts)
-        for j in range(v.get("members", 1)):
+        for j in range(v.get("members", 1) if cached is None else 0):
             encoder = CompactVisionEncoder(channels=v.get("channels", 32), dim=128)
             if v["steps"]:
                 _, head = pretrain_vision(encoder, x, y, steps=v["steps"], seed=args.seed + 1000 * j, weights=weights,
@@ -481,9 +526,14 @@ def main() -> None:
                 nan = {"success_balanced_accuracy": float("nan"), "progress_r2": float("nan")}
                 checks.append((nan, nan))
             members.append(encoder)
+        if cached is None:
+            seconds = time.perf_counter() - start
+            if v["steps"]:
+                save_encoders(stem, members, checks, seconds)
+        else:  # pretrained by an earlier run that differs only in the probe's settings
+            members, checks, seconds = cached
         mean = lambda rs: {k: sum(r[k] for r in rs) / len(rs) for k in rs[0]}  # noqa: E731
         heldout, transfer = mean([c[0] for c in checks]), mean([c[1] for c in checks])
-        seconds = time.perf_counter() - start
         feats = {s: torch.cat([pair_features(m, view, grid=v.get("grid", 1)) for view in f for m in members], -1)
                  for s, f in sized.items()}
         del sized
@@ -498,7 +548,7 @@ def main() -> None:
             probe_ids = sorted(probe_ids[i] for i in keep[:args.probe_pairs].tolist())
         probe = feature_probe(feats["train"][probe_ids], [data["train"].entries[i] for i in probe_ids], evals)
         record = {"variant": name, **v, "size": size, "pretrain_seconds": seconds, "heldout_episodes": heldout,
-                  "heldout_tasks": transfer, "probe": probe, "key": key}
+                  "heldout_tasks": transfer, "probe": probe, "key": key, "encoder_cached": cached is not None}
         records.append(record)
         with open(work, "a") as f:
             f.write(json.dumps(record) + "\n")

@@ -323,23 +323,56 @@ def test_bad_arguments_are_refused_before_any_collection(tmp_path, capsys):
         assert not out.exists()  # refused before anything was written or collected
 
 
-def test_pairs_gathered_from_a_store_are_the_datasets_own(built, store):
-    """benchmarks/bench_vision_transfer.py reads the training pairs of a domain-randomised store by the pairs'
-    shown steps: gathered from the dataset's own store they are its frames; a store without randomisation is
-    refused as an --appearance-store."""
-    import argparse
+def _vision_transfer():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
         "bench_vision_transfer", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_vision_transfer.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def test_pairs_gathered_from_a_store_are_the_datasets_own(built, store):
+    """benchmarks/bench_vision_transfer.py reads the training pairs of a domain-randomised store by the pairs'
+    shown steps: gathered from the dataset's own store they are its frames; a store without randomisation is
+    refused as an --appearance-store."""
+    import argparse
+
+    module = _vision_transfer()
     ds = InstructionDataset(built[0], "train", check_videos=False)
     own = torch.stack([ds[i]["frames"] for i in range(len(ds))])
     assert torch.equal(module.pairs_from_store(ds, TrajectoryStore(store)), own)
     with pytest.raises(SystemExit):
         module.same_episodes_store("--appearance-store", str(store), TrajectoryStore(store), module.episodes_of(ds),
                                    argparse.ArgumentParser(), "appearance")
+
+
+def test_probe_only_controls_share_the_pretrained_encoders(tmp_path):
+    """bench_vision_transfer.py keeps each variant's pretrained encoders under its pretraining settings: runs that
+    differ only in the probe's tasks or pair count read the same cache (the encoders as saved, bit for bit), any
+    other setting or variant gets its own; a cache without its JSON (cut by a kill) reads as absent."""
+    from rlaif.critic.compact import CompactVisionEncoder
+
+    module = _vision_transfer()
+    key = {"dataset": "/d", "encoder_tasks": ["a", "b"], "probe_tasks": ["a", "b"], "seed": 0, "holdout": 0.1}
+    variant = module.VARIANTS["preset"]
+    stem = module.encoder_cache(str(tmp_path), key, "preset", variant)
+    assert stem == module.encoder_cache(str(tmp_path), {**key, "probe_tasks": ["a"], "probe_pairs": 10}, "preset",
+                                        variant)
+    assert stem != module.encoder_cache(str(tmp_path), {**key, "seed": 1}, "preset", variant)
+    assert stem != module.encoder_cache(str(tmp_path), key, "preset-grid2", module.VARIANTS["preset-grid2"])
+    assert module.load_encoders(stem, variant) is None
+    torch.manual_seed(0)
+    members = [CompactVisionEncoder(channels=32, dim=128) for _ in range(2)]
+    checks = [({"success_balanced_accuracy": 0.8}, {"success_balanced_accuracy": 0.7})] * 2
+    module.save_encoders(stem, members, checks, 12.5)
+    loaded, got_checks, seconds = module.load_encoders(stem, variant)
+    frames = torch.randint(0, 255, (3, 3, 64, 64), dtype=torch.uint8)
+    assert len(loaded) == 2 and seconds == 12.5 and got_checks == [tuple(c) for c in checks]
+    assert all(torch.equal(a(frames), b(frames)) for a, b in zip(members, loaded))
+    Path(stem + ".json").unlink()
+    assert module.load_encoders(stem, variant) is None
 
 
 def test_a_verdict_first_critique_states_the_verdict_then_the_same_analysis(store):
