@@ -1,4 +1,4 @@
-"""Issue 12: does a different *reader* of the frozen vision features transfer better to held-out tasks?
+"""Does a different *reader* of the frozen vision features transfer better to held-out tasks?
 
 Measured on 2026-12-18 (``bench_vision_transfer --encoder-tasks / --probe-tasks``): the encoder needs few training
 tasks and the pair reader many (an encoder pretrained on 3 tasks, read by a probe fitted on 12 tasks' pairs,

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 14: is the policy budget the shortfall? the standardised oracle-online row and the dense reward at 60K frames,
+# Is the policy budget the shortfall (E35)? the standardised oracle-online row and the dense reward at 60K frames,
 # reach seed 0, in one run (benchmarks/online_preference.sh's schedule otherwise). Rerun to resume.
 # CRITIC=<a finetune run> adds the critic-online row (standardised, the binary verdict in both orders); TEACHERS
 # (default oracle, or oracle,criticgpt with CRITIC) picks the online rows and OUT (default runs/budget60k) the run

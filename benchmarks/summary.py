@@ -96,31 +96,30 @@ POLICY_RESULTS = "online_preference_60k"
 
 
 def policy_rows(results_dir: Path) -> list[str]:
-    """Final success per reward and task, from :data:`POLICY_RESULTS`' ``results.json``: its ``runs`` rows (``task``,
-    ``reward``, ``seed``, ``frames``, ``final_success``; a dict holding ``runs`` or the list itself)."""
+    """Final success per task and reward, from :data:`POLICY_RESULTS`' ``results.json``: its ``runs`` rows (``task``,
+    ``reward``, ``seed``, ``frames``, ``final_success``, ``curve``; a dict holding ``runs`` or the list itself), each
+    row with its bootstrap 95% interval over seeds and, paired by seed, against the dense reward (a ratio), sparse
+    and LIV (differences): the comparison's own table (:func:`rlaif.eval.comparison.comparison_table`)."""
+    from rlaif.eval.comparison import comparison_rows, comparison_table
+
     path = results_dir / POLICY_RESULTS / "results.json"
     data = _load(path)
     runs = data["runs"] if isinstance(data, dict) else data
+    order = lambda w: REWARD_ORDER.index(w) if w in REWARD_ORDER else len(REWARD_ORDER)  # noqa: E731
     tasks = list(dict.fromkeys(r["task"] for r in runs))
-    rewards = sorted(dict.fromkeys(r["reward"] for r in runs),
-                     key=lambda w: REWARD_ORDER.index(w) if w in REWARD_ORDER else len(REWARD_ORDER))
-    cell = {}
-    for w in rewards:
-        for t in tasks:
-            got = [float(r["final_success"]) for r in runs if r["reward"] == w and r["task"] == t]
-            cell[w, t] = (sum(got) / len(got), len(got)) if got else None
-    mean = {w: sum(cell[w, t][0] for t in tasks) / len(tasks) for w in rewards if all(cell[w, t] for t in tasks)}
-    dense = mean.get("env")
-    rows = [[w, *(f"{cell[w, t][0]:.2f} ({cell[w, t][1]})" if cell[w, t] else "–" for t in tasks),
-             f"{mean[w]:.2f}" if w in mean else "–",
-             f"{mean[w] / dense:.3f}x" if w in mean and dense else "–"] for w in rewards]
+    runs = sorted(runs, key=lambda r: (tasks.index(r["task"]), order(r["reward"])))
+    table = comparison_table([{**r, "label": r["reward"], "final_env_return": r.get("final_env_return", 0.0)}
+                              for r in runs])
+    header, rows = comparison_rows(table)
+    keep = [header.index(h) for h in ("task", "reward", "seeds", "final success [95% CI]", "last 5 evaluations",
+                                      "x dense [95% CI]", "- sparse [95% CI]", "- LIV [95% CI]")]
     frames = sorted({int(r["frames"]) for r in runs})
     episodes = sorted({int(r["eval_episodes"]) for r in runs if "eval_episodes" in r})
     return [f"**Policies** (SAC on state, {'/'.join(f'{f // 1000}K' for f in frames)} frames) from `{_rel(path)}`: "
             f"final success rate{f' over {episodes[0]} evaluation episodes' if len(episodes) == 1 else ''}, mean "
-            "over seeds (number of seeds in brackets), and the mean over tasks as a multiple of the dense reward's:",
-            "",
-            *_table(["reward", *tasks, "mean", "vs dense (env)"], rows)]
+            "over seeds with its bootstrap 95% interval, the mean of the last 5 evaluations, and each row against "
+            "the dense reward (a ratio), sparse and LIV (differences), paired by seed:", "",
+            *_table([header[i] for i in keep], [[row[i] for i in keep] for row in rows], left=(0, 1))]
 
 
 def stage_rows(results_dir: Path) -> list[str]:

@@ -48,15 +48,15 @@ def test_check_fails_with_a_diff_on_a_stale_block(tmp_path):
 def test_policy_rows_reads_the_runs_list_schema(tmp_path):
     """The policy table reads rows of task, reward, seed, frames, final_success (the file's ``runs`` list)."""
     runs = [{"task": t, "reward": w, "seed": s, "frames": 30000, "final_success": v, "eval_episodes": 5,
-             "last5_success": v, "curve": [[0, 0.0], [30000, v]]}
+             "last5_success": v, "curve": [[0, 0.0]] + [[6000 * k, v] for k in range(1, 6)]}
             for t in ("reach", "reach-wall") for w, v in (("env", 0.8), ("oracle-online", 0.4)) for s in (0, 1)]
     where = tmp_path / _summary().POLICY_RESULTS
     where.mkdir()
     for payload in ({"runs": runs}, runs):
         (where / "results.json").write_text(json.dumps(payload))
         lines = _summary().policy_rows(tmp_path)
-        assert any(line.startswith("| env | 0.80 (2) | 0.80 (2) | 0.80 | 1.000x |") for line in lines), lines
-        assert any(line.startswith("| oracle-online | 0.40 (2) | 0.40 (2) | 0.40 | 0.500x |") for line in lines), lines
+        assert "| reach | env | 2 | 0.80 [0.80, 0.80] | 0.80 | – | – | – |" in lines, lines
+        assert "| reach-wall | oracle-online | 2 | 0.40 [0.40, 0.40] | 0.40 | 0.50 [0.50, 0.50] | – | – |" in lines
         assert any("30K frames" in line and "over 5 evaluation episodes" in line for line in lines)
 
 
