@@ -25,8 +25,8 @@ balanced accuracy over the baseline's, from the same run.
 ``--encoder-tasks`` / ``--probe-tasks`` restrict the encoder's pretraining episodes / the probe's training pairs
 to some of the training tasks (the same held-out tasks are scored): which of the two needs more tasks. Each
 variant's pretrained encoders are kept under ``--work``/encoders, keyed by every setting but the probe's, so the
-probe-only controls (``--probe-tasks``, ``--probe-pairs``: the task count at a fixed pair count) pretrain nothing
-after the first run of a fold and seed.
+probe-only controls (``--probe-tasks``, ``--probe-pairs``: the task count at a fixed pair count) and the variants
+that only read the features otherwise (``preset-grid2``) pretrain nothing after the first run of a fold and seed.
 
     python benchmarks/bench_vision_transfer.py --dataset runs/ds_val [--variants preset,steps6000]
 """
@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import inspect
 import json
 import os
 import sys
@@ -80,6 +81,7 @@ VARIANTS = {
     "centred-adv1500": {"steps": 1500, "centre": True, "adversary": 1.0},
     "ema": {"steps": 500, "ema": 0.99},
     "px96": {"steps": 500, "size": 96},
+    "preset-px96": {"steps": 500, "weighting": "positions", "centre": True, "size": 96},
     "px128": {"steps": 500, "size": 128},
     "px128-centred": {"steps": 500, "size": 128, "centre": True},
     "positions": {"steps": 500, "weighting": "positions"},
@@ -322,15 +324,23 @@ def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: in
 
 PROBE_FIELDS = ("probe_tasks", "probe_pairs")
 """Settings of a run that only the probe reads: runs that differ in them share their pretrained encoders."""
+READER_FIELDS = ("grid",)
+"""Variant settings that only change how the frozen features are read (pooled on a grid): likewise shared."""
 
 
-def encoder_cache(work: str, key: dict, name: str, variant: dict) -> str:
-    """The path stem (``.safetensors`` + ``.json``) of ``variant``'s pretrained encoders under ``key``, less the
-    probe's settings (:data:`PROBE_FIELDS`): the probe-only controls (``--probe-tasks``, ``--probe-pairs``) read
-    the encoders pretrained once."""
+def encoder_cache(work: str, key: dict, variant: dict) -> str:
+    """The path stem (``.safetensors`` + ``.json``) of ``variant``'s pretrained encoders under ``key``, less what
+    only the probe reads (:data:`PROBE_FIELDS`, :data:`READER_FIELDS`): the probe-only controls (``--probe-tasks``,
+    ``--probe-pairs``) and the readers (``preset-grid2``) read the encoders pretrained once."""
+    from rlaif.critic import compact
+    from rlaif.utils.image import crop_around
+
     pretraining = {k: v for k, v in key.items() if k not in PROBE_FIELDS}
-    digest = hashlib.sha256(json.dumps([pretraining, variant], sort_keys=True).encode()).hexdigest()[:16]
-    return os.path.join(work, "encoders", f"{name}_{digest}")
+    encoder = {k: v for k, v in variant.items() if k not in READER_FIELDS}
+    # and the code that pretrains and feeds it: an edit there starts a new cache
+    code = "".join(inspect.getsource(f) for f in (compact, views, resize, agnostic_targets, crop_around))
+    digest = hashlib.sha256(json.dumps([pretraining, encoder, code], sort_keys=True).encode()).hexdigest()[:16]
+    return os.path.join(work, "encoders", digest)
 
 
 def load_encoders(stem: str, variant: dict) -> tuple[list[CompactVisionEncoder], list, float] | None:
@@ -488,7 +498,7 @@ def main() -> None:
         if v.get("segments"):  # the layout columns after the frame's own targets
             n_seg = seg_targets.shape[1]
             weights = torch.cat([weights, torch.full((n_seg,), v["segments"] * SEGMENT_WEIGHT / n_seg)])
-        stem = encoder_cache(args.work, key, name, v)
+        stem = encoder_cache(args.work, key, v)
         cached = load_encoders(stem, v)
         start = time.perf_counter()
         members, checks = [], []

@@ -350,18 +350,19 @@ def test_pairs_gathered_from_a_store_are_the_datasets_own(built, store):
 
 def test_probe_only_controls_share_the_pretrained_encoders(tmp_path):
     """bench_vision_transfer.py keeps each variant's pretrained encoders under its pretraining settings: runs that
-    differ only in the probe's tasks or pair count read the same cache (the encoders as saved, bit for bit), any
-    other setting or variant gets its own; a cache without its JSON (cut by a kill) reads as absent."""
+    differ only in the probe's tasks or pair count, or in how the features are pooled, read the same cache (the
+    encoders as saved, bit for bit); any other setting gets its own; a cache without its JSON (cut by a kill)
+    reads as absent."""
     from rlaif.critic.compact import CompactVisionEncoder
 
     module = _vision_transfer()
     key = {"dataset": "/d", "encoder_tasks": ["a", "b"], "probe_tasks": ["a", "b"], "seed": 0, "holdout": 0.1}
     variant = module.VARIANTS["preset"]
-    stem = module.encoder_cache(str(tmp_path), key, "preset", variant)
-    assert stem == module.encoder_cache(str(tmp_path), {**key, "probe_tasks": ["a"], "probe_pairs": 10}, "preset",
-                                        variant)
-    assert stem != module.encoder_cache(str(tmp_path), {**key, "seed": 1}, "preset", variant)
-    assert stem != module.encoder_cache(str(tmp_path), key, "preset-grid2", module.VARIANTS["preset-grid2"])
+    stem = module.encoder_cache(str(tmp_path), key, variant)
+    assert stem == module.encoder_cache(str(tmp_path), {**key, "probe_tasks": ["a"], "probe_pairs": 10}, variant)
+    assert stem == module.encoder_cache(str(tmp_path), key, module.VARIANTS["preset-grid2"])  # read otherwise
+    assert stem != module.encoder_cache(str(tmp_path), {**key, "seed": 1}, variant)
+    assert stem != module.encoder_cache(str(tmp_path), key, module.VARIANTS["preset-crop64"])
     assert module.load_encoders(stem, variant) is None
     torch.manual_seed(0)
     members = [CompactVisionEncoder(channels=32, dim=128) for _ in range(2)]
