@@ -322,10 +322,28 @@ def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: in
     return out.reshape(*frames.shape[:3], 1, -1)
 
 
+HOLDOUT = 0.1
+"""The share of the training episodes held out of the pretraining (``--holdout``'s default)."""
 PROBE_FIELDS = ("probe_tasks", "probe_pairs")
 """Settings of a run that only the probe reads: runs that differ in them share their pretrained encoders."""
 READER_FIELDS = ("grid",)
 """Variant settings that only change how the frozen features are read (pooled on a grid): likewise shared."""
+
+
+def pretraining_key(dataset: str, extra_stores, encoder_tasks, seed: int, holdout: float, appearance_store: str = "",
+                    segment_store: str = "") -> dict:
+    """The settings a run's pretrained encoders depend on, beside its variant's (the run's record key less the
+    probe's :data:`PROBE_FIELDS`)."""
+    return {"dataset": os.path.abspath(dataset), "extra_stores": [os.path.abspath(r) for r in extra_stores],
+            "encoder_tasks": sorted(encoder_tasks), "seed": seed, "holdout": holdout,
+            **({"appearance_store": os.path.abspath(appearance_store)} if appearance_store else {}),
+            **({"segment_store": os.path.abspath(segment_store)} if segment_store else {})}
+
+
+def features_file(stem: str, variant: dict) -> str:
+    """Where a run keeps the frozen pair features of its encoders (``stem``: :func:`encoder_cache`) as ``variant``
+    reads them: :func:`probe_features` refits the probe from them without loading a frame."""
+    return f"{stem}_grid{variant.get('grid', 1)}.features.safetensors"
 
 
 def encoder_cache(work: str, key: dict, variant: dict) -> str:
@@ -368,11 +386,28 @@ def save_encoders(stem: str, members: list[CompactVisionEncoder], checks: list, 
     os.replace(stem + ".json.tmp", stem + ".json")
 
 
+def probe_features(feats: dict[str, torch.Tensor], entries: dict[str, list[dict]], probe_tasks: set[str],
+                   probe_pairs: int, seed: int) -> dict:
+    """The linear Bradley-Terry probe on frozen pair features (``feats[split]``, the pairs of ``entries[split]``):
+    fitted on the training pairs of ``probe_tasks`` (``probe_pairs`` > 0: that many of their non-tie pairs, drawn
+    by ``seed``), scored on every other split and on each held-out task of ``test`` alone."""
+    evals = {s: (feats[s], entries[s]) for s in entries if s != "train"}
+    for task in sorted({e["task"] for e in entries["test"]}):  # each held-out task on its own
+        ids = [i for i, e in enumerate(entries["test"]) if e["task"] == task]
+        evals[f"test:{task}"] = (feats["test"][ids], [entries["test"][i] for i in ids])
+    probe_ids = [i for i, e in enumerate(entries["train"]) if e["task"] in probe_tasks]
+    if probe_pairs:  # that many of the non-tie pairs (the ones the probe fits)
+        probe_ids = [i for i in probe_ids if entries["train"][i]["verdict"] != 0]
+        keep = torch.randperm(len(probe_ids), generator=torch.Generator().manual_seed(seed))
+        probe_ids = sorted(probe_ids[i] for i in keep[:probe_pairs].tolist())
+    return feature_probe(feats["train"][probe_ids], [entries["train"][i] for i in probe_ids], evals)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", required=True, help="a validation dataset (its test split: held-out training tasks)")
     parser.add_argument("--variants", default="preset,steps6000", help=f"comma-separated, of {sorted(VARIANTS)}")
-    parser.add_argument("--holdout", type=float, default=0.1, help="share of training episodes held out")
+    parser.add_argument("--holdout", type=float, default=HOLDOUT, help="share of training episodes held out")
     parser.add_argument("--extra-stores", default="", help="comma-separated trajectory stores of other tasks, "
                         "for the variants with extra=True (the finetune flag --vision-extra-stores)")
     parser.add_argument("--appearance-store", default="", help="the training episodes recorded with render-time "
@@ -472,11 +507,10 @@ def main() -> None:
     rows, records = [], []
     work = os.path.join(args.work, f"{args.name}.jsonl")
     os.makedirs(args.work, exist_ok=True)
-    key = {"dataset": os.path.abspath(args.dataset), "extra_stores": [os.path.abspath(r) for r in extra],
-           "encoder_tasks": sorted(subsets["--encoder-tasks"]), "probe_tasks": sorted(subsets["--probe-tasks"]),
-           "seed": args.seed, "holdout": args.holdout, **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {}),
-           **({"appearance_store": os.path.abspath(args.appearance_store)} if dr_frames is not None else {}),
-           **({"segment_store": os.path.abspath(args.segment_store)} if args.segment_store else {})}
+    key = {**pretraining_key(args.dataset, extra, subsets["--encoder-tasks"], args.seed, args.holdout,
+                             args.appearance_store if dr_frames is not None else "", args.segment_store),
+           "probe_tasks": sorted(subsets["--probe-tasks"]),
+           **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {})}
     done = {}
     if os.path.exists(work):
         for line in open(work):
@@ -547,16 +581,12 @@ def main() -> None:
         feats = {s: torch.cat([pair_features(m, view, grid=v.get("grid", 1)) for view in f for m in members], -1)
                  for s, f in sized.items()}
         del sized
-        evals = {s: (feats[s], data[s].entries) for s in splits if s != "train"}
-        for task in sorted({e["task"] for e in data["test"].entries}):  # each held-out task on its own
-            ids = [i for i, e in enumerate(data["test"].entries) if e["task"] == task]
-            evals[f"test:{task}"] = (feats["test"][ids], [data["test"].entries[i] for i in ids])
-        probe_ids = [i for i, e in enumerate(data["train"].entries) if e["task"] in subsets["--probe-tasks"]]
-        if args.probe_pairs:  # that many of the non-tie pairs (the ones the probe fits)
-            probe_ids = [i for i in probe_ids if data["train"].entries[i]["verdict"] != 0]
-            keep = torch.randperm(len(probe_ids), generator=torch.Generator().manual_seed(args.seed))
-            probe_ids = sorted(probe_ids[i] for i in keep[:args.probe_pairs].tolist())
-        probe = feature_probe(feats["train"][probe_ids], [data["train"].entries[i] for i in probe_ids], evals)
+        kept = features_file(stem, v)
+        if v["steps"] and not os.path.exists(kept):  # for probe_features: the probe-only controls
+            save_file({s: f.contiguous() for s, f in feats.items()}, kept + ".tmp")
+            os.replace(kept + ".tmp", kept)
+        probe = probe_features(feats, {s: d.entries for s, d in data.items()}, subsets["--probe-tasks"],
+                               args.probe_pairs, args.seed)
         record = {"variant": name, **v, "size": size, "pretrain_seconds": seconds, "heldout_episodes": heldout,
                   "heldout_tasks": transfer, "probe": probe, "key": key, "encoder_cached": cached is not None}
         records.append(record)

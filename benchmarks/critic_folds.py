@@ -86,18 +86,58 @@ def build_folds(store: str, work: str, k: int, seed: int, dataset: dict | None =
     return folds
 
 
+def chosen_probe_tasks(fold: dict, probe_tasks: int, seed: int) -> list[str]:
+    """The ``probe_tasks`` of the fold's training tasks the probe is fitted on (a seeded draw; 0: all of them)."""
+    if not probe_tasks:
+        return list(fold["train_tasks"])
+    chosen = list(fold["train_tasks"])
+    random.Random(seed).shuffle(chosen)
+    return sorted(chosen[:probe_tasks])
+
+
+def cached_probe(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
+                 appearance_store: str = "", segment_store: str = "") -> list[dict] | None:
+    """The probe of each variant refitted from the pair features an earlier run of the fold and seed kept
+    (``bench_vision_transfer.features_file``): the same probe, without loading a frame or pretraining; ``None``
+    unless every variant's features are kept."""
+    import argparse
+
+    import bench_vision_transfer as bvt
+
+    names = variants.split(",")
+    appearance = appearance_store if any(bvt.VARIANTS[n].get("appearance") for n in names) else ""
+    key = bvt.pretraining_key(fold["dataset"], [], fold["train_tasks"], seed, bvt.HOLDOUT, appearance,
+                              segment_store)
+    stems = {n: bvt.encoder_cache(os.path.join(work, "records"), key, bvt.VARIANTS[n]) for n in names}
+    if not all(os.path.exists(s + ".json") and os.path.exists(bvt.features_file(s, bvt.VARIANTS[n]))
+               for n, s in stems.items()):
+        return None
+    _, _, data, _ = bvt.load_validation(fold["dataset"], argparse.ArgumentParser())
+    entries = {s: d.entries for s, d in data.items()}
+    records = []
+    for n, stem in stems.items():
+        feats = bvt.load_file(bvt.features_file(stem, bvt.VARIANTS[n]))
+        probe = bvt.probe_features(feats, entries, set(chosen_probe_tasks(fold, probe_tasks, seed)), probe_pairs,
+                                   seed)
+        records.append({"variant": n, "probe": probe, "pretrain_seconds": json.load(open(stem + ".json"))["seconds"],
+                        "features_cached": True})
+    return records
+
+
 def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
              threads: int, appearance_store: str = "", segment_store: str = "") -> list[dict]:
-    """``bench_vision_transfer.py`` on one fold and seed (resumable: it keeps its per-variant records)."""
+    """``bench_vision_transfer.py`` on one fold and seed (resumable: it keeps its per-variant records), or the
+    probe refitted from the features it kept (:func:`cached_probe`)."""
+    cached = cached_probe(fold, variants, seed, work, probe_tasks, probe_pairs, appearance_store, segment_store)
+    if cached is not None:
+        return cached
     name = f"fold{fold['fold']}_s{seed}" + (f"_t{probe_tasks}" if probe_tasks else "") + \
         (f"_p{probe_pairs}" if probe_pairs else "")
     cmd = [sys.executable, os.path.join(HERE, "bench_vision_transfer.py"), "--dataset", fold["dataset"],
            "--variants", variants, "--seed", str(seed), "--name", name, "--work", os.path.join(work, "records"),
            "--threads", str(threads)]
     if probe_tasks:
-        chosen = list(fold["train_tasks"])
-        random.Random(seed).shuffle(chosen)
-        cmd += ["--probe-tasks", ",".join(sorted(chosen[:probe_tasks]))]
+        cmd += ["--probe-tasks", ",".join(chosen_probe_tasks(fold, probe_tasks, seed))]
     if probe_pairs:
         cmd += ["--probe-pairs", str(probe_pairs)]
     if appearance_store:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import cli_refusal
+import safetensors.torch as safetensors_torch
 import torch
 
 from rlaif.collect import RecordingSettings, TrajectoryStore, collect_episodes, plan_episodes
@@ -374,6 +375,40 @@ def test_probe_only_controls_share_the_pretrained_encoders(tmp_path):
     assert all(torch.equal(a(frames), b(frames)) for a, b in zip(members, loaded))
     Path(stem + ".json").unlink()
     assert module.load_encoders(stem, variant) is None
+
+
+def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
+    """critic_folds.py refits a fold's probe from the pair features bench_vision_transfer.py kept under the same
+    pretraining key (the probe of those features, whatever the probe's tasks or pair count), and falls back to
+    the benchmark while any variant's features are missing."""
+    import importlib.util
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location("critic_folds", bench / "critic_folds.py")
+        folds = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(folds)
+        import bench_vision_transfer as bvt
+    finally:
+        sys.path.remove(str(bench))
+    meta = json.loads((built[0] / "dataset.json").read_text())["config"]
+    fold = {"fold": 0, "dataset": str(built[0]), "train_tasks": sorted(meta["train_tasks"])}
+    work = str(tmp_path / "work")
+    assert folds.cached_probe(fold, "preset", 0, work, 0, 0) is None
+    key = bvt.pretraining_key(fold["dataset"], [], fold["train_tasks"], 0, bvt.HOLDOUT)
+    stem = bvt.encoder_cache(os.path.join(work, "records"), key, bvt.VARIANTS["preset"])
+    _, _, data, _ = bvt.load_validation(fold["dataset"], None)
+    torch.manual_seed(0)
+    feats = {s: torch.randn(len(d), 2, 6, 1, 8) for s, d in data.items()}
+    bvt.save_encoders(stem, [], [], 3.0)
+    safetensors_torch.save_file(feats, bvt.features_file(stem, bvt.VARIANTS["preset"]))
+    entries = {s: d.entries for s, d in data.items()}
+    for tasks, pairs in ((0, 0), (1, 6)):
+        [got] = folds.cached_probe(fold, "preset", 0, work, tasks, pairs)
+        want = bvt.probe_features(feats, entries, set(folds.chosen_probe_tasks(fold, tasks, 0)), pairs, 0)
+        assert got["probe"] == want and got["pretrain_seconds"] == 3.0 and got["features_cached"]
+    assert folds.cached_probe(fold, "preset,preset-crop64", 0, work, 0, 0) is None  # crop64's are not kept
 
 
 def test_a_verdict_first_critique_states_the_verdict_then_the_same_analysis(store):
