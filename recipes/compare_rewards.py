@@ -289,7 +289,10 @@ def _die_with_parent() -> None:
 
 def _train_pending(config: CompareRewardsConfig, pending: list[TrainPolicyConfig]) -> None:
     """Run every pending policy run, ``config.workers`` at a time: seed by seed, and within a seed the online
-    (preference) rows first, since they take longest (the others then fill the second worker)."""
+    (preference) rows first, since they take longest (the others then fill the second worker). A run that cannot
+    resume under its settings (:func:`check_resume`) is refused before any starts."""
+    for policy_config in pending:  # a run that cannot resume is refused now, not after the others have run
+        check_resume(policy_config, resumes="checkpoint")
     pending = sorted(pending, key=lambda c: (config.seeds.index(c.seed), c.reward != "preference"))  # stable
     if config.workers == 1 or len(pending) <= 1:
         for policy_config in pending:
@@ -340,8 +343,6 @@ def run(config: CompareRewardsConfig) -> dict:
         threads=config.threads, progress=config.progress, **overrides)
         for seed in config.seeds for task in config.tasks for label, overrides in rows[task]
         if _runs_on(config, label, seed) and not (run_dir(task, label, seed) / "metrics.json").exists()]
-    for policy_config in pending:  # a run that cannot resume is refused now, not after the others have run
-        check_resume(policy_config, resumes="checkpoint")
     _train_pending(config, pending)
 
     curves: dict[str, dict[str, list]] = {}
