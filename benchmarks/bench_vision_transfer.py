@@ -330,11 +330,23 @@ READER_FIELDS = ("grid",)
 """Variant settings that only change how the frozen features are read (pooled on a grid): likewise shared."""
 
 
+def dataset_digest(path: str) -> str:
+    """A digest of a dataset's manifest and split files: a dataset rebuilt at the same path (e.g. a fold rebuilt
+    after its store grew) is another dataset, whose records and kept encoders are not reused."""
+    h = hashlib.sha256()
+    manifest = os.path.join(path, "dataset.json")
+    for name in [manifest, *(os.path.join(path, f"{s}.json") for s in json.load(open(manifest))["splits"])]:
+        with open(name, "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]
+
+
 def pretraining_key(dataset: str, extra_stores, encoder_tasks, seed: int, holdout: float, appearance_store: str = "",
                     segment_store: str = "") -> dict:
     """The settings a run's pretrained encoders depend on, beside its variant's (the run's record key less the
-    probe's :data:`PROBE_FIELDS`)."""
-    return {"dataset": os.path.abspath(dataset), "extra_stores": [os.path.abspath(r) for r in extra_stores],
+    probe's :data:`PROBE_FIELDS`): the dataset by path and content (:func:`dataset_digest`)."""
+    return {"dataset": os.path.abspath(dataset), "dataset_digest": dataset_digest(dataset),
+            "extra_stores": [os.path.abspath(r) for r in extra_stores],
             "encoder_tasks": sorted(encoder_tasks), "seed": seed, "holdout": holdout,
             **({"appearance_store": os.path.abspath(appearance_store)} if appearance_store else {}),
             **({"segment_store": os.path.abspath(segment_store)} if segment_store else {})}
@@ -536,7 +548,7 @@ def main() -> None:
         cached = load_encoders(stem, v)
         start = time.perf_counter()
         members, checks = [], []
-        if v["steps"] and cached is None:  # the pretraining frames (every view of each, with its targets), sized once for every member
+        if v["steps"] and cached is None:  # the pretraining frames (every view of each, with its targets), sized once
             y = agnostic_targets(targets, owner) if v.get("agnostic") else targets
             if v.get("segments"):
                 y = torch.cat([y, seg_targets], 1)
@@ -550,7 +562,7 @@ def main() -> None:
             seen = views(x, y[:, HAND].double(), v, size, matrix, reference=ref)
             x, y, grp = torch.cat(seen), y.repeat(len(seen), 1), grp.repeat(len(seen))
         bt = None
-        if v.get("pairs"):  # training pairs of fitted episodes only: no held-out episode enters the pretraining
+        if v.get("pairs") and cached is None:  # training pairs of fitted episodes only: no held-out episode in it
             bt_frames, bt_verdicts = fitted_pairs(data["train"], (e for e, h in zip(train_ids, held.tolist()) if not h))
             bt = (resize(bt_frames, size), bt_verdicts)
         for j in range(v.get("members", 1) if cached is None else 0):

@@ -380,7 +380,7 @@ def test_probe_only_controls_share_the_pretrained_encoders(tmp_path):
 def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
     """critic_folds.py refits a fold's probe from the pair features bench_vision_transfer.py kept under the same
     pretraining key (the probe of those features, whatever the probe's tasks or pair count), and falls back to
-    the benchmark while any variant's features are missing."""
+    the benchmark while any variant's features are missing or the fold's dataset was rebuilt since."""
     import importlib.util
 
     bench = Path(__file__).resolve().parents[1] / "benchmarks"
@@ -392,8 +392,10 @@ def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
         import bench_vision_transfer as bvt
     finally:
         sys.path.remove(str(bench))
-    meta = json.loads((built[0] / "dataset.json").read_text())["config"]
-    fold = {"fold": 0, "dataset": str(built[0]), "train_tasks": sorted(meta["train_tasks"])}
+    dataset = tmp_path / "fold0"
+    shutil.copytree(built[0], dataset)
+    meta = json.loads((dataset / "dataset.json").read_text())["config"]
+    fold = {"fold": 0, "dataset": str(dataset), "train_tasks": sorted(meta["train_tasks"])}
     work = str(tmp_path / "work")
     assert folds.cached_probe(fold, "preset", 0, work, 0, 0) is None
     key = bvt.pretraining_key(fold["dataset"], [], fold["train_tasks"], 0, bvt.HOLDOUT)
@@ -409,6 +411,9 @@ def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
         want = bvt.probe_features(feats, entries, set(folds.chosen_probe_tasks(fold, tasks, 0)), pairs, 0)
         assert got["probe"] == want and got["pretrain_seconds"] == 3.0 and got["features_cached"]
     assert folds.cached_probe(fold, "preset,preset-crop64", 0, work, 0, 0) is None  # crop64's are not kept
+    train = json.loads((dataset / "train.json").read_text())
+    (dataset / "train.json").write_text(json.dumps(train[::-1], indent=1))  # the fold rebuilt at the same path
+    assert folds.cached_probe(fold, "preset", 0, work, 0, 0) is None
 
 
 def test_a_verdict_first_critique_states_the_verdict_then_the_same_analysis(store):
