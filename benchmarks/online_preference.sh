@@ -25,10 +25,11 @@
 # online rows' queries from the replay's latest frames (train-policy's --feedback-window; default 5000, empty: the
 # whole replay); TEACHER_RENDER=steps renders every env step of the critic-online rows into the replay instead of
 # only the frames the critic is shown (default queries: the labels and results are the same to the digit, E66; a
-# run started one way resumes only that way); a changed design needs its own OUT, RECORD (the record of finished runs, default
-# benchmarks/results/online_preference_60k/finished) and RESULTS (where the tables and figures are copied, default
-# benchmarks/results/online_preference_60k). The record's commands before E62 ran with the earlier defaults (30K
-# frames, 5 seeds, a 2 x 128 MLP, no window, OUT/RECORD/RESULTS online_preference): see its note on commands.
+# run started one way resumes only that way); a changed design needs its own OUT, RECORD (the record of finished
+# runs, default benchmarks/results/online_preference_60k/finished) and RESULTS (where the tables and figures are
+# copied, default benchmarks/results/online_preference_60k). The record's commands before E62 ran with the earlier
+# defaults (30K frames, 5 seeds, a 2 x 128 MLP, no window, OUT/RECORD/RESULTS online_preference): see its note on
+# commands.
 #
 # CRITIC is a `rlaif finetune` run (e.g. `rlaif pipeline --out runs/pipeline --stages dataset,finetune`'s
 # runs/pipeline/critic); its verdicts are read after the binary judgement prompt in both orders. Everything is
@@ -92,7 +93,8 @@ rlaif compare-rewards --out "$OUT" --tasks "$TASKS" --seeds "$SEEDS" --frames "$
   --eval-every 3000 --eval-episodes 5 --final-eval-episodes 50 --rewards "$REWARDS" --online-teachers "$TEACHERS" \
   --reward-input state --oracle-rule return --oracle-margin 0 --segment 25 --segment-stride 1 \
   --feedback-every 0 --feedback-pairs 128 --feedback-budget 2048 --online-epochs "$PASSES" --reward-hidden "$HIDDEN" \
-  --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 --online-reward-scale "$SCALE" \
+  --reward-depth 2 --reward-lr 0.003 --reward-batch 64 --reward-normalise --reward-std 5 \
+  --online-reward-scale "$SCALE" \
   --alpha-lr "$ALPHA_LR" "${ALPHA_END[@]}" "${SOFT[@]}" "${WINDOW[@]}" --teacher-render "$RENDER" \
   --workers "$WORKERS" --no-progress "${CRITIC_ARGS[@]}"
 RESULTS=${RESULTS:-benchmarks/results/online_preference_60k}
