@@ -6,11 +6,11 @@ row labels, e.g. to tell the standardised online rows from the raw ones) and kee
 LABEL=PATH`` (a ``rlaif train-policy`` output's ``metrics.json``). Reads JSON only; writes one PNG.
 
     python benchmarks/plot_figure3.py \\
-      benchmarks/results/online_preference/results.json \\
+      benchmarks/results/online_preference_30k/results.json \\
       "benchmarks/results/online_preference_normalised/critic_online/results.json: (standardised)" \\
       "benchmarks/results/online_preference_normalised/oracle_results.json: (standardised)" \\
       --rewards env,sparse,liv,critic-offline,critic-online,oracle-online --skip-online-of 0 \\
-      --out benchmarks/results/online_preference/figure3.png
+      --out benchmarks/results/online_preference_30k/figure3.png
 """
 from __future__ import annotations
 
