@@ -91,7 +91,7 @@ def reward_rows(results_dir: Path) -> list[str]:
             *_table(["on held-out episodes", *quality], rows)]
 
 
-POLICY_RESULTS = "online_preference_60k"
+POLICY_RESULTS = "online_preference"
 """The adopted design's policy comparison (E62: 60K frames, 8 seeds), ``benchmarks/results/<this>/results.json``."""
 
 
