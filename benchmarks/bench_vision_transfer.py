@@ -40,6 +40,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -333,11 +334,10 @@ READER_FIELDS = ("grid",)
 def dataset_digest(path: str) -> str:
     """A digest of a dataset's manifest and split files: a dataset rebuilt at the same path (e.g. a fold rebuilt
     after its store grew) is another dataset, whose records and kept encoders are not reused."""
-    h = hashlib.sha256()
-    manifest = os.path.join(path, "dataset.json")
-    for name in [manifest, *(os.path.join(path, f"{s}.json") for s in json.load(open(manifest))["splits"])]:
-        with open(name, "rb") as f:
-            h.update(f.read())
+    manifest = Path(path) / "dataset.json"
+    h = hashlib.sha256(manifest.read_bytes())
+    for split in json.loads(manifest.read_text())["splits"]:
+        h.update((Path(path) / f"{split}.json").read_bytes())
     return h.hexdigest()[:16]
 
 

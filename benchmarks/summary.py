@@ -92,7 +92,8 @@ def reward_rows(results_dir: Path) -> list[str]:
 
 
 POLICY_RESULTS = "online_preference"
-"""The adopted design's policy comparison (E62: 60K frames, 8 seeds), ``benchmarks/results/<this>/results.json``."""
+"""The policy comparison of every reward row under the adopted design (E64: 60K frames, 5 seeds),
+``benchmarks/results/<this>/results.json``."""
 
 
 def policy_rows(results_dir: Path) -> list[str]:
