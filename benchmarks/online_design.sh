@@ -27,6 +27,13 @@ ONLINE="--reward preference --teacher oracle --segment 25 --segment-stride 1 --f
         --reward-fit-frames none --selection disagreement --unsup-frames 0 --teacher-batch 16
         --reward-epochs 50 --reward-accuracy 0.97 --heldout-pairs 128 --reward-hidden 128 --reward-depth 2
         --reward-lr 0.003 --reward-batch 64"
+# shorthands of the designs below: the return teacher with no margin, 2048 labels in rounds of 128, a fixed scale
+# (followed by its value) and the refitted standardisation to std 5
+RET="--oracle-rule return --oracle-margin 0"
+L2048="--feedback-budget 2048 --feedback-pairs 128"
+FIXED="--no-reward-normalise --reward-scale"
+STD5="--reward-normalise --reward-std 5"
+SA512="--reward-input state_action $RET --feedback-budget 512"  # the state-action designs' input, teacher, budget
 flags() {
   case "$1" in
     env) echo "--reward env" ;;
@@ -34,35 +41,37 @@ flags() {
     # reward input, teacher rule and scale, one change at a time from sa_ret_std5
     # the first design: at most 10 passes per refit at lr 0.001, batch 128 (held-out agreement with the teacher
     # 0.79 after 10 passes on a run's 512 labels, 0.91 with 50 at lr 0.003, batch 64)
-    sa_ret_std5_e10) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --reward-epochs 10 --reward-lr 0.001 --reward-batch 128" ;;
-    sa_ret_std5) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
-    sa_ret_std1) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 1" ;;
-    sa_ret_raw) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512" ;;
-    sa_rule_std5) echo "$ONLINE --reward-input state_action --oracle-rule dataset --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
-    s_ret_std5) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    sa_ret_std5_e10) echo "$ONLINE $SA512 $STD5 --reward-epochs 10 --reward-lr 0.001 --reward-batch 128" ;;
+    sa_ret_std5) echo "$ONLINE $SA512 $STD5" ;;
+    sa_ret_std1) echo "$ONLINE $SA512 --reward-normalise --reward-std 1" ;;
+    sa_ret_raw) echo "$ONLINE $SA512" ;;
+    sa_rule_std5) echo "$ONLINE --reward-input state_action --oracle-rule dataset --oracle-margin 0
+      --feedback-budget 512 $STD5" ;;
+    s_ret_std5) echo "$ONLINE --reward-input state $RET --feedback-budget 512 $STD5" ;;
     # the critic's segments (125 env steps = 250 Meta-World steps, seen every 5 steps), the rest as sa_ret_std5
-    sa_ret_std5_seg125) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --segment 125 --segment-stride 5" ;;
-    sa_ret_std5_b256) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 256 --reward-normalise --reward-std 5" ;;
-    sa_ret_std5_unsup) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5 --unsup-frames 4000" ;;
+    sa_ret_std5_seg125) echo "$ONLINE $SA512 $STD5 --segment 125 --segment-stride 5" ;;
+    sa_ret_std5_b256) echo "$ONLINE --reward-input state_action $RET --feedback-budget 256 $STD5" ;;
+    sa_ret_std5_unsup) echo "$ONLINE $SA512 $STD5 --unsup-frames 4000" ;;
     # more labels (the oracle's cost nothing to ask): 2048 in 16 rounds of 128, state-action and state inputs
-    sa_ret_std5_l2048) echo "$ONLINE --reward-input state_action --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --reward-normalise --reward-std 5" ;;
-    s_ret_std5_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --reward-normalise --reward-std 5" ;;
+    sa_ret_std5_l2048) echo "$ONLINE --reward-input state_action $RET $L2048 $STD5" ;;
+    s_ret_std5_l2048) echo "$ONLINE --reward-input state $RET $L2048 $STD5" ;;
     # a fixed scale instead of the standardisation refitted each round: 5 x the tanh-bounded ensemble mean
-    s_ret_scale5_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 5" ;;
-    s_ret_scale1_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1" ;;
-    s_ret_scale1_l2048_p10) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --reward-epochs 10" ;;
-    s_ret_scale5_l2048_p10) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 5 --reward-epochs 10" ;;
+    s_ret_scale5_l2048) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 5" ;;
+    s_ret_scale1_l2048) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 1" ;;
+    s_ret_scale1_l2048_p10) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 1 --reward-epochs 10" ;;
+    s_ret_scale5_l2048_p10) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 5 --reward-epochs 10" ;;
     # SAC's temperature scheduled (linear from 0.1 to 0 over the run) instead of learned: wide early, narrow late
-    s_ret_scale1_l2048_a0) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --alpha-end 0" ;;
+    s_ret_scale1_l2048_a0) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 1 --alpha-end 0" ;;
     env_a0) echo "--reward env --alpha-end 0" ;;
     # the oracle's soft labels, sigmoid((R1 - R0) / 10), and the agent's reward x10: the dense reward's shape and scale
     # E46's design with the queries drawn from the latest 5,000 frames (10 episodes) of the replay
-    s_ret_scale1_l2048_w5000) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --feedback-window 5000" ;;
+    s_ret_scale1_l2048_w5000) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 1 --feedback-window 5000" ;;
     # E60's design with a reward MLP of 2 x 64 instead of 2 x 128: a refit's cost is its matmuls (E47: the same
     # agreement offline at 0.42x the fitting time)
-    s_ret_scale1_l2048_w5000_h64) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 1 --feedback-window 5000 --reward-hidden 64" ;;
-    s_soft10_scale10_l2048) echo "$ONLINE --reward-input state --oracle-rule return --oracle-margin 0 --oracle-temperature 10 --feedback-budget 2048 --feedback-pairs 128 --no-reward-normalise --reward-scale 10" ;;
-    pix_ret_std5) echo "$ONLINE --reward-input pixels --oracle-rule return --oracle-margin 0 --feedback-budget 512 --reward-normalise --reward-std 5" ;;
+    s_ret_scale1_l2048_w5000_h64) echo "$ONLINE --reward-input state $RET $L2048 $FIXED 1 --feedback-window 5000
+      --reward-hidden 64" ;;
+    s_soft10_scale10_l2048) echo "$ONLINE --reward-input state $RET --oracle-temperature 10 $L2048 $FIXED 10" ;;
+    pix_ret_std5) echo "$ONLINE --reward-input pixels $RET --feedback-budget 512 $STD5" ;;
     *) echo "unknown design $1" >&2; return 1 ;;
   esac
 }
