@@ -55,7 +55,7 @@ from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_targets, weights_for,
 )
 from rlaif.critic.backbone import extra_vision_episodes, fitted_pairs  # noqa: E402
-from rlaif.critic.diagnostics import feature_probe  # noqa: E402
+from rlaif.critic.diagnostics import PROBE_DECAYS, feature_probe, select_probe_decay  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
 
@@ -325,7 +325,7 @@ def pair_features(encoder: CompactVisionEncoder, frames: torch.Tensor, batch: in
 
 HOLDOUT = 0.1
 """The share of the training episodes held out of the pretraining (``--holdout``'s default)."""
-PROBE_FIELDS = ("probe_tasks", "probe_pairs")
+PROBE_FIELDS = ("probe_tasks", "probe_pairs", "probe_decay")
 """Settings of a run that only the probe reads: runs that differ in them share their pretrained encoders."""
 READER_FIELDS = ("grid",)
 """Variant settings that only change how the frozen features are read (pooled on a grid): likewise shared."""
@@ -398,11 +398,19 @@ def save_encoders(stem: str, members: list[CompactVisionEncoder], checks: list, 
     os.replace(stem + ".json.tmp", stem + ".json")
 
 
+PROBE_GROUPS = 3
+"""``decay="inner"``: the probe's training tasks are held out in this many groups (sorted, task ``i`` in group
+``i % 3``) to choose its weight decay."""
+
+
 def probe_features(feats: dict[str, torch.Tensor], entries: dict[str, list[dict]], probe_tasks: set[str],
-                   probe_pairs: int, seed: int) -> dict:
+                   probe_pairs: int, seed: int, decay: float | str = 1e-3) -> dict:
     """The linear Bradley-Terry probe on frozen pair features (``feats[split]``, the pairs of ``entries[split]``):
     fitted on the training pairs of ``probe_tasks`` (``probe_pairs`` > 0: that many of their non-tie pairs, drawn
-    by ``seed``), scored on every other split and on each held-out task of ``test`` alone."""
+    by ``seed``), scored on every other split and on each held-out task of ``test`` alone. ``decay``: its weight
+    decay, or ``"inner"``: chosen by :func:`~rlaif.critic.diagnostics.select_probe_decay` on :data:`PROBE_GROUPS`
+    groups of the probe's own training tasks (the held-out tasks never seen), recorded as ``decay`` and
+    ``decay_scores``."""
     evals = {s: (feats[s], entries[s]) for s in entries if s != "train"}
     for task in sorted({e["task"] for e in entries["test"]}):  # each held-out task on its own
         ids = [i for i, e in enumerate(entries["test"]) if e["task"] == task]
@@ -412,7 +420,14 @@ def probe_features(feats: dict[str, torch.Tensor], entries: dict[str, list[dict]
         probe_ids = [i for i in probe_ids if entries["train"][i]["verdict"] != 0]
         keep = torch.randperm(len(probe_ids), generator=torch.Generator().manual_seed(seed))
         probe_ids = sorted(probe_ids[i] for i in keep[:probe_pairs].tolist())
-    return feature_probe(feats["train"][probe_ids], [entries["train"][i] for i in probe_ids], evals)
+    x, fit = feats["train"][probe_ids], [entries["train"][i] for i in probe_ids]
+    chosen = {}
+    if decay == "inner":
+        order = sorted({e["task"] for e in fit})
+        chosen = select_probe_decay(x, fit, [order.index(e["task"]) % PROBE_GROUPS for e in fit], seed=seed)
+        decay = chosen["decay"]
+    out = feature_probe(x, fit, evals, weight_decay=float(decay))
+    return {**out, "decay": float(decay), **({"decay_scores": chosen["scores"]} if chosen else {})}
 
 
 def main() -> None:
@@ -433,6 +448,8 @@ def main() -> None:
                         "the two needs more training tasks")
     parser.add_argument("--probe-tasks", default="", help="comma-separated training tasks whose pairs the linear "
                         "probe is fitted on (default: all of the dataset's)")
+    parser.add_argument("--probe-decay", default="0.001", help="the linear probe's weight decay, or 'inner': chosen "
+                        f"on {PROBE_GROUPS} held-out groups of its own training tasks (select_probe_decay)")
     parser.add_argument("--probe-pairs", type=int, default=0, help="fit the probe on this many of those non-tie "
                         "pairs (drawn by --seed; 0: all): the task count at a fixed pair count")
     parser.add_argument("--seed", type=int, default=0)
@@ -449,6 +466,12 @@ def main() -> None:
         parser.error(f"variants must start with the baseline 'preset' and be among {sorted(VARIANTS)}; got {names}")
     if any(VARIANTS[n].get("diff") and VARIANTS[n].get("extra") for n in names):
         parser.error("a diff variant's reference frames are the dataset's own episodes': it takes no extra stores")
+    if args.probe_decay != "inner":
+        try:
+            if float(args.probe_decay) < 0:
+                raise ValueError
+        except ValueError:
+            parser.error(f"--probe-decay {args.probe_decay!r}: a weight decay >= 0, or 'inner'")
     meta, splits, data, store = load_validation(args.dataset, parser)
     torch.manual_seed(args.seed)
     train_ids = episodes_of(data["train"])
@@ -522,7 +545,8 @@ def main() -> None:
     key = {**pretraining_key(args.dataset, extra, subsets["--encoder-tasks"], args.seed, args.holdout,
                              args.appearance_store if dr_frames is not None else "", args.segment_store),
            "probe_tasks": sorted(subsets["--probe-tasks"]),
-           **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {})}
+           **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {}),
+           **({"probe_decay": args.probe_decay} if args.probe_decay != "0.001" else {})}
     done = {}
     if os.path.exists(work):
         for line in open(work):
@@ -598,7 +622,7 @@ def main() -> None:
             save_file({s: f.contiguous() for s, f in feats.items()}, kept + ".tmp")
             os.replace(kept + ".tmp", kept)
         probe = probe_features(feats, {s: d.entries for s, d in data.items()}, subsets["--probe-tasks"],
-                               args.probe_pairs, args.seed)
+                               args.probe_pairs, args.seed, args.probe_decay)
         record = {"variant": name, **v, "size": size, "pretrain_seconds": seconds, "heldout_episodes": heldout,
                   "heldout_tasks": transfer, "probe": probe, "key": key, "encoder_cached": cached is not None}
         records.append(record)

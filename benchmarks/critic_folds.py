@@ -96,7 +96,7 @@ def chosen_probe_tasks(fold: dict, probe_tasks: int, seed: int) -> list[str]:
 
 
 def cached_probe(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
-                 appearance_store: str = "", segment_store: str = "") -> list[dict] | None:
+                 appearance_store: str = "", segment_store: str = "", probe_decay: str = "0.001") -> list[dict] | None:
     """The probe of each variant refitted from the pair features an earlier run of the fold and seed kept
     (``bench_vision_transfer.features_file``): the same probe, without loading a frame or pretraining; ``None``
     unless every variant's features are kept."""
@@ -118,21 +118,23 @@ def cached_probe(fold: dict, variants: str, seed: int, work: str, probe_tasks: i
     for n, stem in stems.items():
         feats = bvt.load_file(bvt.features_file(stem, bvt.VARIANTS[n]))
         probe = bvt.probe_features(feats, entries, set(chosen_probe_tasks(fold, probe_tasks, seed)), probe_pairs,
-                                   seed)
+                                   seed, probe_decay)
         records.append({"variant": n, "probe": probe, "pretrain_seconds": json.load(open(stem + ".json"))["seconds"],
                         "features_cached": True})
     return records
 
 
 def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
-             threads: int, appearance_store: str = "", segment_store: str = "") -> list[dict]:
+             threads: int, appearance_store: str = "", segment_store: str = "",
+             probe_decay: str = "0.001") -> list[dict]:
     """``bench_vision_transfer.py`` on one fold and seed (resumable: it keeps its per-variant records), or the
     probe refitted from the features it kept (:func:`cached_probe`)."""
-    cached = cached_probe(fold, variants, seed, work, probe_tasks, probe_pairs, appearance_store, segment_store)
+    cached = cached_probe(fold, variants, seed, work, probe_tasks, probe_pairs, appearance_store, segment_store,
+                          probe_decay)
     if cached is not None:
         return cached
     name = f"fold{fold['fold']}_s{seed}" + (f"_t{probe_tasks}" if probe_tasks else "") + \
-        (f"_p{probe_pairs}" if probe_pairs else "")
+        (f"_p{probe_pairs}" if probe_pairs else "") + (f"_d{probe_decay}" if probe_decay != "0.001" else "")
     cmd = [sys.executable, os.path.join(HERE, "bench_vision_transfer.py"), "--dataset", fold["dataset"],
            "--variants", variants, "--seed", str(seed), "--name", name, "--work", os.path.join(work, "records"),
            "--threads", str(threads)]
@@ -144,6 +146,8 @@ def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, 
         cmd += ["--appearance-store", appearance_store]
     if segment_store:
         cmd += ["--segment-store", segment_store]
+    if probe_decay != "0.001":
+        cmd += ["--probe-decay", probe_decay]
     subprocess.run(cmd, check=True, env={**os.environ, "RLAIF_BENCH_RESULTS": os.path.join(work, "results")})
     records = {}
     for line in open(os.path.join(work, "records", f"{name}.jsonl")):
@@ -164,6 +168,9 @@ def main() -> None:
     parser.add_argument("--folds", type=int, default=4)
     parser.add_argument("--probe-tasks", type=int, default=0, help="fit the probe on T of each fold's training tasks")
     parser.add_argument("--probe-pairs", type=int, default=0, help="... and on N of their non-tie pairs")
+    parser.add_argument("--probe-decay", default="0.001",
+                        help="the probe's weight decay, or 'inner': chosen per fold, design and seed on held-out "
+                             "groups of the fold's own training tasks (the held-out fold never seen)")
     parser.add_argument("--dataset-seed", type=int, default=0, help="seed of the fold datasets' pairing")
     parser.add_argument("--work", default="runs/critic_folds")
     parser.add_argument("--name", default="critic_folds", help="benchmarks/results/<name>.json")
@@ -229,12 +236,13 @@ def main() -> None:
     for seed in seeds:
         for fold in folds:
             for r in run_fold(fold, args.variants, seed, args.work, args.probe_tasks, args.probe_pairs, args.threads,
-                              args.appearance_store, args.segment_store):
+                              args.appearance_store, args.segment_store, args.probe_decay):
                 acc = r["probe"]["test"]["accuracy"]
                 scores[r["variant"]].setdefault(seed, []).append(acc)
                 runs.append({"variant": r["variant"], "seed": seed, "fold": fold["fold"], "heldout": acc,
                              "train": r["probe"]["train"]["accuracy"], "heldout_pairs": r["probe"]["test"]["pairs"],
                              "heldout_per_kind": r["probe"]["test"].get("per_kind"),
+                             "probe_decay": r["probe"].get("decay", 1e-3),
                              "pretrain_seconds": r["pretrain_seconds"]})
                 for kind, rec in (r["probe"]["test"].get("per_kind") or {}).items():
                     kinds.setdefault(r["variant"], {}).setdefault(kind, {}).setdefault(seed, []).append(
@@ -262,7 +270,8 @@ def main() -> None:
             print(f"{v}, held-out folds by pair kind: " + ", ".join(f"{k} {a:.3f}"
                                                                     for k, a in summary[v]["per_kind"].items()))
     write_json(args.name, {**record, "seeds": seeds, "probe_tasks": args.probe_tasks or None,
-                           "probe_pairs": args.probe_pairs or None, "baseline": "preset", "summary": summary,
+                           "probe_pairs": args.probe_pairs or None, "probe_decay": args.probe_decay,
+                           "baseline": "preset", "summary": summary,
                            "runs": runs})
 
 

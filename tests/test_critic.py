@@ -341,6 +341,32 @@ def test_feature_probe_reads_a_linear_signal_and_is_blind_to_noise():
     assert blind["test"]["accuracy"] < 0.75
 
 
+def test_select_probe_decay_chooses_on_held_out_groups_and_fails_clearly():
+    from rlaif.critic.diagnostics import feature_probe, select_probe_decay
+
+    g = torch.Generator().manual_seed(1)
+    feats = torch.randn(120, 2, 4, 1, 16, generator=g)  # one frame-feature carries the verdict, 63 are noise
+    verdicts = [2 if float(feats[i, 1, 0, 0, 0] - feats[i, 0, 0, 0, 0]) > 0 else 1 for i in range(120)]
+    entries = [{"verdict": v, "task": f"t{i % 4}"} for i, v in enumerate(verdicts)]
+    groups = [i % 4 % 2 for i in range(120)]
+    chosen = select_probe_decay(feats, entries, groups, decays=(1e-3, 1e-1, 100.0), steps=200)
+    assert set(chosen["scores"]) == {"0.001", "0.1", "100.0"}
+    assert chosen["scores"][str(chosen["decay"])] == max(chosen["scores"].values())
+    assert chosen["decay"] != 100.0 and chosen["scores"]["100.0"] < chosen["scores"][str(chosen["decay"])]
+    # each score is the mean of the probes fitted without one group and read on it
+    held = [i for i in range(120) if groups[i] == 0]
+    fit = [i for i in range(120) if groups[i] == 1]
+    one = feature_probe(feats[fit], [entries[i] for i in fit], {"h": (feats[held], [entries[i] for i in held])},
+                        steps=200, weight_decay=0.1)["h"]["accuracy"]
+    other = feature_probe(feats[held], [entries[i] for i in held], {"h": (feats[fit], [entries[i] for i in fit])},
+                          steps=200, weight_decay=0.1)["h"]["accuracy"]
+    assert chosen["scores"]["0.1"] == pytest.approx((one + other) / 2)
+    with pytest.raises(ValueError, match="at least 2 groups"):
+        select_probe_decay(feats, entries, [0] * 120)
+    with pytest.raises(ValueError, match="one per training pair"):
+        select_probe_decay(feats, entries, [0, 1])
+
+
 def test_frame_reader_reads_each_frames_word_and_applies_the_rule():
     from rlaif.critic.diagnostics import frame_reader_probe
     from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict

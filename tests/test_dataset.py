@@ -410,6 +410,12 @@ def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
         [got] = folds.cached_probe(fold, "preset", 0, work, tasks, pairs)
         want = bvt.probe_features(feats, entries, set(folds.chosen_probe_tasks(fold, tasks, 0)), pairs, 0)
         assert got["probe"] == want and got["pretrain_seconds"] == 3.0 and got["features_cached"]
+    if len(fold["train_tasks"]) >= 2:  # the probe's decay chosen on groups of its own training tasks
+        [inner] = folds.cached_probe(fold, "preset", 0, work, 0, 0, probe_decay="inner")
+        assert inner["probe"]["decay"] in bvt.PROBE_DECAYS and set(inner["probe"]["decay_scores"]) == {
+            str(d) for d in bvt.PROBE_DECAYS}
+        fixed = bvt.probe_features(feats, entries, set(fold["train_tasks"]), 0, 0, inner["probe"]["decay"])
+        assert {k: v for k, v in inner["probe"].items() if k != "decay_scores"} == fixed
     assert folds.cached_probe(fold, "preset,preset-crop64", 0, work, 0, 0) is None  # crop64's are not kept
     train = json.loads((dataset / "train.json").read_text())
     (dataset / "train.json").write_text(json.dumps(train[::-1], indent=1))  # the fold rebuilt at the same path

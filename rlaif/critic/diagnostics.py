@@ -25,7 +25,8 @@ that is low is the stage that holds the critic back:
   (compact backbones only).
 * :func:`feature_probe`: a linear Bradley–Terry probe from the frozen pooled
   features of the two trajectories to the verdict, fitted on the training
-  split: the ceiling that vision allows a linear reader.
+  split: the ceiling that vision allows a linear reader; :func:`select_probe_decay`
+  chooses its weight decay on held-out groups of the training pairs.
 * :func:`frame_reader_probe`: a linear classifier from *one frame's* features to
   its transcript word, turned into the verdict by the rule: what reading each
   frame on its own gives (the analysis text names each frame's state), against
@@ -59,7 +60,7 @@ from rlaif.data.templates import claims_verdict, parse_claims
 
 __all__ = ["accuracy_record", "verdict_record", "frame_oracle_scores", "instant_verdicts", "instant_oracle_scores",
            "DECIDERS", "decided_by_scores", "generation_scores", "vision_scores", "feature_probe",
-           "frame_reader_probe",
+           "select_probe_decay", "frame_reader_probe",
            "binding_scores",
            "verdict_source", "run_diagnostics", "diagnostics_lines"]
 
@@ -291,6 +292,38 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
             said = torch.where((_pair_features(feats[ids]) / std) @ w > 0, 2, 1)
         out[name] = verdict_record(said, entries, ids)
     return out
+
+
+PROBE_DECAYS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+"""The weight decays :func:`select_probe_decay` chooses among (the probe's default, 1e-3, in the middle)."""
+
+
+def select_probe_decay(train_features: torch.Tensor, train_entries: Sequence[dict], groups: Sequence[int], *,
+                       decays: Sequence[float] = PROBE_DECAYS, steps: int = 300, seed: int = 0) -> dict:
+    """The :func:`feature_probe` weight decay chosen without the held-out data: each group of training pairs
+    (``groups[i]``: e.g. a group of tasks) held out in turn, the probe fitted on the others with every decay and
+    scored on it; the decay with the best mean held-out accuracy wins (the smaller on a tie). A probe of a fixed
+    decay over features of different widths compares their widths' overfitting as much as their content; chosen
+    this way, each feature set gets the regularisation it needs. Returns ``{"decay", "scores": {decay: mean}}``."""
+    if len(groups) != len(train_entries):
+        raise ValueError(f"groups: one per training pair ({len(train_entries)}), got {len(groups)}")
+    names = sorted(set(groups))
+    if len(names) < 2:
+        raise ValueError("select_probe_decay needs at least 2 groups to hold out in turn")
+    scores = {}
+    for decay in decays:
+        accs = []
+        for held in names:
+            fit = [i for i, g in enumerate(groups) if g != held]
+            out = [i for i, g in enumerate(groups) if g == held]
+            rec = feature_probe(train_features[fit], [train_entries[i] for i in fit],
+                                {"held": (train_features[out], [train_entries[i] for i in out])},
+                                steps=steps, weight_decay=decay, seed=seed)
+            if "held" in rec:
+                accs.append(rec["held"]["accuracy"])
+        scores[decay] = sum(accs) / len(accs) if accs else float("nan")
+    best = max(decays, key=lambda d: (scores[d], -d))
+    return {"decay": best, "scores": {str(d): a for d, a in scores.items()}}
 
 
 # ------------------------------------------------------------ frame reader
