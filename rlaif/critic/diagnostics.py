@@ -294,8 +294,9 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
     return out
 
 
-PROBE_DECAYS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0)
-"""The weight decays :func:`select_probe_decay` chooses among (the probe's default, 1e-3, in the middle)."""
+PROBE_DECAYS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)
+"""The weight decays :func:`select_probe_decay` chooses among: from next to none to so strong that the probe's
+weights approach the direction of the two verdicts' mean feature difference (the probe's default is 1e-3)."""
 
 
 def select_probe_decay(train_features: torch.Tensor, train_entries: Sequence[dict], groups: Sequence[int], *,
