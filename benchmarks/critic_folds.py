@@ -6,7 +6,10 @@ the fold's tasks as its ``test`` split (the cpu preset's pairing, no per-task se
 scored on tasks it did not see, and each of the 16 is held out once. The test tasks' episodes are never read.
 
 Per fold the script records the ceilings of the shown frames (the frame oracle and the instant-state oracle, from
-the store's god's-eye facts) and the share of pairs each reason decides; then, per design and seed, it runs
+the store's god's-eye facts), the share of pairs each reason decides, and readers of the *true states* at the
+shown instants fitted on the fold's training tasks (``rlaif.critic.diagnostics.state_probe_scores``: the
+positions alone, with task-agnostic distances, and with each task's own success and progress; linear and MLP):
+what a reader could transfer if vision recovered those states exactly. Then, per design and seed, it runs
 ``bench_vision_transfer.py`` on the fold (the vision encoder pretrained on the fold's training tasks, the linear
 Bradley-Terry probe on their pairs; the compact critic reads as well as that probe, docs/experiments/critic.md)
 and reads the probe's accuracy on the held-out fold. A design's score for a seed is the mean over folds; over
@@ -37,7 +40,13 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import print_table, write_json  # noqa: E402
 
 from rlaif.collect import TrajectoryStore  # noqa: E402
-from rlaif.critic.diagnostics import DECIDERS, decided_by_scores, frame_oracle_scores, instant_oracle_scores  # noqa: E402
+from rlaif.critic.diagnostics import (  # noqa: E402
+    DECIDERS,
+    decided_by_scores,
+    frame_oracle_scores,
+    instant_oracle_scores,
+    state_probe_scores,
+)
 from rlaif.data.builder import DatasetConfig, build_dataset  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
@@ -81,8 +90,17 @@ def build_folds(store: str, work: str, k: int, seed: int, dataset: dict | None =
                                    "decided_by": decided_by_scores(ds)}
             with open(ceil_file, "w") as fh:
                 json.dump(ceilings, fh)
-        folds.append({"fold": f, "heldout_tasks": list(held), "train_tasks": list(train), "dataset": out,
-                      "ceilings": json.load(open(ceil_file))})
+        probes_file = os.path.join(out, "state_probes.json")
+        if not os.path.exists(probes_file):  # readers of the true states, trained on the fold's training tasks
+            tstore = TrajectoryStore(store)
+            probes = state_probe_scores(InstructionDataset(out, "train", check_videos=False),
+                                        InstructionDataset(out, "test", check_videos=False), tstore)
+            with open(probes_file + ".tmp", "w") as fh:
+                json.dump(probes, fh)
+            os.replace(probes_file + ".tmp", probes_file)
+        with open(ceil_file) as fh, open(probes_file) as ph:
+            folds.append({"fold": f, "heldout_tasks": list(held), "train_tasks": list(train), "dataset": out,
+                          "ceilings": json.load(fh), "state_probes": json.load(ph)})
     return folds
 
 
@@ -216,12 +234,21 @@ def main() -> None:
     ceilings = {f["fold"]: {"heldout_tasks": f["heldout_tasks"],
                             **{k: f["ceilings"]["test"][k]["accuracy"] for k in ("frame_oracle", "instant_oracle")},
                             "train_instant_oracle": f["ceilings"]["train"]["instant_oracle"]["accuracy"],
-                            "decided_by": {r: f["ceilings"]["test"]["decided_by"][r]["share"] for r in DECIDERS}}
+                            "decided_by": {r: f["ceilings"]["test"]["decided_by"][r]["share"] for r in DECIDERS},
+                            "state_probes": {name: {reader: {"accuracy": rec["test"]["accuracy"],
+                                                             "train": rec["train"]["accuracy"],
+                                                             "per_task": {t: r["accuracy"] for t, r in
+                                                                          rec["test"].get("per_task", {}).items()}}
+                                                    for reader, rec in readers.items()}
+                                             for name, readers in f["state_probes"].items()}}
                 for f in folds}
     for f, c in ceilings.items():
         print(f"fold {f} {c['heldout_tasks']}: frame oracle {c['frame_oracle']:.3f}, instant oracle "
               f"{c['instant_oracle']:.3f} (training tasks {c['train_instant_oracle']:.3f}), decided by "
-              + ", ".join(f"{r} {c['decided_by'][r]:.2f}" for r in DECIDERS))
+              + ", ".join(f"{r} {c['decided_by'][r]:.2f}" for r in DECIDERS)
+              + "; readers of the true states (linear / mlp): "
+              + ", ".join(f"{n} {p['linear']['accuracy']:.3f} / {p['mlp']['accuracy']:.3f}"
+                          for n, p in c["state_probes"].items()))
     record = {"store": args.store, "folds": [{k: f[k] for k in ("fold", "heldout_tasks", "train_tasks")}
                                              for f in folds],
               "dataset": dataset, "dataset_seed": args.dataset_seed, "ceilings": ceilings,

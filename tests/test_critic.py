@@ -367,6 +367,22 @@ def test_select_probe_decay_chooses_on_held_out_groups_and_fails_clearly():
         select_probe_decay(feats, entries, [0, 1])
 
 
+def test_frame_score_probe_reads_what_a_linear_probe_cannot():
+    """The verdict follows how far a frame's feature is from 0 (a nonlinear signal): the MLP reader of frames
+    learns it, the linear probe cannot."""
+    from rlaif.critic.diagnostics import feature_probe, frame_score_probe
+
+    g = torch.Generator().manual_seed(2)
+    feats = torch.randn(400, 2, 3, 1, 2, generator=g)
+    far = feats[:, :, :, 0, 0].abs().sum(-1)
+    entries = [{"verdict": 2 if float(far[i, 1]) > float(far[i, 0]) else 1, "task": "a"} for i in range(400)]
+    evals = {"test": (feats[300:], entries[300:])}
+    mlp = frame_score_probe(feats[:300], entries[:300], evals, steps=600)
+    linear = feature_probe(feats[:300], entries[:300], evals, steps=400)
+    assert mlp["test"]["accuracy"] > 0.85 and linear["test"]["accuracy"] < 0.7
+    assert mlp["test"]["pairs"] == 100 and mlp["train"]["pairs"] == 300
+
+
 def test_frame_reader_reads_each_frames_word_and_applies_the_rule():
     from rlaif.critic.diagnostics import frame_reader_probe
     from rlaif.data.outcome import ShownFrames, frame_oracle, preference_to_verdict

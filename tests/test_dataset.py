@@ -439,3 +439,35 @@ def test_a_verdict_first_critique_states_the_verdict_then_the_same_analysis(stor
         assert b.instruction in VERDICT_FIRST_INSTRUCTIONS and b.instruction in b.conversations[0]["value"]
         assert parse_verdict(reply) == parse_verdict(a.conversations[1]["value"])
     assert dataclasses.replace(config, verdict_first=True).fingerprint() != config.fingerprint()
+
+
+def test_state_probes_read_the_true_states_at_the_shown_instants(built, store):
+    """state_pair_features gives each shown instant's true state (the observation's positions, the step's
+    success, the derived distances), and state_probe_scores fits its readers on the training split and reads the
+    test split per task."""
+    from rlaif.critic.diagnostics import STATE_COLUMNS, STATE_SETS, state_pair_features, state_probe_scores
+
+    train = InstructionDataset(built[0], "train", check_videos=False)
+    test = InstructionDataset(built[0], "test", check_videos=False)
+    tstore = TrajectoryStore(store)
+    feats = state_pair_features(train, tstore, STATE_COLUMNS)
+    assert feats.shape == (len(train), 2, CONFIG.num_frames, 1, len(STATE_COLUMNS))
+    e = train.entries[0]
+    steps = tstore.load(e["episodes"][1])["steps"]
+    obs = torch.cat([steps["observation"][:1], steps["next", "observation"]])[:, :7].float()
+    success = torch.cat([torch.zeros(1), steps["next", "success"].float().reshape(-1)])
+    at = [e["starts"][1] + t for t in e["shown"][1]["steps"]]
+    got = feats[0, 1, :, 0]
+    col = STATE_COLUMNS.index
+    assert torch.allclose(got[:, col("hand_x"):col("obj_z") + 1], obs[at])
+    assert torch.equal(got[:, col("success")], success[at])
+    assert torch.allclose(got[:, col("hand_obj_distance")], (obs[at, :3] - obs[at, 4:7]).norm(dim=-1))
+    assert torch.allclose(got[:, col("obj_moved")], (obs[at, 4:7] - obs[0, 4:7]).norm(dim=-1))
+    with pytest.raises(ValueError, match="unknown state columns"):
+        state_pair_features(train, tstore, ("success", "colour"))
+    probes = state_probe_scores(train, test, tstore)
+    assert set(probes) == set(STATE_SETS) and all(set(p) == {"linear", "mlp"} for p in probes.values())
+    decided = sum(x["verdict"] != 0 for x in test.entries)
+    for readers in probes.values():
+        for rec in readers.values():
+            assert rec["test"]["pairs"] == decided and set(rec["test"]["per_task"]) == set(TEST)

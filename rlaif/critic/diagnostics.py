@@ -51,6 +51,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from rlaif.critic.compact import VISION_TARGETS
 from rlaif.critic.data import encode_split
 from rlaif.critic.evaluate import binary_prefix, both_orders_verdict, pick_pairs, wilson_interval
 from rlaif.critic.model import CriticGPT
@@ -60,7 +61,8 @@ from rlaif.data.templates import claims_verdict, parse_claims
 
 __all__ = ["accuracy_record", "verdict_record", "frame_oracle_scores", "instant_verdicts", "instant_oracle_scores",
            "DECIDERS", "decided_by_scores", "generation_scores", "vision_scores", "feature_probe",
-           "select_probe_decay", "frame_reader_probe",
+           "select_probe_decay", "STATE_SETS", "STATE_COLUMNS", "AGNOSTIC_STATES",
+           "state_pair_features", "frame_score_probe", "state_probe_scores", "frame_reader_probe",
            "binding_scores",
            "verdict_source", "run_diagnostics", "diagnostics_lines"]
 
@@ -325,6 +327,112 @@ def select_probe_decay(train_features: torch.Tensor, train_entries: Sequence[dic
         scores[decay] = sum(accs) / len(accs) if accs else float("nan")
     best = max(decays, key=lambda d: (scores[d], -d))
     return {"decay": best, "scores": {str(d): a for d, a in scores.items()}}
+
+
+AGNOSTIC_STATES = ("hand_obj_distance", "obj_dx", "obj_dy", "obj_dz", "obj_moved")
+"""Task-agnostic columns derived from the positions: the hand-object distance, the object's displacement from its
+episode's first state (xyz) and that displacement's length."""
+STATE_COLUMNS = VISION_TARGETS + AGNOSTIC_STATES
+STATE_SETS = {"positions": VISION_TARGETS[8:], "agnostic": VISION_TARGETS[8:] + AGNOSTIC_STATES,
+              "all": VISION_TARGETS}
+"""The state columns :func:`state_probe_scores` reads (of :data:`STATE_COLUMNS`): ``positions``, the hand,
+gripper and object, the same robot and geometry in every task; ``agnostic``, with :data:`AGNOSTIC_STATES`
+beside them; ``all``, :data:`~rlaif.critic.compact.VISION_TARGETS`: the positions with the task's own success,
+progress and info signals."""
+
+
+def _instant_states(store, cache: dict, episode_id: str) -> torch.Tensor:
+    """``(T + 1, 20)`` the state after each step of an episode (row 0: the reset's, with no success or reward), in
+    :data:`STATE_COLUMNS`' order (the vision targets as :func:`~rlaif.critic.compact.vision_targets` computes them
+    for a stored frame, at the instant instead of over the steps since the previous frame, then
+    :data:`AGNOSTIC_STATES`)."""
+    from rlaif.envs import INFO_KEYS
+
+    if episode_id not in cache:
+        steps = store.load(episode_id)["steps"]
+        nxt = steps["next"]
+        info = [nxt["info", k].float().reshape(-1, 1) for k in INFO_KEYS]
+        info = [x.clamp(max=1.0) if k == "obj_to_target" else x for k, x in zip(INFO_KEYS, info)]
+        after = torch.cat([nxt["success"].float().reshape(-1, 1), nxt["env_reward"].float().reshape(-1, 1) / 10.0,
+                           *info, nxt["observation"][:, :7].float()], -1)
+        reset = torch.cat([torch.zeros(2 + len(INFO_KEYS)), steps["observation"][0, :7].float()])[None]
+        states = torch.cat([reset, after])
+        hand, obj = states[:, 8:11], states[:, 12:15]
+        moved = obj - obj[:1]
+        cache[episode_id] = torch.cat([states, (hand - obj).norm(dim=-1, keepdim=True), moved,
+                                       moved.norm(dim=-1, keepdim=True)], -1)
+    return cache[episode_id]
+
+
+def state_pair_features(dataset: InstructionDataset, store, columns: Sequence[str]) -> torch.Tensor:
+    """``(N, 2, K, 1, D)``: the true states at each pair's shown instants (``columns`` of :data:`STATE_COLUMNS`),
+    in :func:`feature_probe`'s layout."""
+    order = STATE_COLUMNS
+    unknown = [c for c in columns if c not in order]
+    if unknown:
+        raise ValueError(f"unknown state columns {unknown}; choose among {order}")
+    pick = [order.index(c) for c in columns]
+    cache: dict = {}
+    out = []
+    for e in dataset.entries:
+        both = [_instant_states(store, cache, eid)[[start + t for t in s["steps"]]][:, pick]
+                for eid, start, s in zip(e["episodes"], e["starts"], e["shown"])]
+        out.append(torch.stack(both))
+    return torch.stack(out)[:, :, :, None]
+
+
+def frame_score_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
+                      evals: dict[str, tuple[torch.Tensor, Sequence[dict]]], *, hidden: int = 64, steps: int = 1500,
+                      seed: int = 0) -> dict:
+    """A nonlinear Bradley–Terry reader of ``(N, 2, K, 1, D)`` features: a trajectory's score is the sum over its
+    frames of an MLP (2 x ``hidden``) of the frame's standardised features and its position among the K, and
+    ``P(2 better) = sigmoid(score_2 - score_1)``; fitted on the training split's non-tie pairs, scored per split
+    (as :func:`feature_probe`, which is its linear, position-blind special case)."""
+    idx = _non_tie(train_entries)
+    x = train_features[idx].float().mean(3)  # N, 2, K, D
+    y = torch.tensor([float(train_entries[i]["verdict"] == 2) for i in idx])
+    mu, sd = x.flatten(0, 2).mean(0), x.flatten(0, 2).std(0).clamp(min=1e-4)
+    k, d = x.shape[2], x.shape[3]
+    g = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    mlp = torch.nn.Sequential(torch.nn.Linear(d + k, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden),
+                              torch.nn.ReLU(), torch.nn.Linear(hidden, 1))
+
+    def score(f: torch.Tensor) -> torch.Tensor:  # N, 2, K, D -> N, 2
+        where = torch.eye(k).expand(*f.shape[:3], k)
+        return mlp(torch.cat([(f - mu) / sd, where], -1)).squeeze(-1).sum(-1)
+
+    opt = torch.optim.Adam(mlp.parameters(), lr=1e-3, weight_decay=1e-4)
+    for _ in range(steps):
+        batch = torch.randint(len(x), (min(256, len(x)),), generator=g)
+        s = score(x[batch])
+        loss = F.binary_cross_entropy_with_logits(s[:, 1] - s[:, 0], y[batch])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = {}
+    for name, (feats, entries) in {"train": (train_features, train_entries), **evals}.items():
+        ids = _non_tie(entries)
+        if ids:
+            with torch.no_grad():
+                s = score(feats[ids].float().mean(3))
+            out[name] = verdict_record(torch.where(s[:, 1] > s[:, 0], 2, 1), entries, ids)
+    return out
+
+
+def state_probe_scores(train: InstructionDataset, test: InstructionDataset, store) -> dict:
+    """Readers of the *true states* at the shown instants instead of an encoder's features, fitted on ``train``'s
+    pairs and read on ``test``'s (per task), for each of :data:`STATE_SETS`: ``linear`` (:func:`feature_probe`)
+    and ``mlp`` (:func:`frame_score_probe`). What a reader of the frames could transfer to unseen tasks if
+    vision recovered these states exactly, beside the instant oracle, which applies each task's own rule to
+    them. ``{set: {"linear": record, "mlp": record}}``."""
+    out = {}
+    for name, columns in STATE_SETS.items():
+        feats = {split: state_pair_features(ds, store, columns) for split, ds in (("train", train), ("test", test))}
+        evals = {"test": (feats["test"], test.entries)}
+        out[name] = {"linear": feature_probe(feats["train"], train.entries, evals),
+                     "mlp": frame_score_probe(feats["train"], train.entries, evals)}
+    return out
 
 
 # ------------------------------------------------------------ frame reader
