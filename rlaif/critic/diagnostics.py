@@ -285,14 +285,20 @@ def feature_probe(train_features: torch.Tensor, train_entries: Sequence[dict],
         opt.zero_grad()
         loss.backward()
         opt.step()
+    return _probe_record(train_features, train_entries, evals,
+                         lambda f: torch.where((_pair_features(f) / std) @ w > 0, 2, 1))
+
+
+def _probe_record(train_features: torch.Tensor, train_entries: Sequence[dict],
+                  evals: dict[str, tuple[torch.Tensor, Sequence[dict]]], say) -> dict:
+    """A fitted probe's :func:`verdict_record` on the non-tie pairs of the training split and of each of
+    ``evals`` (``say``: features of those pairs -> verdicts 1 / 2)."""
     out = {}
     for name, (feats, entries) in {"train": (train_features, train_entries), **evals}.items():
         ids = _non_tie(entries)
-        if not ids:
-            continue
-        with torch.no_grad():
-            said = torch.where((_pair_features(feats[ids]) / std) @ w > 0, 2, 1)
-        out[name] = verdict_record(said, entries, ids)
+        if ids:
+            with torch.no_grad():
+                out[name] = verdict_record(say(feats[ids]), entries, ids)
     return out
 
 
@@ -410,14 +416,11 @@ def frame_score_probe(train_features: torch.Tensor, train_entries: Sequence[dict
         opt.zero_grad()
         loss.backward()
         opt.step()
-    out = {}
-    for name, (feats, entries) in {"train": (train_features, train_entries), **evals}.items():
-        ids = _non_tie(entries)
-        if ids:
-            with torch.no_grad():
-                s = score(feats[ids].float().mean(3))
-            out[name] = verdict_record(torch.where(s[:, 1] > s[:, 0], 2, 1), entries, ids)
-    return out
+    def say(f: torch.Tensor) -> torch.Tensor:
+        s = score(f.float().mean(3))
+        return torch.where(s[:, 1] > s[:, 0], 2, 1)
+
+    return _probe_record(train_features, train_entries, evals, say)
 
 
 def state_probe_scores(train: InstructionDataset, test: InstructionDataset, store) -> dict:
