@@ -55,7 +55,7 @@ from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_targets, weights_for,
 )
 from rlaif.critic.backbone import extra_vision_episodes, fitted_pairs  # noqa: E402
-from rlaif.critic.diagnostics import PROBE_DECAYS, feature_probe, select_probe_decay  # noqa: E402
+from rlaif.critic.diagnostics import feature_probe, select_probe_decay  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
 

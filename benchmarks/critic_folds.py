@@ -219,6 +219,12 @@ def main() -> None:
         parser.error(f"--store {args.store} lacks the training tasks {missing}")
     if args.variants.split(",")[0] != "preset":
         parser.error("--variants must start with the baseline 'preset'")
+    if args.probe_decay != "inner":
+        try:
+            if float(args.probe_decay) < 0:
+                raise ValueError
+        except ValueError:
+            parser.error(f"--probe-decay {args.probe_decay!r}: a weight decay >= 0, or 'inner'")
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
         task_folds(TRAIN_TASKS, args.folds)

@@ -412,8 +412,10 @@ def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
         assert got["probe"] == want and got["pretrain_seconds"] == 3.0 and got["features_cached"]
     if len(fold["train_tasks"]) >= 2:  # the probe's decay chosen on groups of its own training tasks
         [inner] = folds.cached_probe(fold, "preset", 0, work, 0, 0, probe_decay="inner")
-        assert inner["probe"]["decay"] in bvt.PROBE_DECAYS and set(inner["probe"]["decay_scores"]) == {
-            str(d) for d in bvt.PROBE_DECAYS}
+        from rlaif.critic.diagnostics import PROBE_DECAYS
+
+        assert inner["probe"]["decay"] in PROBE_DECAYS and set(inner["probe"]["decay_scores"]) == {
+            str(d) for d in PROBE_DECAYS}
         fixed = bvt.probe_features(feats, entries, set(fold["train_tasks"]), 0, 0, inner["probe"]["decay"])
         assert {k: v for k, v in inner["probe"].items() if k != "decay_scores"} == fixed
     assert folds.cached_probe(fold, "preset,preset-crop64", 0, work, 0, 0) is None  # crop64's are not kept
