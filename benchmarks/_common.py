@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -45,3 +46,21 @@ def write_json(name: str, payload: dict) -> Path:
     path.write_text(json.dumps(payload, indent=2))
     print(f"wrote {path}")
     return path
+
+
+PROBE_DECAY = 1e-3
+"""The linear probe's default weight decay (``rlaif.critic.diagnostics.feature_probe``'s)."""
+
+
+def probe_decay_arg(value: str) -> float | str:
+    """``--probe-decay``'s argparse type: a weight decay >= 0, or ``"inner"`` (chosen on groups of the probe's own
+    training tasks, ``rlaif.critic.diagnostics.select_probe_decay``)."""
+    if value == "inner":
+        return value
+    try:
+        decay = float(value)
+    except ValueError:
+        decay = -1.0
+    if decay < 0:
+        raise argparse.ArgumentTypeError(f"{value!r}: a weight decay >= 0, or 'inner'")
+    return decay

@@ -46,7 +46,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import rlaif  # noqa: F401,E402
 import torch  # noqa: E402
-from _common import print_table, write_json  # noqa: E402
+from _common import PROBE_DECAY, print_table, probe_decay_arg, write_json  # noqa: E402
 from safetensors.torch import load_file, save_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -55,7 +55,7 @@ from rlaif.critic.compact import (  # noqa: E402
     CompactVisionEncoder, evaluate_vision, pretrain_vision, vision_targets, weights_for,
 )
 from rlaif.critic.backbone import extra_vision_episodes, fitted_pairs  # noqa: E402
-from rlaif.critic.diagnostics import feature_probe, select_probe_decay  # noqa: E402
+from rlaif.critic.diagnostics import feature_probe, select_probe_decay, state_pair_features  # noqa: E402
 from rlaif.data.dataset import InstructionDataset  # noqa: E402
 from rlaif.envs.tasks import TEST_TASKS  # noqa: E402
 
@@ -195,16 +195,7 @@ TCP_OFFSET = (0.0, 0.0, -0.045)
 def hand_of_pairs(ds: InstructionDataset, store) -> torch.Tensor:
     """The hand's xyz ``(N, 2, K, 3)`` at every shown frame of the dataset's pairs, from the store's observations
     (the state a frame at absolute step ``t`` shows is observation ``t``: the reset's for 0)."""
-    cache, out = {}, []
-    for e in ds.entries:
-        both = []
-        for eid, start, shown in zip(e["episodes"], e["starts"], e["shown"]):
-            if eid not in cache:
-                steps = store.load(eid)["steps"]
-                cache[eid] = torch.cat([steps["observation"][:1, :3], steps["next", "observation"][:, :3]]).double()
-            both.append(cache[eid][[start + t for t in shown["steps"]]])
-        out.append(torch.stack(both))
-    return torch.stack(out)
+    return state_pair_features(ds, store, ("hand_x", "hand_y", "hand_z"))[:, :, :, 0].double()
 
 
 def pairs_from_store(ds: InstructionDataset, store) -> torch.Tensor:
@@ -404,7 +395,7 @@ PROBE_GROUPS = 3
 
 
 def probe_features(feats: dict[str, torch.Tensor], entries: dict[str, list[dict]], probe_tasks: set[str],
-                   probe_pairs: int, seed: int, decay: float | str = 1e-3) -> dict:
+                   probe_pairs: int, seed: int, decay: float | str = PROBE_DECAY) -> dict:
     """The linear Bradley-Terry probe on frozen pair features (``feats[split]``, the pairs of ``entries[split]``):
     fitted on the training pairs of ``probe_tasks`` (``probe_pairs`` > 0: that many of their non-tie pairs, drawn
     by ``seed``), scored on every other split and on each held-out task of ``test`` alone. ``decay``: its weight
@@ -448,8 +439,9 @@ def main() -> None:
                         "the two needs more training tasks")
     parser.add_argument("--probe-tasks", default="", help="comma-separated training tasks whose pairs the linear "
                         "probe is fitted on (default: all of the dataset's)")
-    parser.add_argument("--probe-decay", default="0.001", help="the linear probe's weight decay, or 'inner': chosen "
-                        f"on {PROBE_GROUPS} held-out groups of its own training tasks (select_probe_decay)")
+    parser.add_argument("--probe-decay", type=probe_decay_arg, default=PROBE_DECAY,
+                        help="the linear probe's weight decay, or 'inner': chosen on "
+                             f"{PROBE_GROUPS} held-out groups of its own training tasks (select_probe_decay)")
     parser.add_argument("--probe-pairs", type=int, default=0, help="fit the probe on this many of those non-tie "
                         "pairs (drawn by --seed; 0: all): the task count at a fixed pair count")
     parser.add_argument("--seed", type=int, default=0)
@@ -466,12 +458,6 @@ def main() -> None:
         parser.error(f"variants must start with the baseline 'preset' and be among {sorted(VARIANTS)}; got {names}")
     if any(VARIANTS[n].get("diff") and VARIANTS[n].get("extra") for n in names):
         parser.error("a diff variant's reference frames are the dataset's own episodes': it takes no extra stores")
-    if args.probe_decay != "inner":
-        try:
-            if float(args.probe_decay) < 0:
-                raise ValueError
-        except ValueError:
-            parser.error(f"--probe-decay {args.probe_decay!r}: a weight decay >= 0, or 'inner'")
     meta, splits, data, store = load_validation(args.dataset, parser)
     torch.manual_seed(args.seed)
     train_ids = episodes_of(data["train"])
@@ -546,7 +532,7 @@ def main() -> None:
                              args.appearance_store if dr_frames is not None else "", args.segment_store),
            "probe_tasks": sorted(subsets["--probe-tasks"]),
            **({"probe_pairs": args.probe_pairs} if args.probe_pairs else {}),
-           **({"probe_decay": args.probe_decay} if args.probe_decay != "0.001" else {})}
+           **({"probe_decay": args.probe_decay} if args.probe_decay != PROBE_DECAY else {})}
     done = {}
     if os.path.exists(work):
         for line in open(work):

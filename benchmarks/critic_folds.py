@@ -37,7 +37,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _common import print_table, write_json  # noqa: E402
+from _common import PROBE_DECAY, print_table, probe_decay_arg, write_json  # noqa: E402
 
 from rlaif.collect import TrajectoryStore  # noqa: E402
 from rlaif.critic.diagnostics import (  # noqa: E402
@@ -114,7 +114,8 @@ def chosen_probe_tasks(fold: dict, probe_tasks: int, seed: int) -> list[str]:
 
 
 def cached_probe(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
-                 appearance_store: str = "", segment_store: str = "", probe_decay: str = "0.001") -> list[dict] | None:
+                 appearance_store: str = "", segment_store: str = "",
+                 probe_decay: float | str = PROBE_DECAY) -> list[dict] | None:
     """The probe of each variant refitted from the pair features an earlier run of the fold and seed kept
     (``bench_vision_transfer.features_file``): the same probe, without loading a frame or pretraining; ``None``
     unless every variant's features are kept."""
@@ -144,7 +145,7 @@ def cached_probe(fold: dict, variants: str, seed: int, work: str, probe_tasks: i
 
 def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, probe_pairs: int,
              threads: int, appearance_store: str = "", segment_store: str = "",
-             probe_decay: str = "0.001") -> list[dict]:
+             probe_decay: float | str = PROBE_DECAY) -> list[dict]:
     """``bench_vision_transfer.py`` on one fold and seed (resumable: it keeps its per-variant records), or the
     probe refitted from the features it kept (:func:`cached_probe`)."""
     cached = cached_probe(fold, variants, seed, work, probe_tasks, probe_pairs, appearance_store, segment_store,
@@ -152,7 +153,7 @@ def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, 
     if cached is not None:
         return cached
     name = f"fold{fold['fold']}_s{seed}" + (f"_t{probe_tasks}" if probe_tasks else "") + \
-        (f"_p{probe_pairs}" if probe_pairs else "") + (f"_d{probe_decay}" if probe_decay != "0.001" else "")
+        (f"_p{probe_pairs}" if probe_pairs else "") + (f"_d{probe_decay}" if probe_decay != PROBE_DECAY else "")
     cmd = [sys.executable, os.path.join(HERE, "bench_vision_transfer.py"), "--dataset", fold["dataset"],
            "--variants", variants, "--seed", str(seed), "--name", name, "--work", os.path.join(work, "records"),
            "--threads", str(threads)]
@@ -164,8 +165,8 @@ def run_fold(fold: dict, variants: str, seed: int, work: str, probe_tasks: int, 
         cmd += ["--appearance-store", appearance_store]
     if segment_store:
         cmd += ["--segment-store", segment_store]
-    if probe_decay != "0.001":
-        cmd += ["--probe-decay", probe_decay]
+    if probe_decay != PROBE_DECAY:
+        cmd += ["--probe-decay", str(probe_decay)]
     subprocess.run(cmd, check=True, env={**os.environ, "RLAIF_BENCH_RESULTS": os.path.join(work, "results")})
     records = {}
     for line in open(os.path.join(work, "records", f"{name}.jsonl")):
@@ -186,7 +187,7 @@ def main() -> None:
     parser.add_argument("--folds", type=int, default=4)
     parser.add_argument("--probe-tasks", type=int, default=0, help="fit the probe on T of each fold's training tasks")
     parser.add_argument("--probe-pairs", type=int, default=0, help="... and on N of their non-tie pairs")
-    parser.add_argument("--probe-decay", default="0.001",
+    parser.add_argument("--probe-decay", type=probe_decay_arg, default=PROBE_DECAY,
                         help="the probe's weight decay, or 'inner': chosen per fold, design and seed on held-out "
                              "groups of the fold's own training tasks (the held-out fold never seen)")
     parser.add_argument("--dataset-seed", type=int, default=0, help="seed of the fold datasets' pairing")
@@ -219,12 +220,6 @@ def main() -> None:
         parser.error(f"--store {args.store} lacks the training tasks {missing}")
     if args.variants.split(",")[0] != "preset":
         parser.error("--variants must start with the baseline 'preset'")
-    if args.probe_decay != "inner":
-        try:
-            if float(args.probe_decay) < 0:
-                raise ValueError
-        except ValueError:
-            parser.error(f"--probe-decay {args.probe_decay!r}: a weight decay >= 0, or 'inner'")
     try:
         seeds = [int(s) for s in args.seeds.split(",")]
         task_folds(TRAIN_TASKS, args.folds)

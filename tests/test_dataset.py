@@ -1,3 +1,4 @@
+import argparse
 import hashlib
 import json
 import os
@@ -419,6 +420,10 @@ def test_critic_folds_refits_the_probe_from_kept_features(built, tmp_path):
         fixed = bvt.probe_features(feats, entries, set(fold["train_tasks"]), 0, 0, inner["probe"]["decay"])
         assert {k: v for k, v in inner["probe"].items() if k != "decay_scores"} == fixed
     assert folds.cached_probe(fold, "preset,preset-crop64", 0, work, 0, 0) is None  # crop64's are not kept
+    assert folds.probe_decay_arg("inner") == "inner" and folds.probe_decay_arg("0.1") == 0.1
+    for bad in ("-1", "strong"):  # refused at the boundary, before any fold is built
+        with pytest.raises(argparse.ArgumentTypeError, match="a weight decay >= 0, or 'inner'"):
+            folds.probe_decay_arg(bad)
     train = json.loads((dataset / "train.json").read_text())
     (dataset / "train.json").write_text(json.dumps(train[::-1], indent=1))  # the fold rebuilt at the same path
     assert folds.cached_probe(fold, "preset", 0, work, 0, 0) is None

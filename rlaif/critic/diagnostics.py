@@ -429,9 +429,11 @@ def state_probe_scores(train: InstructionDataset, test: InstructionDataset, stor
     and ``mlp`` (:func:`frame_score_probe`). What a reader of the frames could transfer to unseen tasks if
     vision recovered these states exactly, beside the instant oracle, which applies each task's own rule to
     them. ``{set: {"linear": record, "mlp": record}}``."""
+    every = {split: state_pair_features(ds, store, STATE_COLUMNS) for split, ds in (("train", train), ("test", test))}
     out = {}
     for name, columns in STATE_SETS.items():
-        feats = {split: state_pair_features(ds, store, columns) for split, ds in (("train", train), ("test", test))}
+        pick = [STATE_COLUMNS.index(c) for c in columns]
+        feats = {split: f[..., pick] for split, f in every.items()}
         evals = {"test": (feats["test"], test.entries)}
         out[name] = {"linear": feature_probe(feats["train"], train.entries, evals),
                      "mlp": frame_score_probe(feats["train"], train.entries, evals)}
