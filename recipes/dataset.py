@@ -32,10 +32,12 @@ from rlaif.envs import TEST_TASKS, TRAIN_TASKS
 PRESETS = {
     "cpu": dict(camera="corner2", episodes_per_task=30, image_size=64, store_frame_stride=5, workers=2, segment_length=250,
                 frame_stride=10, num_frames=8, pairs_per_task=300, test_pairs_per_task=100, hard_pairs_per_task=30,
-                analysis_style="grounded"),
+                # the verdict first, then its analysis (docs/experiments/critic.md E72: on held-out training tasks
+                # free generation 0.253 -> 0.462 and the binary judgement 0.582 -> 0.627, both orders)
+                analysis_style="grounded", verdict_first=True),
     "paper": dict(camera="corner2", episodes_per_task=100, image_size=224, store_frame_stride=5, workers=8, segment_length=250,
                   frame_stride=10, num_frames=8, pairs_per_task=1500, test_pairs_per_task=None,
-                  hard_pairs_per_task=300, analysis_style="simulator"),
+                  hard_pairs_per_task=300, analysis_style="simulator", verdict_first=False),
 }
 
 
@@ -75,9 +77,9 @@ class DatasetRecipeConfig:
     analysis_style: Optional[str] = cfg(None, "'grounded' (what the shown frames show: completed or not, from "
                                               "which frame, a coarse progress level) or 'simulator' (god's-eye "
                                               "steps, centimetres, mean reward)")
-    verdict_first: bool = cfg(False, "the critique states its verdict first, then its analysis (the free "
-                                     "reading cannot follow claims the frames do not ground); default: the "
-                                     "paper's chain of thought, analysis then verdict")
+    verdict_first: Optional[bool] = cfg(None, "the critique states its verdict first, then its analysis (the free "
+                                              "reading cannot follow claims the frames do not ground); --preset "
+                                              "cpu: on; paper: the paper's chain of thought, analysis then verdict")
     time_margin: float = cfg(0.1, "both succeed: first-success gaps up to this fraction of the segment tie")
     progress_margin: float = cfg(0.1, "both fail: progress gaps up to this tie")
     write_videos: bool = cfg(True, "write one side-by-side mp4 per sample")

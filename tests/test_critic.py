@@ -557,3 +557,57 @@ def test_named_vision_weightings():
     assert positions[:2].eq(1.0).all() and rule[:2].eq(4.0).all() and weights_for("uniform").eq(1.0).all()
     with pytest.raises(ValueError, match="one of"):
         weights_for("position")
+
+
+def _bench_module(name: str):
+    """A benchmark script as a module (``benchmarks/`` on the path while it loads its siblings)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    sys.path.insert(0, str(bench))
+    try:
+        spec = importlib.util.spec_from_file_location(name, bench / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(bench))
+    return module
+
+
+def test_critic_fold_chain_reads_the_critique_and_the_judgement_where_it_says_comparable(tmp_path):
+    """critic_fold_chain.py's reading of an evaluation: each Table 1 file's accuracy per split, the generation
+    diagnostics, and the binary judgement in both orders (its margin less the exchanged order's) split by what free
+    generation answered on the decided pairs; bad arguments are refused before any stage runs."""
+    chain = _bench_module("critic_fold_chain")
+    ev = tmp_path / "eval"
+    (ev / "replies" / "criticgpt").mkdir(parents=True)
+    for i, name in enumerate(chain.READINGS.values()):
+        column = {"accuracy": 0.5 + i / 10, "pairs": 3}
+        (ev / f"{name}.json").write_text(json.dumps({"CriticGPT": {"train": column, "test": column}}))
+    gen = {"said_tie": 1 / 3, "committed": {"accuracy": 1.0}, "says_1": 0.5, "truth_1": 0.5, "claims_true": 0.7,
+           "follows_claims": 0.9}
+    (ev / "diagnostics.json").write_text(json.dumps({"generation": {"train": gen, "test": gen}}))
+
+    def reply(truth, verdict, logp, swapped):
+        return {"truth": truth, "verdict": verdict, "direct_logp": logp, "swapped": {"direct_logp": swapped}}
+
+    rows = [reply(1, 0, [-0.1, -2.0], [-0.5, -0.6]),  # says comparable; both orders: 1.9 - 0.1 > 0, trajectory 1: right
+            reply(2, 0, [-0.1, -2.0], [-3.0, -0.1]),  # says comparable; 1.9 + 2.9 > 0, trajectory 1: wrong
+            reply(2, 2, [-2.0, -0.1], [-0.1, -2.0]),  # names one; both orders say 2: right
+            reply(0, 1, [-0.1, -2.0], [-2.0, -0.1])]  # a tie in the truth: not scored
+    for split in ("train", "test"):
+        (ev / "replies" / "criticgpt" / f"{split}.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    got = chain.read_design(ev)
+    assert set(got) == {"train", "heldout"}
+    assert [got["heldout"][k] for k in chain.READINGS] == pytest.approx([0.5, 0.6, 0.7, 0.8, 0.9])
+    assert got["heldout"]["pairs"] == 3 and got["heldout"]["said_comparable"] == pytest.approx(1 / 3)
+    assert got["heldout"]["by_free_answer"] == {"said_comparable": {"pairs": 2, "direct_both_orders": 0.5},
+                                                "named_one": {"pairs": 1, "direct_both_orders": 1.0}}
+    store = tmp_path / "store"
+    for args, match in ((["--designs", "base,cot"], "unknown"), (["--fold", "4"], "between 0 and 3"),
+                        ([], "no store.json")):
+        with pytest.raises(SystemExit, match=match):
+            chain.main(["--store", str(store), "--work", str(tmp_path / "work"), *args])
+    assert not (tmp_path / "work").exists()

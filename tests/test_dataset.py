@@ -172,7 +172,8 @@ def test_sigkill_then_resume_builds_the_same_dataset(built, store, tmp_path):
     args = [sys.executable, "-m", "rlaif_recipes.cli", "dataset", "--store", str(store), "--out", str(out),
             "--pairs-per-task", "12", "--test-pairs-per-task", "12", "--hard-pairs-per-task", "4", "--segment-length", "250", "--frame-stride", "10",
             "--num-frames", "6", "--no-progress", "--train-tasks", ",".join(TRAIN), "--test-tasks", ",".join(TEST),
-            "--per-task-sets", "plate-slide-side,button-press-topdown-wall", "--video-scale", "1"]
+            "--per-task-sets", "plate-slide-side,button-press-topdown-wall", "--video-scale", "1",
+            "--no-verdict-first"]  # the library's order (CONFIG's), not the cpu preset's
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and len(list(out.glob("videos/*/*.mp4"))) < 10:
