@@ -15,9 +15,12 @@ the critic gets right (a tie counts as wrong), ``agent_segments_pairs`` their nu
 
     python benchmarks/critic_seeds.py --seeds 0,1,2 --agent-runs RUN_A,RUN_B [--preset cpu] [--work runs/critic_seeds]
 
-Writes ``benchmarks/results/<--name>.json``: ``{"preset", "seeds": [{"seed", "train", "test", "hard_test",
-"test_pairs", "free_test", "agent_segments", "agent_segments_pairs", ...}], "mean": {...}, "command"}`` and prints
-the table. The test tasks are only scored here; nothing is selected on them.
+Writes ``benchmarks/results/<--name>.json``: ``{"preset", "settings", "seeds": [{"seed", "train", "test",
+"hard_test", "test_pairs", "free_test", "agent_segments", "agent_segments_pairs", "machine", ...}], "mean": {...},
+"complete", "command"}`` after every seed (``complete``: every seed asked for is in it), and prints the table.
+``--keep-results`` keeps the rows of seeds already in that file when its settings are these (a run directory is
+not needed for them: the seeds can be run on different days), and runs the others. The test tasks are only
+scored here; nothing is selected on them.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import argparse
 import hashlib
 import json
 import os
+import platform
 import shlex
 import statistics
 import subprocess
@@ -34,12 +38,14 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from _common import print_table, write_json  # noqa: E402
+from _common import RESULTS, print_table, write_json  # noqa: E402
 
 from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SPLITS = ("train", "test", "hard_test")
+KEYS = ("train", "test", "hard_test", "free_test", "agent_segments")
+"""The figures of each seed's row that the result averages."""
 
 
 def check_agent_runs(runs: list[Path]) -> list[str]:
@@ -109,12 +115,20 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default="runs/critic_seeds", type=Path)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--name", default="critic_seeds", help="benchmarks/results/<name>.json")
+    parser.add_argument("--keep-results", action="store_true",
+                        help="keep the rows of seeds already in benchmarks/results/<name>.json with these settings")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     runs = [Path(r) for r in args.agent_runs.split(",") if r]
-    check_agent_runs(runs)
+    settings = {"preset": args.preset, "overrides": args.overrides, "segment": args.segment, "frames": args.frames,
+                "pairs": args.pairs, "agent_tasks": check_agent_runs(runs)}
+    kept = kept_rows(RESULTS / f"{args.name}.json", settings) if args.keep_results else {}
+    command = "python benchmarks/critic_seeds.py " + shlex.join(argv or sys.argv[1:])
     rows = []
     for seed in seeds:
+        if seed in kept:
+            rows.append(kept[seed])
+            continue
         out = args.work / f"seed{seed}"
         cmd = [sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--out", str(out), "--preset", args.preset,
                "--seed", str(seed), "--stages", "dataset,finetune,evaluate-critic", "--no-progress"]
@@ -126,15 +140,35 @@ def main(argv=None) -> int:
                                   pairs=args.pairs, threads=args.threads))
         manifest = json.loads((out / "manifest.json").read_text())["stages"]
         row["stage_seconds"] = {s: manifest[s]["seconds"] for s in ("dataset", "finetune", "evaluate-critic")}
+        row["machine"] = {"platform": platform.platform(), "cpus": os.cpu_count()}
         rows.append(row)
-    keys = ("train", "test", "hard_test", "free_test", "agent_segments")
-    mean = {k: statistics.fmean(r[k] for r in rows) for k in keys}
-    print_table(["seed", *keys, "test pairs", "agent pairs"],
-                [[r["seed"], *(r[k] for k in keys), r["test_pairs"], r["agent_segments_pairs"]] for r in rows]
-                + [["mean", *(mean[k] for k in keys), "", ""]])
-    write_json(args.name, {"preset": args.preset, "seeds": rows, "mean": mean,
-                           "command": "python benchmarks/critic_seeds.py " + shlex.join(argv or sys.argv[1:])})
+        write_rows(args.name, settings, rows, seeds, command)
+    write_rows(args.name, settings, rows, seeds, command, show=True)
     return 0
+
+
+
+def kept_rows(path: Path, settings: dict) -> dict[int, dict]:
+    """The rows of an earlier result with the same settings, by seed; a clear exit when its settings differ."""
+    if not path.exists():
+        return {}
+    earlier = json.loads(path.read_text())
+    if earlier.get("settings") != settings:
+        raise SystemExit(f"--keep-results: {path} was made with other settings ({earlier.get('settings')}, "
+                         f"now {settings}); pass another --name, or drop --keep-results to rerun every seed")
+    return {row["seed"]: row for row in earlier["seeds"]}
+
+
+def write_rows(name: str, settings: dict, rows: list[dict], seeds: list[int], command: str,
+               show: bool = False) -> None:
+    """The result so far: the rows, their mean, and whether every seed asked for is in it."""
+    mean = {k: statistics.fmean(r[k] for r in rows) for k in KEYS}
+    if show:
+        print_table(["seed", *KEYS, "test pairs", "agent pairs"],
+                    [[r["seed"], *(r[k] for k in KEYS), r["test_pairs"], r["agent_segments_pairs"]] for r in rows]
+                    + [["mean", *(mean[k] for k in KEYS), "", ""]])
+    write_json(name, {"preset": settings["preset"], "settings": settings, "seeds": rows, "mean": mean,
+                      "complete": sorted(r["seed"] for r in rows) == sorted(seeds), "command": command})
 
 
 if __name__ == "__main__":

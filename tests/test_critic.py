@@ -611,3 +611,25 @@ def test_critic_fold_chain_reads_the_critique_and_the_judgement_where_it_says_co
         with pytest.raises(SystemExit, match=match):
             chain.main(["--store", str(store), "--work", str(tmp_path / "work"), *args])
     assert not (tmp_path / "work").exists()
+
+
+def test_critic_seeds_keeps_the_rows_of_seeds_already_measured_with_the_same_settings(tmp_path, monkeypatch):
+    """critic_seeds.py writes its result after every seed (``complete`` once every seed asked for is in), and with
+    --keep-results reuses the rows of an earlier result made with the same settings, refusing one made otherwise."""
+    seeds = _bench_module("critic_seeds")
+    import _common
+
+    monkeypatch.setattr(_common, "RESULTS", tmp_path)
+    settings = {"preset": "cpu", "overrides": "", "segment": 125, "frames": 25, "pairs": 256,
+                "agent_tasks": ["handle-press", "button-press-topdown"]}
+    row = {"seed": 0, **{k: 0.5 for k in seeds.KEYS}, "test_pairs": 364, "agent_segments_pairs": 200}
+    seeds.write_rows("cs", settings, [row], [0, 1, 2], "cmd")
+    written = json.loads((tmp_path / "cs.json").read_text())
+    assert not written["complete"] and written["mean"]["test"] == 0.5 and written["settings"] == settings
+    assert seeds.kept_rows(tmp_path / "cs.json", settings) == {0: row}
+    assert seeds.kept_rows(tmp_path / "none.json", settings) == {}
+    with pytest.raises(SystemExit, match="other settings"):
+        seeds.kept_rows(tmp_path / "cs.json", {**settings, "pairs": 128})
+    seeds.write_rows("cs", settings, [row, {**row, "seed": 1, "test": 0.7}], [0, 1], "cmd")
+    written = json.loads((tmp_path / "cs.json").read_text())
+    assert written["complete"] and written["mean"]["test"] == pytest.approx(0.6)
