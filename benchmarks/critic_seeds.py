@@ -147,7 +147,6 @@ def main(argv=None) -> int:
     return 0
 
 
-
 def kept_rows(path: Path, settings: dict) -> dict[int, dict]:
     """The rows of an earlier result with the same settings, by seed; a clear exit when its settings differ."""
     if not path.exists():
