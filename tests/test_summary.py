@@ -27,8 +27,8 @@ def test_readme_block_is_what_the_script_writes():
 
 def test_every_table_names_its_file():
     block = _summary().render()
-    for name in ("pipeline_cpu/", "reward_reach_metrics.json", f"{_summary().POLICY_RESULTS}/results.json",
-                 "manifest.json"):
+    for name in ("pipeline_cpu/", _summary().CRITIC_SEEDS, "reward_reach_metrics.json",
+                 f"{_summary().POLICY_RESULTS}/results.json", "manifest.json"):
         assert name in block
 
 
@@ -38,10 +38,12 @@ def test_check_fails_with_a_diff_on_a_stale_block(tmp_path):
     readme.write_text(f"# x\n\n{summary.START}\n{summary.render()}{summary.END}\n")
     ok = subprocess.run([sys.executable, str(SCRIPT), "--check", "--readme", str(readme)], capture_output=True, text=True)
     assert ok.returncode == 0, ok.stdout + ok.stderr
-    readme.write_text(readme.read_text().replace("0.739", "0.999"))
+    table1 = json.loads((summary.RESULTS / "pipeline_cpu" / summary.READINGS[0][0]).read_text())["CriticGPT"]
+    test = f"{table1['test']['accuracy']:.3f} ["  # Table 1's Test cell, as the block writes it
+    readme.write_text(readme.read_text().replace(test, "0.999 ["))
     stale = subprocess.run([sys.executable, str(SCRIPT), "--check", "--readme", str(readme)], capture_output=True,
                            text=True)
-    assert stale.returncode == 1 and "-" in stale.stdout and "0.739" in stale.stdout
+    assert stale.returncode == 1 and "-" in stale.stdout and test in stale.stdout
     assert summary.main(["--readme", str(readme)]) == 0 and summary.main(["--check", "--readme", str(readme)]) == 0
 
 
