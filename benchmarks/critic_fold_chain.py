@@ -39,6 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _common import print_table, write_json  # noqa: E402
 from critic_folds import task_folds  # noqa: E402
 
+from rlaif.critic.evaluate import both_orders_verdict  # noqa: E402
 from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
 
 DESIGNS = {"base": ("--no-verdict-first",), "vf": ("--verdict-first",)}
@@ -47,12 +48,6 @@ DESIGNS = {"base": ("--no-verdict-first",), "vf": ("--verdict-first",)}
 READINGS = {"free": "table1", "binary": "table1_binary", "binary_both_orders": "table1_both_orders",
             "direct": "table1_direct", "direct_both_orders": "table1_direct_both_orders"}
 """The readings of Table 1's files (``rlaif evaluate-critic``): their key here, their file."""
-
-
-def both_orders_verdict(reply: dict) -> int:
-    """The binary judgement read in both orders: the margin for trajectory 1, less the exchanged order's."""
-    a, b = reply["direct_logp"], reply["swapped"]["direct_logp"]
-    return 1 if (a[0] - a[1]) - (b[0] - b[1]) > 0 else 2
 
 
 def tie_split(replies: Path) -> dict:
@@ -64,7 +59,7 @@ def tie_split(replies: Path) -> dict:
     for name, keep in (("said_comparable", lambda r: r["verdict"] == 0),
                        ("named_one", lambda r: r["verdict"] in (1, 2))):
         group = [r for r in rows if keep(r)]
-        right = sum(both_orders_verdict(r) == r["truth"] for r in group)
+        right = sum(both_orders_verdict(r, "direct_logp") == r["truth"] for r in group)
         out[name] = {"pairs": len(group), "direct_both_orders": right / len(group) if group else float("nan")}
     return out
 
