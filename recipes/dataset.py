@@ -7,7 +7,11 @@ sets in LLaVA conversation format, ``frames/`` (the shown frames as ``.npy``
 chunks), ``videos/<split>/<id>.mp4``, ``card.md``/``card.json``/
 ``card_labels.png`` and ``preview/`` (a sample per split with its
 conversation). Deterministic for a seed; killed and rerun with the same
-arguments it resumes.
+arguments it resumes. ``--snapshots DIR`` adds, beside the graded episodes of
+every training task, episodes played by the SAC policies that
+``rlaif train-policy --agent sac --policy-snapshots`` runs under ``DIR`` saved
+at stages of training (the paper's trajectories; ``benchmarks/critic_inputs.sh``
+step 3 trains them).
 
 Presets (every field can still be overridden):
 
@@ -61,6 +65,12 @@ class DatasetRecipeConfig:
                                              "empty: every episode. The other splits keep every source")
     # collection (used only when the store has to be collected)
     episodes_per_task: Optional[int] = cfg(None, "episodes collected per task")
+    snapshots: Optional[str] = cfg(None, "SAC runs under this directory (`rlaif train-policy --agent sac "
+                                         "--policy-snapshots`, one per training task): every training task gets "
+                                         "--snapshot-episodes-per-task more episodes played by the policies they "
+                                         "saved, beside the graded ones (the paper's trajectories: SAC saved at "
+                                         "stages of training); the quality levels pick the stage")
+    snapshot_episodes_per_task: int = cfg(20, "episodes per training task played by --snapshots")
     qualities: tuple[float, ...] = cfg((0.0, 0.25, 0.5, 0.75, 1.0), "policy quality levels, cycled over episodes")
     camera: Optional[str] = cfg(None, "Meta-World camera of the collected episodes; the critic, its reward models "
                                       "and the policy's env then see the tasks from it")
@@ -112,9 +122,28 @@ class DatasetRecipeConfig:
                   "pairs_per_task", "hard_pairs_per_task"):
             if getattr(self, k) is not None and getattr(self, k) < 1:
                 raise ValueError(f"{k} must be >= 1, got {getattr(self, k)}")
+        if self.snapshots is not None:
+            self._check_snapshots()
         if self.store and not (Path(self.store) / "store.json").exists():
             raise FileNotFoundError(f"--store {self.store} is not a trajectory store (no store.json); run "
                                     "`rlaif collect` first, or leave --store unset to collect into OUT")
+
+    def _check_snapshots(self) -> None:
+        """--snapshots is refused before any episode when it cannot play every training task."""
+        from rlaif.collect import load_policy_factory
+        from rlaif.envs import get_task
+
+        if self.store:
+            raise ValueError("--snapshots collects into the dataset's own store; with --store, add the snapshot "
+                             "episodes to it with `rlaif collect --policy snapshots:DIR --first-index N` instead")
+        if self.snapshot_episodes_per_task < 1:
+            raise ValueError(f"snapshot_episodes_per_task must be >= 1, got {self.snapshot_episodes_per_task}")
+        factory = load_policy_factory(f"snapshots:{self.snapshots}")
+        missing = sorted({get_task(t).name for t in self.train_tasks} - set(factory.tasks))
+        if missing:
+            raise ValueError(f"--snapshots {self.snapshots} holds no snapshots of {', '.join(missing)}: train them "
+                             "with `rlaif train-policy --agent sac --policy-snapshots --task TASK` "
+                             "(benchmarks/critic_inputs.sh step 3 trains all 16)")
 
 
 def run(config: DatasetRecipeConfig) -> dict:
@@ -125,6 +154,11 @@ def run(config: DatasetRecipeConfig) -> dict:
         settings = RecordingSettings(config.camera, config.image_size, config.store_frame_stride, 1)
         specs = plan_episodes(tasks, config.episodes_per_task, config.qualities, config.seed)
         collect_episodes(str(store), specs, settings=settings, workers=config.workers, progress=config.progress)
+        if config.snapshots is not None:  # past the graded episodes' indices, so beside them in the same store
+            specs = plan_episodes(tuple(config.train_tasks), config.snapshot_episodes_per_task, config.qualities,
+                                  config.seed, first_index=config.episodes_per_task)
+            collect_episodes(str(store), specs, settings=settings, policy=f"snapshots:{config.snapshots}",
+                             workers=config.workers, progress=config.progress)
     elif not (store / "store.json").exists():
         raise FileNotFoundError(f"--store {store} is not a trajectory store (no store.json); run `rlaif collect` first")
     dataset_config = DatasetConfig(

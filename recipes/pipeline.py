@@ -221,6 +221,13 @@ class PipelineConfig:
             raise ValueError(f"finetune_procs must be >= 1, got {self.finetune_procs}")
         self.overrides = tuple(join_overrides(self.overrides))
         parse_overrides(self.overrides)  # fail now, at the command line, on a bad entry
+        for stage in STAGES:  # and on a bad value: every stage's config checks its fields before any stage runs
+            try:
+                stage_configs(self, Path(self.out), stage)
+            except (ValueError, FileNotFoundError) as exc:
+                raise ValueError(f"the {stage.name} stage's settings (--preset {self.preset}"
+                                 + (f", --overrides {','.join(self.overrides)}" if self.overrides else "")
+                                 + f"): {exc}") from None
 
 
 CONFIG = PipelineConfig

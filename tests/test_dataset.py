@@ -303,6 +303,49 @@ def test_overwrite_as_the_error_advises_keeps_the_collected_store(store, tmp_pat
     assert InstructionDataset(out, "train", check_videos=False)[0]["frames"].shape[1] == 4
 
 
+def _snapshot_runs(root, tasks):
+    """Two saved stages of an untrained SAC actor per task, as `rlaif train-policy --policy-snapshots` leaves."""
+    from rlaif.agents.sac import make_sac_actor
+    from rlaif.agents.snapshots import save_policy_snapshot
+    from torchrl.data import Bounded
+
+    for task in tasks:
+        torch.manual_seed(0)
+        actor = make_sac_actor(39, Bounded(-1.0, 1.0, (4,)), hidden=8, depth=1)
+        for frame in (0, 100):
+            save_policy_snapshot(root / task / "policies", actor, frame=frame, success_rate=0.0,
+                                 meta={"task": task, "total_frames": 100, "action_repeat": 2})
+    return root
+
+
+def test_snapshots_add_agent_episodes_to_the_training_tasks_of_the_collected_store(store, tmp_path):
+    """--snapshots DIR: each training task gets --snapshot-episodes-per-task episodes played by DIR's policies,
+    past the graded episodes' indices; the test tasks get none. Refused with --store, or missing a task."""
+    from rlaif_recipes.dataset import DatasetRecipeConfig, run
+
+    runs = _snapshot_runs(tmp_path / "runs", TRAIN)
+    out = tmp_path / "ds"
+    shutil.copytree(store, out / "trajectories")  # the graded episodes, as collected there: only the new ones run
+    config = DatasetRecipeConfig(out=str(out), train_tasks=TRAIN, test_tasks=TEST, per_task_sets=(),
+                                 episodes_per_task=8, image_size=32, store_frame_stride=5, workers=1,
+                                 pairs_per_task=12, test_pairs_per_task=4, hard_pairs_per_task=2, segment_length=250,
+                                 frame_stride=10, num_frames=6, write_videos=False, progress=False,
+                                 snapshots=str(runs), snapshot_episodes_per_task=2)
+    run(config)
+    trajectories = TrajectoryStore(out / "trajectories")
+    assert len(trajectories) == 8 * 4 + 2 * 2
+    assert [trajectories.meta(f"{t}__{i:05d}").policy for t in TRAIN for i in (7, 8, 9)] == \
+        ["graded", f"snapshots:{runs}", f"snapshots:{runs}"] * 2
+    assert not any(f"{t}__00008" in trajectories for t in TEST)
+    sources = {s for e in json.loads((out / "train.json").read_text()) for s in e["sources"]}
+    assert sources == {"graded", "snapshots"}
+    with pytest.raises(ValueError, match="own store"):
+        DatasetRecipeConfig(store=str(store), snapshots=str(runs))
+    with pytest.raises(ValueError, match="no snapshots of plate-slide-side"):
+        DatasetRecipeConfig(train_tasks=TRAIN, test_tasks=TEST, per_task_sets=(),
+                            snapshots=str(_snapshot_runs(tmp_path / "r2", ("push",))))
+
+
 def test_bad_arguments_are_refused_before_any_collection(tmp_path, capsys):
     out = tmp_path / "never"
     cases = [
@@ -313,6 +356,7 @@ def test_bad_arguments_are_refused_before_any_collection(tmp_path, capsys):
         (["--pairs-per-task", "0"], "pairs_per_task must be >= 1"),
         (["--analysis-style", "verbose"], "analysis_style"),
         (["--store", str(tmp_path / "nowhere")], "not a trajectory store"),
+        (["--snapshots", str(tmp_path / "no_runs")], "no such directory"),
     ]
     for i, (extra, message) in enumerate(cases):
         if i == 0:  # through a real process once: the exit status and message a shell sees

@@ -140,6 +140,9 @@ def test_bad_input_is_refused_at_the_boundary(tmp_path, capsys):
         (["--overrides", "finetune.epochz=3"], "finetune has no field 'epochz'"),
         (["--overrides", "finetune.epochs=many"], "finetune.epochs=many"),
         (["--stages", "dance"], "unknown stage 'dance'"),
+        # a value the stage's own config refuses, before any stage runs
+        (["--overrides", "dataset.pairs_per_task=0"], "the dataset stage's settings"),
+        (["--overrides", f"dataset.snapshots={tmp_path / 'no_runs'}"], "no such directory"),
     ]
     for i, (extra, message) in enumerate(cases):
         if i == 0:  # through a real process once: the exit status and message a shell sees
@@ -148,7 +151,8 @@ def test_bad_input_is_refused_at_the_boundary(tmp_path, capsys):
             code, err = proc.returncode, proc.stderr
         else:
             code, err = cli_refusal(capsys, "pipeline", "--out", str(tmp_path / "x"), *extra)
-        assert code != 0 and message in err, (extra, err[-1500:])
+        assert code != 0 and message in err and "Traceback" not in err, (extra, err[-1500:])
+        assert not (tmp_path / "x").exists()
     if not __import__("torch").cuda.is_available():  # the paper preset needs a GPU: said before any work
         proc = subprocess.run([sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--preset", "paper", "--out",
                                str(tmp_path / "p"), "--llava-dir", str(tmp_path)], capture_output=True, text=True,
