@@ -7,6 +7,9 @@ For each seed the script runs ``rlaif pipeline --preset P --seed S --stages data
 - ``train``, ``test``, ``hard_test``: the binary judgement read in both orders (ties excluded), as the headline;
 - ``test_pairs``: the decided test pairs;
 - ``free_test``: free generation (the analysis, then the verdict) on Test;
+- ``train_per_kind`` when the train split mixes trajectory sources (``rlaif dataset --snapshots``): Train's binary
+  judgement per pair kind (``graded``: both scripted experts, ``graded+snapshots``, ``snapshots``), so a design
+  that adds agent trajectories is compared with the graded-only one on the same kind of pairs;
 
 and asks the seed's critic about pairs of the agent's own segments drawn from the replays of online runs on
 training tasks (``--agent-runs``; ``rlaif train-policy --sim-state`` runs or runs whose replay keeps the frames),
@@ -40,6 +43,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _common import RESULTS, print_table, write_json  # noqa: E402
 
+from rlaif.critic.diagnostics import pair_kind  # noqa: E402
+from rlaif.critic.evaluate import both_orders_verdict  # noqa: E402
 from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -74,6 +79,24 @@ def table1_reading(table1: Path) -> dict:
     out["free_test"] = free["test"]["accuracy"]
     out["free_test_said_tie"] = free["test"]["said_tie"] / free["test"]["pairs"]
     return out
+
+
+def train_per_kind(run: Path) -> dict | None:
+    """Train's binary judgement (both orders, ties excluded) per pair kind (:func:`pair_kind`), from the run's
+    Table 1 replies; ``None`` when the train split holds one kind only."""
+    kinds = {e["id"]: pair_kind(e) for e in json.loads((run / "dataset" / "train.json").read_text())}
+    if len(set(kinds.values())) < 2:
+        return None
+    right, pairs = {}, {}
+    with open(run / "table1" / "replies" / "criticgpt" / "train.jsonl") as f:
+        for line in f:
+            record = json.loads(line)
+            if record["truth"] not in (1, 2):
+                continue
+            kind = kinds[record["id"]]
+            pairs[kind] = pairs.get(kind, 0) + 1
+            right[kind] = right.get(kind, 0) + int(both_orders_verdict(record, "direct_logp") == record["truth"])
+    return {k: {"accuracy": right[k] / pairs[k], "pairs": pairs[k]} for k in sorted(pairs)}
 
 
 def agent_segments(critic: Path, runs: list[Path], work: Path, *, length: int, frames: int, pairs: int,
@@ -126,16 +149,19 @@ def main(argv=None) -> int:
     command = "python benchmarks/critic_seeds.py " + shlex.join(argv or sys.argv[1:])
     rows = []
     for seed in seeds:
-        if seed in kept:
-            rows.append(kept[seed])
-            continue
         out = args.work / f"seed{seed}"
+        if seed in kept:
+            row = kept[seed]
+            if "train_per_kind" not in row and (out / "table1").exists():  # a row written before it was read
+                row.update(train_per_kind=train_per_kind(out))
+            rows.append(row)
+            continue
         cmd = [sys.executable, "-m", "rlaif_recipes.cli", "pipeline", "--out", str(out), "--preset", args.preset,
                "--seed", str(seed), "--stages", "dataset,finetune,evaluate-critic", "--no-progress"]
         if args.overrides:
             cmd += ["--overrides", args.overrides]
         subprocess.run(cmd, check=True)
-        row = {"seed": seed, **table1_reading(out / "table1")}
+        row = {"seed": seed, **table1_reading(out / "table1"), "train_per_kind": train_per_kind(out)}
         row.update(agent_segments(out / "critic", runs, args.work, length=args.segment, frames=args.frames,
                                   pairs=args.pairs, threads=args.threads))
         manifest = json.loads((out / "manifest.json").read_text())["stages"]

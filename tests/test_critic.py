@@ -633,3 +633,24 @@ def test_critic_seeds_keeps_the_rows_of_seeds_already_measured_with_the_same_set
     seeds.write_rows("cs", settings, [row, {**row, "seed": 1, "test": 0.7}], [0, 1], "cmd")
     written = json.loads((tmp_path / "cs.json").read_text())
     assert written["complete"] and written["mean"]["test"] == pytest.approx(0.6)
+
+
+def test_critic_seeds_reads_train_per_pair_kind_when_the_split_mixes_sources(tmp_path):
+    """train_per_kind: Train's both-orders binary judgement per pair kind, from the run's Table 1 replies;
+    None for a graded-only train split."""
+    seeds = _bench_module("critic_seeds")
+    entries = [{"id": "a", "sources": ["graded", "graded"]}, {"id": "b", "sources": ["snapshots", "graded"]},
+               {"id": "c", "sources": ["snapshots", "graded"]}, {"id": "d", "sources": ["snapshots", "snapshots"]}]
+    (tmp_path / "dataset").mkdir()
+    (tmp_path / "dataset" / "train.json").write_text(json.dumps(entries))
+    right, wrong = {"direct_logp": [-0.1, -2.0], "swapped": {"direct_logp": [-2.0, -0.1]}}, \
+        {"direct_logp": [-2.0, -0.1], "swapped": {"direct_logp": [-0.1, -2.0]}}  # say 1, say 2 (both orders)
+    records = [{"id": "a", "truth": 1, **right}, {"id": "b", "truth": 1, **right}, {"id": "c", "truth": 1, **wrong},
+               {"id": "d", "truth": 0, **wrong}]  # d: a tie, not scored
+    replies = tmp_path / "table1" / "replies" / "criticgpt"
+    replies.mkdir(parents=True)
+    (replies / "train.jsonl").write_text("\n".join(json.dumps(r) for r in records))
+    assert seeds.train_per_kind(tmp_path) == {"graded": {"accuracy": 1.0, "pairs": 1},
+                                              "graded+snapshots": {"accuracy": 0.5, "pairs": 2}}
+    (tmp_path / "dataset" / "train.json").write_text(json.dumps(entries[:1]))
+    assert seeds.train_per_kind(tmp_path) is None
