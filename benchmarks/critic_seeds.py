@@ -7,7 +7,7 @@ For each seed the script runs ``rlaif pipeline --preset P --seed S --stages data
 - ``train``, ``test``, ``hard_test``: the binary judgement read in both orders (ties excluded), as the headline;
 - ``test_pairs``: the decided test pairs;
 - ``free_test``: free generation (the analysis, then the verdict) on Test;
-- ``train_per_kind`` when the train split mixes trajectory sources (``rlaif dataset --snapshots``): Train's binary
+- ``train_per_kind`` when the train split mixes trajectory sources (``rlaif dataset --snapshots DIR``): Train's binary
   judgement per pair kind (``graded``: both scripted experts, ``graded+snapshots``, ``snapshots``), so a design
   that adds agent trajectories is compared with the graded-only one on the same kind of pairs;
 
