@@ -43,7 +43,9 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from _common import RESULTS, print_table, write_json  # noqa: E402
 
-from rlaif.critic.diagnostics import pair_kind  # noqa: E402
+import torch  # noqa: E402
+
+from rlaif.critic.diagnostics import pair_kind, verdict_record  # noqa: E402
 from rlaif.critic.evaluate import both_orders_verdict  # noqa: E402
 from rlaif.envs.tasks import TRAIN_TASKS  # noqa: E402
 
@@ -82,21 +84,16 @@ def table1_reading(table1: Path) -> dict:
 
 
 def train_per_kind(run: Path) -> dict | None:
-    """Train's binary judgement (both orders, ties excluded) per pair kind (:func:`pair_kind`), from the run's
-    Table 1 replies; ``None`` when the train split holds one kind only."""
-    kinds = {e["id"]: pair_kind(e) for e in json.loads((run / "dataset" / "train.json").read_text())}
-    if len(set(kinds.values())) < 2:
+    """Train's binary judgement (both orders, ties excluded) per pair kind (:func:`verdict_record`'s
+    ``per_kind``), from the run's Table 1 replies; ``None`` when the train split holds one kind only."""
+    entries = {e["id"]: e for e in json.loads((run / "dataset" / "train.json").read_text())}
+    if len({pair_kind(e) for e in entries.values()}) < 2:
         return None
-    right, pairs = {}, {}
     with open(run / "table1" / "replies" / "criticgpt" / "train.jsonl") as f:
-        for line in f:
-            record = json.loads(line)
-            if record["truth"] not in (1, 2):
-                continue
-            kind = kinds[record["id"]]
-            pairs[kind] = pairs.get(kind, 0) + 1
-            right[kind] = right.get(kind, 0) + int(both_orders_verdict(record, "direct_logp") == record["truth"])
-    return {k: {"accuracy": right[k] / pairs[k], "pairs": pairs[k]} for k in sorted(pairs)}
+        records = [r for r in map(json.loads, f) if r["truth"] in (1, 2)]
+    said = torch.tensor([both_orders_verdict(r, "direct_logp") for r in records])
+    scored = [entries[r["id"]] for r in records]
+    return verdict_record(said, scored, range(len(scored))).get("per_kind")
 
 
 def agent_segments(critic: Path, runs: list[Path], work: Path, *, length: int, frames: int, pairs: int,

@@ -639,8 +639,10 @@ def test_critic_seeds_reads_train_per_pair_kind_when_the_split_mixes_sources(tmp
     """train_per_kind: Train's both-orders binary judgement per pair kind, from the run's Table 1 replies;
     None for a graded-only train split."""
     seeds = _bench_module("critic_seeds")
-    entries = [{"id": "a", "sources": ["graded", "graded"]}, {"id": "b", "sources": ["snapshots", "graded"]},
-               {"id": "c", "sources": ["snapshots", "graded"]}, {"id": "d", "sources": ["snapshots", "snapshots"]}]
+    entries = [{"id": "a", "sources": ["graded", "graded"], "verdict": 1},
+               {"id": "b", "sources": ["snapshots", "graded"], "verdict": 1},
+               {"id": "c", "sources": ["snapshots", "graded"], "verdict": 1},
+               {"id": "d", "sources": ["snapshots", "snapshots"], "verdict": 0}]
     (tmp_path / "dataset").mkdir()
     (tmp_path / "dataset" / "train.json").write_text(json.dumps(entries))
     right, wrong = {"direct_logp": [-0.1, -2.0], "swapped": {"direct_logp": [-2.0, -0.1]}}, \
@@ -650,7 +652,8 @@ def test_critic_seeds_reads_train_per_pair_kind_when_the_split_mixes_sources(tmp
     replies = tmp_path / "table1" / "replies" / "criticgpt"
     replies.mkdir(parents=True)
     (replies / "train.jsonl").write_text("\n".join(json.dumps(r) for r in records))
-    assert seeds.train_per_kind(tmp_path) == {"graded": {"accuracy": 1.0, "pairs": 1},
-                                              "graded+snapshots": {"accuracy": 0.5, "pairs": 2}}
+    got = seeds.train_per_kind(tmp_path)
+    assert {k: {"accuracy": v["accuracy"], "pairs": v["pairs"]} for k, v in got.items()} == \
+        {"graded": {"accuracy": 1.0, "pairs": 1}, "graded+snapshots": {"accuracy": 0.5, "pairs": 2}}
     (tmp_path / "dataset" / "train.json").write_text(json.dumps(entries[:1]))
     assert seeds.train_per_kind(tmp_path) is None
